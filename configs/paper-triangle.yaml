@@ -1,0 +1,1 @@
+../mavswarm/configs/paper-triangle.yaml

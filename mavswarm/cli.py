@@ -1,0 +1,152 @@
+"""``mavswarm`` command line: a thin argparse layer over the library.
+
+Exit status: 0 success, 1 the job ran and failed (e.g. a formation did not
+converge), 2 bad input (arguments, configuration), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Callable, Sequence
+
+from . import __version__
+from .config import ConfigError, load_scenario
+
+__all__ = ["main", "build_parser"]
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+class UsageError(Exception):
+    """Bad command-line input detected after parsing."""
+
+
+def _fmt_s(x: float) -> str:
+    if math.isinf(x):
+        return "inf"
+    if math.isnan(x):
+        return "n/a"
+    return f"{x * 1e3:.2f} ms"
+
+
+def _fmt_m(x: float) -> str:
+    return "inf" if math.isinf(x) else f"{x:.2f} m"
+
+
+def format_analysis(report) -> str:
+    """Human-readable table of an :class:`~mavswarm.analysis.AnalysisReport`."""
+    s = report.stability
+    req = report.requirement_s
+    lines = [
+        f"Scenario: {report.scenario}    delay requirement: {_fmt_s(req)}",
+        "",
+        "Stability (delay between the followers)",
+        f"  Corollary 1, as printed (eq. 9 M1)   x {_fmt_s(s.corollary1_x_s):>10}   y {_fmt_s(s.corollary1_y_s):>10}"
+        f"   min {_fmt_s(s.corollary1_s):>10}",
+    ]
+    if not math.isnan(s.corollary1_printed_s):
+        lines.append(
+            f"  Corollary 1, printed M1 (typo)       x {_fmt_s(s.corollary1_printed_x_s):>10}"
+            f"   y {_fmt_s(s.corollary1_printed_y_s):>10}   min {_fmt_s(s.corollary1_printed_s):>10}"
+        )
+    if s.delay_independent:
+        margin = f"stable for every constant delay (min |z| = {s.min_z_modulus:.4f} > 1)"
+    else:
+        margin = f"{_fmt_s(s.constant_delay_margin_s)} (crossing at {s.crossing_omega_rad_s:.4g} rad/s)"
+    lines += [
+        f"  Exact constant-delay margin          {margin}",
+        f"  Certified bound, any time-varying delay in [0, h]: h < {_fmt_s(s.time_varying_bound_s)}",
+        f"  Rightmost root at {_fmt_s(req)}: {s.rightmost_root_at_requirement.real:.4f}"
+        f" {s.rightmost_root_at_requirement.imag:+.4f}j",
+    ]
+    verdicts = [
+        ("Corollary 1", req <= s.corollary1_s),
+        ("time-varying bound", req < s.time_varying_bound_s),
+        ("constant-delay margin", req < s.constant_delay_margin_s),
+    ]
+    lines.append("  Requirement met by: " + ", ".join(f"{n} {'yes' if ok else 'NO'}" for n, ok in verdicts))
+    lines += ["", f"Reliability P[tau <= {_fmt_s(req)}] of the follower link"]
+    has_mc = any(r.monte_carlo is not None for r in report.reliability)
+    head = f"  {'density /m^2':>12}  {'spacing':>9}  {'Lemma 1':>8}  {'exact':>8}"
+    if has_mc:
+        head += f"  {'Monte Carlo':>18}"
+    lines.append(head)
+    for r in report.reliability:
+        row = f"  {r.density_per_m2:>12.3g}  {_fmt_m(r.spacing_m):>9}  {r.approx:>8.4f}  {r.exact:>8.4f}"
+        if r.monte_carlo is not None:
+            row += f"  {r.monte_carlo:>9.4f} ± {r.monte_carlo_stderr:.4f}"
+        lines.append(row)
+    lines += ["", f"Largest follower spacing for reliability >= {report.target:g}"]
+    lines.append(f"  {'density /m^2':>12}  {'Lemma 1':>9}  {'exact':>9}")
+    for lam, a, e in zip(report.densities_per_m2, report.max_spacing_approx_m, report.max_spacing_exact_m):
+        lines.append(f"  {lam:>12.3g}  {_fmt_m(a):>9}  {_fmt_m(e):>9}")
+    lines.append(f"  (configured follower spacing: {_fmt_m(report.follower_spacing_m)})")
+    return "\n".join(lines)
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    from .analysis import analyze_scenario
+
+    if args.reliability_target is not None and not 0.0 < args.reliability_target < 1.0:
+        raise UsageError(f"--reliability-target must be in (0, 1), got {args.reliability_target:g}")
+    if args.monte_carlo < 0:
+        raise UsageError(f"--monte-carlo must be >= 0, got {args.monte_carlo}")
+    scenario = load_scenario(args.config)
+    report = analyze_scenario(scenario, args.reliability_target, args.monte_carlo, args.seed)
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=2))
+    else:
+        print(format_analysis(report))
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mavswarm",
+        description="Formation flight of MAVLink UAV swarms with the wireless delay taken into account.",
+    )
+    p.add_argument("--version", action="version", version=f"mavswarm {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    a = sub.add_parser(
+        "analyze",
+        help="stability bounds and link reliability of a scenario",
+        description="Stability bounds (Corollary 1, exact constant-delay margin, certified "
+        "time-varying bound) and link reliability (Lemma 1, exact, Monte Carlo) of a scenario.",
+    )
+    a.add_argument("config", nargs="?", default=None, help="scenario YAML (default: the embedded paper scenario)")
+    a.add_argument("--json", action="store_true", help="print the report as JSON")
+    a.add_argument("--reliability-target", type=float, default=None, metavar="P",
+                   help="reliability target for the spacing rule (default: the scenario's)")
+    a.add_argument("--monte-carlo", type=int, default=0, metavar="N",
+                   help="also estimate each reliability from N simulated network draws")
+    a.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo (default 0)")
+    a.set_defaults(func=_cmd_analyze)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except ConfigError as exc:
+        print(f"mavswarm: config error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except UsageError as exc:
+        print(f"mavswarm {args.command}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("mavswarm: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        return EXIT_OK
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,566 @@
+"""Scenario configuration: YAML in, typed and validated immutable dataclasses out.
+
+Units are SI inside. At the edge, keys carry their unit in their name
+(``spacing_m``, ``bandwidth_hz``, ``tx_power_dbm``, ``noise_dbm_per_hz``);
+dB quantities are converted once, here.
+
+Every problem raises :class:`ConfigError`, whose message names the file, the
+key path, what was expected and what was found, e.g.::
+
+    configs/x.yaml: wireless.bandwidth_hz: expected a number > 0, found -2
+
+Unknown keys and duplicate keys are rejected (a typo must not silently fall
+back to a default). The paper's scenario is embedded in the package
+(:func:`default_scenario_path`), and ``configs/paper-triangle.yaml`` is the
+same file.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import yaml
+
+from .control import FollowerGains, error_matrices, printed_error_matrices
+from .reliability import LinkParams, dbm_to_w
+
+__all__ = [
+    "ConfigError",
+    "Follower",
+    "Formation",
+    "StabilityConfig",
+    "WirelessConfig",
+    "ReliabilityConfig",
+    "InitialCondition",
+    "SimulationConfig",
+    "Scenario",
+    "load_scenario",
+    "load_scenario_text",
+    "default_scenario_path",
+    "Node",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration problem: ``file: key.path: message``."""
+
+    def __init__(self, source: str, path: str, message: str):
+        self.source = source
+        self.path = path
+        self.message = message
+        where = f"{path}: " if path else ""
+        super().__init__(f"{source}: {where}{message}")
+
+
+def _show(value: Any) -> str:
+    text = repr(value) if isinstance(value, str) else str(value)
+    if isinstance(value, dict):
+        text = "a mapping"
+    elif isinstance(value, list):
+        text = f"a list of {len(value)}" if len(value) > 4 else str(value)
+    elif value is None:
+        text = "nothing (null)"
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+class Node:
+    """A cursor into the parsed YAML that knows its key path and its file.
+
+    Typed getters consume keys; :meth:`done` rejects what was not consumed.
+    Used by this module and by later config sections (vehicles, bridge, shim).
+    """
+
+    def __init__(self, value: Any, source: str, path: str = ""):
+        self.value = value
+        self.source = source
+        self.path = path
+        self._used: set[str] = set()
+
+    # -- helpers ---------------------------------------------------------
+    def error(self, message: str, key: str | None = None) -> ConfigError:
+        return ConfigError(self.source, self._join(key) if key is not None else self.path, message)
+
+    def _join(self, key: str | int) -> str:
+        if isinstance(key, int):
+            return f"{self.path}[{key}]"
+        return f"{self.path}.{key}" if self.path else str(key)
+
+    def _mapping(self) -> dict:
+        if not isinstance(self.value, dict):
+            raise ConfigError(self.source, self.path, f"expected a mapping, found {_show(self.value)}")
+        return self.value
+
+    def has(self, key: str) -> bool:
+        return key in self._mapping()
+
+    def child(self, key: str, default: Any = ...) -> "Node":
+        m = self._mapping()
+        self._used.add(key)
+        if key not in m:
+            if default is not ...:
+                return Node(default, self.source, self._join(key))
+            raise ConfigError(self.source, self._join(key), "required key is missing")
+        return Node(m[key], self.source, self._join(key))
+
+    def items(self) -> list["Node"]:
+        if not isinstance(self.value, list):
+            raise ConfigError(self.source, self.path, f"expected a list, found {_show(self.value)}")
+        return [Node(v, self.source, self._join(i)) for i, v in enumerate(self.value)]
+
+    def keys(self) -> list[str]:
+        return [str(k) for k in self._mapping()]
+
+    def done(self) -> None:
+        """Reject keys that no getter consumed."""
+        extra = [str(k) for k in self._mapping() if k not in self._used]
+        if extra:
+            known = ", ".join(sorted(self._used)) or "none"
+            raise ConfigError(
+                self.source, self._join(extra[0]), f"unknown key (known keys here: {known})"
+            )
+
+    # -- typed getters ---------------------------------------------------
+    def as_float(
+        self,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        lt: float | None = None,
+        le: float | None = None,
+    ) -> float:
+        v = self.value
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(self.source, self.path, f"expected a number{_bounds(gt, ge, lt, le)}, found {_show(v)}")
+        v = float(v)
+        if not math.isfinite(v):
+            raise ConfigError(self.source, self.path, f"expected a finite number, found {v}")
+        if (gt is not None and not v > gt) or (ge is not None and not v >= ge) or (
+            lt is not None and not v < lt
+        ) or (le is not None and not v <= le):
+            raise ConfigError(self.source, self.path, f"expected a number{_bounds(gt, ge, lt, le)}, found {_show(self.value)}")
+        return v
+
+    def as_int(self, *, ge: int | None = None, le: int | None = None) -> int:
+        v = self.value
+        if isinstance(v, bool) or not isinstance(v, int):
+            if isinstance(v, float) and v.is_integer():
+                v = int(v)
+            else:
+                raise ConfigError(self.source, self.path, f"expected an integer{_bounds(None, ge, None, le)}, found {_show(v)}")
+        if (ge is not None and v < ge) or (le is not None and v > le):
+            raise ConfigError(self.source, self.path, f"expected an integer{_bounds(None, ge, None, le)}, found {v}")
+        return int(v)
+
+    def as_str(self, choices: Iterable[str] | None = None) -> str:
+        v = self.value
+        if not isinstance(v, str):
+            raise ConfigError(self.source, self.path, f"expected a string, found {_show(v)}")
+        if choices is not None:
+            choices = list(choices)
+            if v not in choices:
+                raise ConfigError(self.source, self.path, f"expected one of {', '.join(choices)}, found {v!r}")
+        return v
+
+    def as_bool(self) -> bool:
+        if not isinstance(self.value, bool):
+            raise ConfigError(self.source, self.path, f"expected true or false, found {_show(self.value)}")
+        return self.value
+
+    def as_vec(self, n: int, **bounds: float) -> tuple[float, ...]:
+        v = self.value
+        if not isinstance(v, list) or len(v) != n:
+            raise ConfigError(self.source, self.path, f"expected a list of {n} numbers, found {_show(v)}")
+        return tuple(Node(x, self.source, self._join(i)).as_float(**bounds) for i, x in enumerate(v))
+
+    def get_float(self, key: str, default: Any = ..., **bounds: float) -> float:
+        return self.child(key, default).as_float(**bounds)
+
+    def get_int(self, key: str, default: Any = ..., **bounds: int) -> int:
+        return self.child(key, default).as_int(**bounds)
+
+    def get_str(self, key: str, default: Any = ..., choices: Iterable[str] | None = None) -> str:
+        return self.child(key, default).as_str(choices)
+
+    def get_bool(self, key: str, default: Any = ...) -> bool:
+        return self.child(key, default).as_bool()
+
+
+def _bounds(gt, ge, lt, le) -> str:
+    parts = []
+    if gt is not None:
+        parts.append(f"> {gt:g}")
+    if ge is not None:
+        parts.append(f">= {ge:g}")
+    if lt is not None:
+        parts.append(f"< {lt:g}")
+    if le is not None:
+        parts.append(f"<= {le:g}")
+    return (" " + " and ".join(parts)) if parts else ""
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that rejects duplicate mapping keys instead of keeping the last."""
+
+
+def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    loader.flatten_mapping(node)
+    out: dict = {}
+    for key_node, value_node in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        try:
+            hash(key)
+        except TypeError:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"unhashable key {key!r}", key_node.start_mark
+            ) from None
+        if key in out:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r}", key_node.start_mark
+            )
+        out[key] = loader.construct_object(value_node, deep=deep)
+    return out
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+# YAML 1.1 (PyYAML) reads ``20e6`` and ``1.0e-2`` as strings; YAML 1.2 and every
+# user read them as numbers. Resolve floats the YAML 1.2 way.
+_UniqueKeyLoader.yaml_implicit_resolvers = {
+    k: [r for r in v if r[0] != "tag:yaml.org,2002:float"]
+    for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_UniqueKeyLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+        |[-+]?\.(?:inf|Inf|INF)
+        |\.(?:nan|NaN|NAN))$""",
+        re.X,
+    ),
+    list("-+0123456789."),
+)
+
+
+def parse_yaml(text: str, source: str) -> Any:
+    """Parse YAML safely; syntax errors become :class:`ConfigError` with line and column."""
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(source, "", f"invalid YAML: {where}{problem}") from None
+
+
+# --------------------------------------------------------------------------- #
+# Typed scenario
+# --------------------------------------------------------------------------- #
+
+
+@dataclass(frozen=True)
+class Follower:
+    """One follower: its id, target offset behind the leader, gains per axis."""
+
+    id: int
+    offset_m: tuple[float, float]  # (x̄_{1,i}, ȳ_{1,i}) = leader minus follower
+    gains_x: FollowerGains
+    gains_y: FollowerGains
+    neighbours: tuple[int, ...]  # ids of the followers it listens to
+
+
+@dataclass(frozen=True)
+class Formation:
+    leader_velocity_m_s: tuple[float, float]
+    altitude_m: float
+    followers: tuple[Follower, ...]
+
+    @property
+    def follower_ids(self) -> tuple[int, ...]:
+        return tuple(f.id for f in self.followers)
+
+    def neighbour_indices(self) -> list[list[int]]:
+        index = {f.id: i for i, f in enumerate(self.followers)}
+        return [[index[j] for j in f.neighbours] for f in self.followers]
+
+    def pair_target_m(self, j: int, i: int) -> tuple[float, float]:
+        """x̄_{j,i}, ȳ_{j,i} between followers j and i (x_j − x_i at target), by id."""
+        by_id = {f.id: f for f in self.followers}
+        oj, oi = by_id[j].offset_m, by_id[i].offset_m
+        return (oi[0] - oj[0], oi[1] - oj[1])
+
+    def follower_spacing_m(self) -> float:
+        """Target distance between the first two followers (the link of Lemma 1)."""
+        if len(self.followers) < 2:
+            return float("nan")
+        dx, dy = self.pair_target_m(self.followers[0].id, self.followers[1].id)
+        return math.hypot(dx, dy)
+
+
+@dataclass(frozen=True)
+class StabilityConfig:
+    k: float
+    delay_requirement_s: float
+
+
+@dataclass(frozen=True)
+class WirelessConfig:
+    link: LinkParams
+    interferer_densities_per_m2: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class ReliabilityConfig:
+    target: float
+    spacings_m: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class InitialCondition:
+    follower_id: int
+    spacing_error_m: tuple[float, float]
+    velocity_error_m_s: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    duration_s: float
+    initial_conditions: tuple[InitialCondition, ...]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Build it with :func:`load_scenario`."""
+
+    name: str
+    description: str
+    formation: Formation
+    stability: StabilityConfig
+    wireless: WirelessConfig
+    reliability: ReliabilityConfig
+    simulation: SimulationConfig
+    source: str = field(default="<memory>", compare=False)
+
+    def axis_matrices(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """M1, M2 (eq. 9) per axis."""
+        nb = self.formation.neighbour_indices()
+        fs = self.formation.followers
+        return {
+            "x": error_matrices([f.gains_x for f in fs], nb),
+            "y": error_matrices([f.gains_y for f in fs], nb),
+        }
+
+    def printed_axis_matrices(self) -> dict[str, tuple[np.ndarray, np.ndarray]] | None:
+        """M1 as printed in the paper, per axis (two followers only)."""
+        fs = self.formation.followers
+        if len(fs) != 2:
+            return None
+        return {
+            "x": printed_error_matrices([f.gains_x for f in fs]),
+            "y": printed_error_matrices([f.gains_y for f in fs]),
+        }
+
+    def initial_error_state(self, axis: str) -> np.ndarray:
+        """e(0) = [δ_1,i ..., z_i ...] on ``axis`` from the initial conditions (zeros if absent)."""
+        ax = {"x": 0, "y": 1}[axis]
+        fs = self.formation.followers
+        n = len(fs)
+        e = np.zeros(2 * n)
+        ic = {c.follower_id: c for c in self.simulation.initial_conditions}
+        for i, f in enumerate(fs):
+            if f.id in ic:
+                e[i] = ic[f.id].spacing_error_m[ax]
+                e[n + i] = ic[f.id].velocity_error_m_s[ax]
+        return e
+
+
+def _gains(node: Node) -> tuple[FollowerGains, FollowerGains]:
+    def one(n: Node) -> FollowerGains:
+        g = FollowerGains(
+            a=n.get_float("a", gt=0.0),
+            b=n.get_float("b", gt=0.0),
+            a_hat=n.get_float("a_hat", gt=0.0),
+            b_hat=n.get_float("b_hat", gt=0.0),
+        )
+        n.done()
+        return g
+
+    if isinstance(node.value, dict) and ("x" in node.value or "y" in node.value):
+        gx, gy = one(node.child("x")), one(node.child("y"))
+        node.done()
+        return gx, gy
+    g = one(node)
+    return g, g
+
+
+def _pair_key(node: Node, key: str) -> tuple[int, int]:
+    parts = str(key).replace("-", ",").split(",")
+    try:
+        j, i = (int(p.strip()) for p in parts)
+    except ValueError:
+        raise node.error(f"expected a key of the form 'j,i' (two follower ids), found {key!r}", key) from None
+    return j, i
+
+
+def _build(root: Node) -> Scenario:
+    name = root.get_str("name", "scenario")
+    description = root.get_str("description", "")
+
+    fm = root.child("formation")
+    leader_v = fm.child("leader_velocity_m_s").as_vec(2)
+    altitude = fm.get_float("altitude_m", 10.0, gt=0.0)
+    fnodes = fm.child("followers").items()
+    if len(fnodes) < 2:
+        raise fm.error(f"expected a list of at least 2 followers, found {len(fnodes)}", "followers")
+    raw = []
+    seen: set[int] = set()
+    for fn in fnodes:
+        fid = fn.get_int("id", ge=2, le=255)
+        if fid in seen:
+            raise fn.error(f"duplicate follower id {fid}", "id")
+        seen.add(fid)
+        offset = fn.child("offset_m").as_vec(2)
+        gx, gy = _gains(fn.child("gains"))
+        nb_node = fn.child("neighbours", None)
+        nb = None if nb_node.value is None else tuple(x.as_int() for x in nb_node.items())
+        fn.done()
+        raw.append((fid, offset, gx, gy, nb, nb_node))
+    ids = [r[0] for r in raw]
+    followers = []
+    for fid, offset, gx, gy, nb, nb_node in raw:
+        if nb is None:
+            nb = tuple(j for j in ids if j != fid)
+        for j in nb:
+            if j not in ids or j == fid:
+                raise nb_node.error(f"expected ids of other followers ({', '.join(map(str, ids))}), found {j}")
+        if not nb:
+            raise nb_node.error("expected at least one neighbour")
+        followers.append(Follower(fid, (offset[0], offset[1]), gx, gy, tuple(nb)))
+    formation = Formation((leader_v[0], leader_v[1]), altitude, tuple(followers))
+
+    # Follower-to-follower targets, if given, must agree with the leader offsets.
+    pt = fm.child("pair_targets_m", None)
+    if pt.value is not None:
+        for key in pt.keys():
+            j, i = _pair_key(pt, key)
+            if j not in ids or i not in ids or i == j:
+                raise pt.error(f"expected two different follower ids from {ids}, found {key!r}", key)
+            given = pt.child(key).as_vec(2)
+            want = formation.pair_target_m(j, i)
+            if any(abs(g - w) > 1e-9 * max(1.0, abs(w)) for g, w in zip(given, want)):
+                raise pt.error(
+                    f"inconsistent with the leader offsets: x̄{j}{i} = x̄1{i} − x̄1{j} and "
+                    f"ȳ{j}{i} = ȳ1{i} − ȳ1{j} give [{want[0]:g}, {want[1]:g}], found [{given[0]:g}, {given[1]:g}]",
+                    key,
+                )
+        pt.done()
+    fm.done()
+
+    st = root.child("stability")
+    stability = StabilityConfig(
+        k=st.get_float("k", gt=1.0),
+        delay_requirement_s=st.get_float("delay_requirement_s", gt=0.0, le=10.0),
+    )
+    st.done()
+
+    wl = root.child("wireless")
+    link = LinkParams(
+        nakagami_m=wl.get_int("nakagami_m", ge=1, le=50),
+        path_loss_exponent=wl.get_float("path_loss_exponent", gt=2.0, le=8.0),
+        tx_power_w=float(dbm_to_w(wl.get_float("tx_power_dbm", ge=-100.0, le=60.0))),
+        noise_w_per_hz=float(dbm_to_w(wl.get_float("noise_dbm_per_hz", ge=-250.0, le=0.0))),
+        bandwidth_hz=wl.get_float("bandwidth_hz", gt=0.0),
+        packet_size_bits=wl.get_float("packet_size_bits", gt=0.0),
+    )
+    dens_node = wl.child("interferer_densities_per_m2")
+    dens = tuple(d.as_float(ge=0.0, le=100.0) for d in dens_node.items())
+    if not dens:
+        raise dens_node.error("expected at least one density")
+    wl.done()
+    wireless = WirelessConfig(link, dens)
+
+    rl = root.child("reliability", {})
+    rel = ReliabilityConfig(
+        target=rl.get_float("target", 0.9, gt=0.0, lt=1.0),
+        spacings_m=tuple(x.as_float(gt=0.0) for x in rl.child("spacings_m", []).items()),
+    )
+    rl.done()
+
+    sm = root.child("simulation", {})
+    ics = []
+    for cn in sm.child("initial_conditions", []).items():
+        fid = cn.get_int("id")
+        if fid not in ids:
+            raise cn.error(f"expected a follower id from {ids}, found {fid}", "id")
+        ics.append(
+            InitialCondition(
+                fid,
+                tuple(cn.child("spacing_error_m", [0.0, 0.0]).as_vec(2)),
+                tuple(cn.child("velocity_error_m_s", [0.0, 0.0]).as_vec(2)),
+            )
+        )
+        cn.done()
+    simulation = SimulationConfig(sm.get_float("duration_s", 30.0, gt=0.0, le=86400.0), tuple(ics))
+    sm.done()
+    root.done()
+
+    scenario = Scenario(name, description, formation, stability, wireless, rel, simulation, root.source)
+    for axis, (m1, m2) in scenario.axis_matrices().items():
+        ev = np.linalg.eigvals(m1 + m2)
+        worst = ev[np.argmax(ev.real)]
+        if not worst.real < 0:
+            raise fm.error(
+                f"the gains give an unstable formation even without delay: M1 + M2 on axis {axis} "
+                f"has eigenvalue {worst.real:.4g}{worst.imag:+.4g}j (expected all real parts < 0)",
+                "followers",
+            )
+    return scenario
+
+
+def load_scenario_text(text: str, source: str = "<string>") -> Scenario:
+    """Validate a scenario given as YAML text."""
+    data = parse_yaml(text, source)
+    if data is None:
+        raise ConfigError(source, "", "the file is empty; expected a scenario mapping")
+    root = Node(data, source)
+    if not isinstance(data, dict):
+        raise ConfigError(source, "", f"expected a mapping at the top level, found {_show(data)}")
+    try:
+        return _build(root)
+    except ConfigError:
+        raise
+    except ValueError as exc:  # e.g. LinkParams invariants
+        raise ConfigError(source, "", str(exc)) from None
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    """Load and validate a scenario file (default: the embedded paper scenario).
+
+    Raises
+    ------
+    ConfigError
+        For a missing or unreadable file, invalid YAML, a wrong type or range,
+        an unknown key, or an inconsistent or unstable formation.
+    """
+    p = default_scenario_path() if path is None else Path(path)
+    source = str(path) if path is not None else "paper-triangle.yaml (embedded)"
+    try:
+        text = Path(p).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(source, "", "no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(source, "", "is a directory, expected a YAML file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(source, "", f"cannot read: {exc.__class__.__name__}: {exc}") from None
+    return load_scenario_text(text, source)
+
+
+def default_scenario_path() -> Path:
+    """Path of the embedded paper scenario (``configs/paper-triangle.yaml``)."""
+    return Path(str(resources.files("mavswarm.configs").joinpath("paper-triangle.yaml")))
