@@ -104,22 +104,29 @@ def _omega_max(m1: np.ndarray, m2: np.ndarray) -> float:
     return float(np.linalg.norm(m1, 2) + np.linalg.norm(m2, 2)) * 1.01 + 1e-9
 
 
-def _z_moduli(m1: np.ndarray, m2: np.ndarray, omegas: np.ndarray) -> np.ndarray:
-    """Sorted moduli of the finite generalized eigenvalues z of (jwI - M1) v = z M2 v.
+def _mu_eigs(m1: np.ndarray, m2: np.ndarray, omegas: np.ndarray) -> np.ndarray:
+    """Eigenvalues mu of (jwI - M1)^{-1} M2 for every w (stacked), shape (len(w), n).
 
-    A constant-delay root s = jw exists exactly when some |z| = 1 (z = e^{-jw tau}).
-    Infinite eigenvalues (M2 is singular) are reported as +inf.
+    A constant-delay root s = jw exists exactly when z = 1/mu = e^{-jw tau} for
+    one of them, i.e. when |mu| = 1; mu = 0 is an infinite z (M2 is singular).
+    Frequencies at which jw is an eigenvalue of M1 are nudged by 1e-9.
     """
     n = m1.shape[0]
-    out = np.empty((omegas.size, n))
-    for i, w in enumerate(omegas):
-        z = sla.eigvals(1j * w * np.eye(n) - m1, m2, homogeneous_eigvals=True)
-        alpha, beta = z
-        with np.errstate(divide="ignore", invalid="ignore"):
-            mod = np.where(np.abs(beta) > 1e-12 * np.maximum(1.0, np.abs(alpha)),
-                           np.abs(alpha) / np.maximum(np.abs(beta), 1e-300), np.inf)
-        out[i] = np.sort(mod)
-    return out
+    w = np.asarray(omegas, float)
+    mats = 1j * w[:, None, None] * np.eye(n)[None] - m1[None]
+    sing = np.abs(np.linalg.det(mats)) < 1e-12
+    if np.any(sing):
+        w = np.where(sing, w + 1e-9, w)
+        mats = 1j * w[:, None, None] * np.eye(n)[None] - m1[None]
+    return np.linalg.eigvals(np.linalg.solve(mats, np.broadcast_to(m2.astype(complex), mats.shape)))
+
+
+def _z_moduli(m1: np.ndarray, m2: np.ndarray, omegas: np.ndarray) -> np.ndarray:
+    """Sorted |z| of the generalized eigenvalues of (jwI - M1, M2) (+inf where infinite)."""
+    mu = np.abs(_mu_eigs(m1, m2, omegas))
+    with np.errstate(divide="ignore"):
+        z = np.where(mu > 1e-12, 1.0 / np.maximum(mu, 1e-300), np.inf)
+    return np.sort(z, axis=1)
 
 
 @dataclass(frozen=True)
@@ -181,7 +188,6 @@ def constant_delay_margin(m1: np.ndarray, m2: np.ndarray, n_omega: int = 1500) -
     min_mod = float(finite.min()) if finite.size else float("inf")
     g = mods - 1.0
     best_tau, best_w = math.inf, math.nan
-    n = m1.shape[0]
     for col in range(mods.shape[1]):
         gc = g[:, col]
         for i in np.nonzero(np.isfinite(gc[:-1]) & np.isfinite(gc[1:]) & (np.sign(gc[:-1]) != np.sign(gc[1:])))[0]:
@@ -195,11 +201,9 @@ def constant_delay_margin(m1: np.ndarray, m2: np.ndarray, n_omega: int = 1500) -
                 else:
                     hi = mid
             w = 0.5 * (lo + hi)
-            # the eigenvalue z with |z| ~ 1 gives the phase
-            alpha, beta = sla.eigvals(1j * w * np.eye(n) - m1, m2, homogeneous_eigvals=True)
-            ok = np.abs(beta) > 1e-12
-            zs = alpha[ok] / beta[ok]
-            z = zs[np.argmin(np.abs(np.abs(zs) - 1.0))]
+            # the eigenvalue z = 1/mu with |z| ~ 1 gives the phase
+            mu = _mu_eigs(m1, m2, np.array([w]))[0]
+            z = 1.0 / mu[np.argmin(np.abs(np.abs(mu) - 1.0))]
             if w < 1e-12:
                 continue  # s = 0 would be a root for every delay; M1+M2 Hurwitz excludes it
             phase = (-np.angle(z)) % (2 * np.pi)

@@ -1,0 +1,71 @@
+"""`mavswarm analyze`: the table, the JSON, the options and bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from mavswarm.cli import main
+
+
+def run(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "mavswarm.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_analyze_default_table_shows_the_paper_numbers(capsys):
+    assert main(["analyze"]) == 0
+    out = capsys.readouterr().out
+    for frag in ("34.80 ms", "40.17 ms", "stable for every constant delay", "454.17 ms",
+                 "0.9010", "0.8967", "0.3544", "0.3281", "2.84 m", "4.02 m", "8.98 m",
+                 "2.79 m", "3.94 m", "8.81 m", "18.20 ms"):
+        assert frag in out, frag
+
+
+def test_analyze_json_and_monte_carlo(capsys):
+    assert main(["analyze", "--json", "--monte-carlo", "40000", "--seed", "3",
+                 "--reliability-target", "0.95"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    st = d["stability"]
+    assert st["corollary1_s"]["min"] == pytest.approx(0.034796, abs=1e-6)
+    assert st["stable_for_every_constant_delay"] is True and st["constant_delay_margin_s"] == "inf"
+    rel = d["reliability"]
+    assert rel["target"] == 0.95
+    rows = {(r["density_per_m2"], round(r["spacing_m"], 2)): r for r in rel["rows"]}
+    r = rows[(0.05, 4.0)]
+    assert abs(r["monte_carlo"] - r["exact"]) < 4 * r["monte_carlo_stderr"]
+    # a stricter target gives smaller spacings than the 90 % rule
+    spac = {x["density_per_m2"]: x["approx"] for x in rel["max_spacing_m"]}
+    assert spac[0.05] < 4.02
+
+
+def test_seed_makes_monte_carlo_reproducible(capsys):
+    main(["analyze", "--json", "--monte-carlo", "5000", "--seed", "11"])
+    a = capsys.readouterr().out
+    main(["analyze", "--json", "--monte-carlo", "5000", "--seed", "11"])
+    assert capsys.readouterr().out == a
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["analyze", "--reliability-target", "1.5"], "--reliability-target must be in (0, 1)"),
+        (["analyze", "--monte-carlo", "-3"], "--monte-carlo must be >= 0"),
+        (["analyze", "/no/such/file.yaml"], "no such file"),
+        (["analyze", "--monte-carlo", "lots"], "invalid int value"),
+        (["fly-to-the-moon"], "invalid choice"),
+    ],
+)
+def test_bad_input_is_one_clear_line_and_exit_2(args, fragment):
+    r = run(*args)
+    assert r.returncode == 2, r.stderr
+    assert fragment in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_console_script_is_installed():
+    r = subprocess.run(["mavswarm", "--version"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.startswith("mavswarm ")
