@@ -40,6 +40,9 @@ __all__ = [
     "InitialCondition",
     "SimulationConfig",
     "Scenario",
+    "Endpoint",
+    "VehiclesConfig",
+    "BridgeConfig",
     "load_scenario",
     "load_scenario_text",
     "default_scenario_path",
@@ -335,6 +338,44 @@ class SimulationConfig:
 
 
 @dataclass(frozen=True)
+class Endpoint:
+    """One vehicle endpoint: a pymavlink connection string and its system id."""
+
+    role: str  # "leader" or "follower<id>"
+    connection: str
+    system_id: int | None  # None: take the first heartbeat's
+
+
+@dataclass(frozen=True)
+class VehiclesConfig:
+    dialect: str  # auto | ardupilot | px4
+    leader: Endpoint
+    followers: tuple[Endpoint, ...]  # in the order of formation.followers
+    heartbeat_timeout_s: float
+    ready_timeout_s: float
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """How the bridge flies (see docs/bridge.md)."""
+
+    rate_hz: float = 20.0
+    velocity_time_constant_s: float = 0.6
+    speed_max_m_s: float = 10.0
+    accel_max_m_s2: float = 3.0
+    altitude_gain_1_s: float = 1.0
+    min_separation_m: float = 1.0
+    lost_link_timeout_s: float = 1.0
+    lost_link_abort_s: float = 5.0
+    lost_link_action: str = "hold"  # hold (then resume) | abort
+    geofence_radius_m: float = 1000.0
+    on_exit: str = "hold"  # hold | land
+    runup_s: float = 20.0
+    runup_gain_1_s: float = 0.8
+    origin: tuple[float, float, float] | None = None  # None: the leader's first fix
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated scenario. Build it with :func:`load_scenario`."""
 
@@ -345,6 +386,9 @@ class Scenario:
     wireless: WirelessConfig
     reliability: ReliabilityConfig
     simulation: SimulationConfig
+    vehicles: VehiclesConfig | None = None
+    bridge: BridgeConfig = field(default_factory=BridgeConfig)
+    raw_sections: dict = field(default_factory=dict, compare=False)
     source: str = field(default="<memory>", compare=False)
 
     def axis_matrices(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -508,9 +552,15 @@ def _build(root: Node) -> Scenario:
         cn.done()
     simulation = SimulationConfig(sm.get_float("duration_s", 30.0, gt=0.0, le=86400.0), tuple(ics))
     sm.done()
+
+    vehicles = _vehicles(root.child("vehicles", None), formation)
+    bridge = _bridge(root.child("bridge", {}))
+    # Sections validated by the modules that own them (e.g. the delay shim).
+    raw = {k: root.child(k).value for k in ("shim",) if root.has(k)}
     root.done()
 
-    scenario = Scenario(name, description, formation, stability, wireless, rel, simulation, root.source)
+    scenario = Scenario(name, description, formation, stability, wireless, rel, simulation,
+                        vehicles, bridge, raw, root.source)
     for axis, (m1, m2) in scenario.axis_matrices().items():
         ev = np.linalg.eigvals(m1 + m2)
         worst = ev[np.argmax(ev.real)]
@@ -521,6 +571,88 @@ def _build(root: Node) -> Scenario:
                 "followers",
             )
     return scenario
+
+
+def _endpoint(node: Node, role: str) -> Endpoint:
+    conn = node.get_str("connection")
+    if not conn.strip():
+        raise node.error("expected a pymavlink connection string, found an empty string", "connection")
+    sid_node = node.child("system_id", None)
+    sid = None if sid_node.value is None else sid_node.as_int(ge=1, le=255)
+    node.done()
+    return Endpoint(role, conn, sid)
+
+
+def _vehicles(node: Node, formation: Formation) -> VehiclesConfig | None:
+    if node.value is None:
+        return None
+    dialect = node.get_str("dialect", "auto", choices=("auto", "ardupilot", "px4"))
+    leader = _endpoint(node.child("leader"), "leader")
+    fnodes = node.child("followers").items()
+    ids = formation.follower_ids
+    by_id = {}
+    for fn in fnodes:
+        fid = fn.get_int("id")
+        if fid not in ids:
+            raise fn.error(f"expected a follower id from {list(ids)}, found {fid}", "id")
+        if fid in by_id:
+            raise fn.error(f"duplicate follower id {fid}", "id")
+        conn_node = Node({k: v for k, v in fn.value.items() if k != "id"}, fn.source, fn.path)
+        fn.child("connection", None)
+        fn.child("system_id", None)
+        fn.done()
+        by_id[fid] = _endpoint(conn_node, f"follower{fid}")
+    missing = [i for i in ids if i not in by_id]
+    if missing:
+        raise node.error(f"no endpoint for follower(s) {missing}", "followers")
+    eps = [leader] + [by_id[i] for i in ids]
+    conns = [e.connection for e in eps]
+    for i, c in enumerate(conns):
+        if c in conns[:i]:
+            raise node.error(f"two vehicles share the endpoint {c!r}", "followers")
+    sids = [e.system_id for e in eps if e.system_id is not None]
+    if len(set(sids)) != len(sids):
+        raise node.error(f"system ids must differ, found {sids}", "followers")
+    out = VehiclesConfig(
+        dialect,
+        leader,
+        tuple(by_id[i] for i in ids),
+        node.get_float("heartbeat_timeout_s", 10.0, gt=0.0),
+        node.get_float("ready_timeout_s", 90.0, gt=0.0),
+    )
+    node.done()
+    return out
+
+
+def _bridge(node: Node) -> BridgeConfig:
+    d = BridgeConfig()
+    origin_node = node.child("origin", None)
+    origin = None
+    if origin_node.value is not None:
+        lat, lon, alt = origin_node.as_vec(3)
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            raise origin_node.error(f"expected [lat_deg, lon_deg, alt_m], found {origin_node.value}")
+        origin = (lat, lon, alt)
+    out = BridgeConfig(
+        rate_hz=node.get_float("rate_hz", d.rate_hz, gt=0.0, le=400.0),
+        velocity_time_constant_s=node.get_float("velocity_time_constant_s", d.velocity_time_constant_s, ge=0.0, le=10.0),
+        speed_max_m_s=node.get_float("speed_max_m_s", d.speed_max_m_s, gt=0.0, le=100.0),
+        accel_max_m_s2=node.get_float("accel_max_m_s2", d.accel_max_m_s2, gt=0.0, le=50.0),
+        altitude_gain_1_s=node.get_float("altitude_gain_1_s", d.altitude_gain_1_s, ge=0.0, le=10.0),
+        min_separation_m=node.get_float("min_separation_m", d.min_separation_m, ge=0.0),
+        lost_link_timeout_s=node.get_float("lost_link_timeout_s", d.lost_link_timeout_s, gt=0.0),
+        lost_link_abort_s=node.get_float("lost_link_abort_s", d.lost_link_abort_s, gt=0.0),
+        lost_link_action=node.get_str("lost_link_action", d.lost_link_action, choices=("hold", "abort")),
+        geofence_radius_m=node.get_float("geofence_radius_m", d.geofence_radius_m, gt=0.0),
+        on_exit=node.get_str("on_exit", d.on_exit, choices=("hold", "land")),
+        runup_s=node.get_float("runup_s", d.runup_s, ge=0.0, le=600.0),
+        runup_gain_1_s=node.get_float("runup_gain_1_s", d.runup_gain_1_s, gt=0.0, le=10.0),
+        origin=origin,
+    )
+    node.done()
+    if out.lost_link_abort_s < out.lost_link_timeout_s:
+        raise node.error("lost_link_abort_s must be >= lost_link_timeout_s", "lost_link_abort_s")
+    return out
 
 
 def load_scenario_text(text: str, source: str = "<string>") -> Scenario:

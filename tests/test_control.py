@@ -137,3 +137,18 @@ def test_formation_simulator_leader_velocity_change_is_tracked():
     np.testing.assert_allclose(ft.vel_m_s[-1, 1:], [[-2.0, 3.0], [-2.0, 3.0]], atol=1e-3)
     # the step disturbed the formation: it did something measurable in between
     assert np.abs(ft.spacing_error_m[int(12 / 2e-3)]).max() > 0.1
+
+
+def test_paper_initial_conditions_keep_the_uavs_apart(paper):
+    """The configured initial errors never bring two UAVs closer than the followers' target spacing."""
+    offsets = np.array([f.offset_m for f in paper.formation.followers])
+    vbar = np.array(paper.formation.leader_velocity_m_s)
+    ex, ey = paper.initial_error_state("x"), paper.initial_error_state("y")
+    pos0 = -offsets - np.array([[ex[0], ey[0]], [ex[1], ey[1]]])
+    vel0 = vbar + np.array([[ex[2], ey[2]], [ex[3], ey[3]]])
+    ft = simulate_formation([(f.gains_x, f.gains_y) for f in paper.formation.followers], offsets, vbar,
+                            pos0, vel0, 20.0, dt_s=5e-3, delay_fn=lambda t, s, d: 0.0182)
+    p = ft.pos_m
+    dmin = min(np.hypot(*(p[:, a] - p[:, b]).T).min() for a, b in ((0, 1), (0, 2), (1, 2)))
+    assert dmin > paper.formation.follower_spacing_m() - 1e-3
+    assert np.abs(ex[:2]).max() > 1.0 and np.abs(ey[2:]).max() > 0.5  # genuinely off target

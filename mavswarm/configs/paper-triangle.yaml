@@ -46,11 +46,13 @@ reliability:
 simulation:
   duration_s: 30.0
   # Section IV: "followers initially assigned with different velocities from
-  # the target velocity and random locations"; one fixed draw of that.
+  # the target velocity and random locations". One fixed draw of that, chosen
+  # so that no two UAVs come closer than the followers' 1.41 m target spacing
+  # (checked in tests/test_control.py), also in the 3 s before t = 0.
   initial_conditions:
     - id: 2
-      spacing_error_m: [2.0, -1.5]      # δ12 (x, y) at t = 0
-      velocity_error_m_s: [-1.0, 1.5]   # z2 (x, y) at t = 0
+      spacing_error_m: [-1.7, 1.3]      # δ12 (x, y) at t = 0
+      velocity_error_m_s: [0.9, -1.1]   # z2 (x, y) at t = 0
     - id: 3
-      spacing_error_m: [-1.5, 2.5]
-      velocity_error_m_s: [1.5, -1.0]
+      spacing_error_m: [1.1, -1.0]      # δ13
+      velocity_error_m_s: [-0.4, -0.8]  # z3

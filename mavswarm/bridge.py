@@ -1,0 +1,539 @@
+"""The formation bridge: the paper's control law flying MAVLink vehicles.
+
+A fixed-rate loop on an injected clock. Each tick:
+
+1. drain telemetry from every vehicle (:meth:`Vehicle.poll`);
+2. publish each vehicle's velocity into the neighbour-state links (a
+   zero-delay pass-through, or the delay shim) and read what each follower
+   currently *knows* of the leader and of its neighbours;
+3. compute each follower's :math:`u_i` on both axes with
+   :func:`mavswarm.control.control_accel`;
+4. turn it into a velocity set-point and send it.
+
+**From acceleration to a velocity set-point.** Autopilots take velocity
+set-points and track them with a lag. Modelling that lag as first order with
+time constant T (``bridge.velocity_time_constant_s``), the command
+:math:`v_{cmd} = v_i + T u_i` gives :math:`\\dot v_i = (v_{cmd} - v_i)/T = u_i`:
+the vehicle accelerates as the law asks (up to its own acceleration limit).
+The increment :math:`T u_i` is clamped to :math:`T a_{\\max}` and the speed to
+``speed_max_m_s``; the velocity-only type_mask 0x0DC7 is used on both
+ArduPilot (GUIDED) and PX4 (OFFBOARD). Altitude is held by a proportional
+climb-rate term.
+
+**Phases.** ``setup`` (heartbeats, streams, readiness, mode, arm, takeoff),
+``runup`` (the leader accelerates to its target velocity; the followers
+track moving slots that put them at the configured initial spacing and
+velocity errors at t = 0), ``formation`` (the paper's law), ``stop``
+(hold or land). Guards: minimum separation, lost link, geofence.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from .clock import Clock
+from .config import BridgeConfig, Scenario
+from .control import control_accel
+from .vehicle import CommandDenied, CommandTimeout, LinkLost, NotReady, Vehicle, VehicleError
+
+__all__ = [
+    "NeighbourLinks",
+    "PassThroughLinks",
+    "RunSummary",
+    "Bridge",
+    "FormationAborted",
+]
+
+
+class FormationAborted(Exception):
+    """The run stopped on a guard (the reason is in the message and the summary)."""
+
+
+class NeighbourLinks(Protocol):
+    """What a follower knows of another vehicle's state, through a (possibly delayed) link.
+
+    Vehicle indices: 0 the leader, 1..n the followers in formation order.
+    """
+
+    def publish(self, src: int, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
+        """Vehicle ``src`` broadcasts its state at time ``t_s``."""
+
+    def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
+        """(velocity of ``src`` as ``dst`` currently knows it, its age in s), or None."""
+
+    def stats(self) -> dict:
+        """Per-link statistics for the summary."""
+
+
+class PassThroughLinks:
+    """Zero-delay links: every follower sees every vehicle's latest published state."""
+
+    def __init__(self) -> None:
+        self._last: dict[int, tuple[float, np.ndarray]] = {}
+
+    def publish(self, src: int, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
+        self._last[src] = (t_s, np.array(vel_m_s, float))
+
+    def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
+        got = self._last.get(src)
+        return None if got is None else (got[1], t_s - got[0])
+
+    def stats(self) -> dict:
+        return {"mode": "pass-through"}
+
+
+@dataclass
+class RunSummary:
+    """End-of-run figures (JSON-ready through :meth:`to_dict`)."""
+
+    outcome: str = "not started"  # converged | not converged | aborted: <reason> | interrupted
+    converged: bool = False
+    settling_time_s: float = math.nan
+    worst_spacing_error_m: float = math.nan
+    final_spacing_error_m: float = math.nan
+    final_velocity_error_m_s: float = math.nan
+    min_separation_m: float = math.inf
+    formation_duration_s: float = 0.0
+    ticks: int = 0
+    events: list[tuple[float, str]] = field(default_factory=list)
+    links: dict = field(default_factory=dict)
+    counters: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        def num(x):
+            return None if isinstance(x, float) and (math.isnan(x) or math.isinf(x)) else x
+
+        return {
+            "outcome": self.outcome,
+            "converged": self.converged,
+            "settling_time_s": num(self.settling_time_s),
+            "worst_spacing_error_m": num(self.worst_spacing_error_m),
+            "final_spacing_error_m": num(self.final_spacing_error_m),
+            "final_velocity_error_m_s": num(self.final_velocity_error_m_s),
+            "min_separation_m": num(self.min_separation_m),
+            "formation_duration_s": self.formation_duration_s,
+            "ticks": self.ticks,
+            "events": [{"t_s": t, "event": e} for t, e in self.events],
+            "links": self.links,
+            "counters": self.counters,
+        }
+
+
+STAGGER_M = 3.0
+DESCEND_S = 6.0
+SPACING_TOL_M = 0.2
+VELOCITY_TOL_M_S = 0.1
+
+
+class Bridge:
+    """Fly a scenario's formation on a set of :class:`Vehicle` (leader first).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    vehicles : sequence of Vehicle
+        ``[leader, follower_1, ..., follower_n]`` in the order of
+        ``scenario.formation.followers``.
+    clock : Clock
+    links : NeighbourLinks, optional
+        Default: :class:`PassThroughLinks`.
+    log_dir : path, optional
+        Where ``ticks.csv`` and ``summary.json`` go (the tlog is the vehicles').
+    stop_requested : callable, optional
+        Polled every tick; True ends the run safely (Ctrl-C, SIGTERM).
+    on_second : callable, optional
+        Called once per simulated second with a one-line status.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        vehicles: Sequence[Vehicle],
+        clock: Clock,
+        links: NeighbourLinks | None = None,
+        log_dir: str | Path | None = None,
+        stop_requested: Callable[[], bool] | None = None,
+        on_second: Callable[[str], None] | None = None,
+    ):
+        self.sc = scenario
+        self.cfg: BridgeConfig = scenario.bridge
+        self.vehicles = list(vehicles)
+        n = len(scenario.formation.followers)
+        if len(self.vehicles) != n + 1:
+            raise ValueError(f"expected {n + 1} vehicles (leader + {n} followers), got {len(self.vehicles)}")
+        self.clock = clock
+        self.links = links if links is not None else PassThroughLinks()
+        self.stop_requested = stop_requested or (lambda: False)
+        self.on_second = on_second
+        self.n = n
+        fs = scenario.formation.followers
+        self.offsets = np.array([f.offset_m for f in fs], float)  # (n, 2): leader minus follower
+        self.vbar = np.array(scenario.formation.leader_velocity_m_s, float)
+        self.nb = scenario.formation.neighbour_indices()
+        self.gains = [(f.gains_x, f.gains_y) for f in fs]
+        ic = {c.follower_id: c for c in scenario.simulation.initial_conditions}
+        self.delta0 = np.array([ic[f.id].spacing_error_m if f.id in ic else (0.0, 0.0) for f in fs], float)
+        self.z0 = np.array([ic[f.id].velocity_error_m_s if f.id in ic else (0.0, 0.0) for f in fs], float)
+        self.summary = RunSummary()
+        self.log_dir = Path(log_dir) if log_dir is not None else None
+        self._csv_file = None
+        self._csv = None
+        self.t_engage_s = math.nan
+        self.holding = False
+        self.tick_latency_s: list[float] = []
+        for v in self.vehicles:
+            v.idle_hook = self._keepalive_all
+
+    def _keepalive_all(self) -> None:
+        """While any vehicle waits for a command, keep every vehicle's set-points streaming."""
+        for v in self.vehicles:
+            v.poll()
+            v.keep_setpoint_alive()
+
+    # ------------------------------------------------------------------ setup
+    def setup(self, takeoff: bool = True) -> None:
+        """Connect, identify, request telemetry, wait for readiness, set mode, arm, take off."""
+        vcfg = self.sc.vehicles
+        hb_timeout = vcfg.heartbeat_timeout_s if vcfg else 10.0
+        ready_timeout = vcfg.ready_timeout_s if vcfg else 90.0
+        for v in self.vehicles:
+            v.wait_heartbeat(hb_timeout)
+            v.request_streams(max(2.0 * self.cfg.rate_hz, 10.0))
+        self._event(f"heartbeats from {', '.join(f'{v.name}=sys{v.target_system}({v.dialect})' for v in self.vehicles)}")
+        self._wait_all(lambda v: v.readiness() == "", ready_timeout, "ready (GPS 3D fix, EKF position)",
+                       lambda v: v.readiness() or "ready")
+        leader = self.vehicles[0]
+        if self.cfg.origin is not None:
+            origin = self.cfg.origin
+        else:
+            s = leader.state
+            origin = (s.lat_deg, s.lon_deg, s.alt_m - s.relative_alt_m)  # the leader's home
+        for v in self.vehicles:
+            v.origin = origin
+        self._event(f"common NED origin lat {origin[0]:.7f} lon {origin[1]:.7f} alt {origin[2]:.1f} m")
+        if not takeoff:
+            return
+        alt = self.sc.formation.altitude_m
+        for v in self.vehicles:
+            if v.dialect == "px4":
+                # OFFBOARD needs set-points streaming first (PX4 rejects the switch otherwise)
+                self._stream_zero(v, 1.2)
+                v.set_mode("OFFBOARD")
+                v.arm()
+            else:
+                v.set_mode("GUIDED")
+                v.arm()
+                v.takeoff(alt)
+        self._event(f"armed; climbing to {alt:g} m")
+        # climb: PX4 by velocity set-points, ArduPilot by its takeoff; hold everyone meanwhile
+        deadline = self.clock.now() + 20.0 + alt / 0.5
+        period = 1.0 / self.cfg.rate_hz
+        while True:
+            self._poll_all()
+            if all(abs(v.state.relative_alt_m - alt) < 0.3 for v in self.vehicles):
+                break
+            if self.clock.now() > deadline:
+                low = [f"{v.name} at {v.state.relative_alt_m:.1f} m" for v in self.vehicles]
+                raise NotReady(f"takeoff to {alt:g} m did not complete: {', '.join(low)}")
+            for v in self.vehicles:
+                if v.dialect == "px4" or v.state.relative_alt_m > alt - 0.5:
+                    v.send_velocity_ned(0.0, 0.0, self._vd(v))
+            if self.stop_requested():
+                raise FormationAborted("interrupted during takeoff")
+            self.clock.sleep(period)
+        self._event("all at altitude")
+
+    def _stream_zero(self, v: Vehicle, duration_s: float) -> None:
+        end = self.clock.now() + duration_s
+        while self.clock.now() < end:
+            v.poll()
+            v.send_velocity_ned(0.0, 0.0, 0.0)
+            self.clock.sleep(0.05)
+
+    def _wait_all(self, pred, timeout_s: float, what: str, why: Callable[[Vehicle], str]) -> None:
+        deadline = self.clock.now() + timeout_s
+        next_report = self.clock.now()
+        while True:
+            self._poll_all()
+            if all(pred(v) for v in self.vehicles):
+                return
+            now = self.clock.now()
+            if now >= next_report and self.on_second:
+                self.on_second("waiting for " + what + ": " + "; ".join(f"{v.name}: {why(v)}" for v in self.vehicles))
+                next_report = now + 5.0
+            if now >= deadline:
+                lacking = "; ".join(f"{v.name}: {why(v)}" + (f" ({v.last_statustext(30)})" if v.last_statustext(30) else "")
+                                    for v in self.vehicles if not pred(v))
+                raise NotReady(f"not {what} after {timeout_s:g} s: {lacking}")
+            for v in self.vehicles:
+                if int(now) != int(now - 0.1):
+                    v.send_heartbeat()
+            self.clock.sleep(0.1)
+
+    # ------------------------------------------------------------------ helpers
+    def _poll_all(self) -> None:
+        for v in self.vehicles:
+            v.poll()
+
+    def _vd(self, v: Vehicle, altitude_m: float | None = None) -> float:
+        """Down velocity that holds ``altitude_m`` (default: the formation altitude)."""
+        target = self.sc.formation.altitude_m if altitude_m is None else altitude_m
+        err = v.state.relative_alt_m - target
+        if math.isnan(err):
+            return 0.0
+        return float(np.clip(self.cfg.altitude_gain_1_s * err, -2.0, 2.0))
+
+    def _event(self, text: str) -> None:
+        self.summary.events.append((round(self.clock.now(), 3), text))
+
+    def _pos(self, v: Vehicle) -> np.ndarray:
+        return np.array(v.state.pos_ned_m[:2], float)
+
+    def _runup_altitude_m(self, i: int, t_rel_s: float) -> float:
+        """Follower ``i`` (0-based) joins at a staggered altitude and descends before t = 0.
+
+        Straight-line joins from arbitrary take-off spots can cross; a
+        vertical stagger of ``STAGGER_M`` per follower keeps them apart until
+        ``DESCEND_S`` + 3 s before the formation engages.
+        """
+        alt = self.sc.formation.altitude_m
+        if t_rel_s < -(DESCEND_S + 3.0):
+            return alt + STAGGER_M * (i + 1)
+        return alt
+
+    def _vel(self, v: Vehicle) -> np.ndarray:
+        return np.array(v.state.vel_ned_m_s[:2], float)
+
+    def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None) -> None:
+        sp = float(np.hypot(*vel_xy))
+        if sp > self.cfg.speed_max_m_s:
+            vel_xy = vel_xy * (self.cfg.speed_max_m_s / sp)
+        v.send_velocity_ned(float(vel_xy[0]), float(vel_xy[1]), self._vd(v, altitude_m))
+
+    def hold_all(self, reason: str) -> None:
+        """Command every reachable vehicle to stop and hold (zero velocity, then BRAKE/LOITER)."""
+        self._event(f"hold: {reason}")
+        for v in self.vehicles:
+            try:
+                v.send_velocity_ned(0.0, 0.0, 0.0)
+            except Exception:  # noqa: BLE001 - a dead transport must not stop the others
+                pass
+        for v in self.vehicles:
+            try:
+                if self.cfg.on_exit == "land":
+                    v.land()
+                else:
+                    v.hold()
+            except (VehicleError, ValueError) as exc:
+                self._event(f"{v.name}: could not command hold/land: {exc}")
+
+    # ------------------------------------------------------------------ records
+    def _open_csv(self) -> None:
+        if self.log_dir is None:
+            return
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self._csv_file = open(self.log_dir / "ticks.csv", "w", newline="")  # noqa: SIM115
+        cols = ["t_s", "phase"]
+        for i, v in enumerate(self.vehicles):
+            cols += [f"{v.name}_{k}" for k in ("n_m", "e_m", "alt_m", "vn_m_s", "ve_m_s", "age_s")]
+        for i in range(self.n):
+            nm = self.vehicles[i + 1].name
+            cols += [f"{nm}_{k}" for k in ("dx_m", "dy_m", "zx_m_s", "zy_m_s", "ux_m_s2", "uy_m_s2",
+                                           "cmd_vn_m_s", "cmd_ve_m_s", "leader_delay_s", "neighbour_delay_s")]
+        self._csv = csv.writer(self._csv_file)
+        self._csv.writerow(cols)
+
+    def _close_records(self) -> None:
+        if self._csv_file is not None:
+            self._csv_file.flush()
+            self._csv_file.close()
+            self._csv_file = None
+        for v in self.vehicles:
+            if v.tlog is not None:
+                v.tlog.flush()
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            (self.log_dir / "summary.json").write_text(json.dumps(self.summary.to_dict(), indent=2))
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, duration_s: float | None = None) -> RunSummary:
+        """Run-up, then the formation for ``duration_s`` (default: the scenario's); always ends safe."""
+        duration_s = self.sc.simulation.duration_s if duration_s is None else duration_s
+        self._open_csv()
+        try:
+            self._loop(duration_s)
+        except FormationAborted as exc:
+            self.summary.outcome = f"aborted: {exc}"
+            self.hold_all(str(exc))
+        except (LinkLost, CommandDenied, CommandTimeout, NotReady) as exc:
+            self.summary.outcome = f"aborted: {exc}"
+            self.hold_all(str(exc))
+        else:
+            if self.summary.outcome == "interrupted":
+                self.hold_all("interrupted")
+            else:
+                self.hold_all("run complete")
+        finally:
+            self.summary.counters = {v.name: dict(v.counters) for v in self.vehicles}
+            self.summary.links = self.links.stats()
+            self._close_records()
+        return self.summary
+
+    def _loop(self, duration_s: float) -> None:
+        cfg = self.cfg
+        period = 1.0 / cfg.rate_hz
+        t_start = self.clock.now()
+        self.t_engage_s = t_start + cfg.runup_s
+        t_end = self.t_engage_s + duration_s
+        n = self.n
+        last_bad = -math.inf
+        worst = 0.0
+        last_second = -1
+        lost_since: dict[int, float] = {}
+        next_tick = t_start
+        e_spacing = np.full((n, 2), np.nan)
+        e_vel = np.full((n, 2), np.nan)
+        while True:
+            now = self.clock.now()
+            if now >= t_end:
+                break
+            if self.stop_requested():
+                self.summary.outcome = "interrupted"
+                self._event("stop requested")
+                return
+            self._poll_all()
+            t_read = self.clock.now()
+            # ---- lost-link guard
+            stale = [i for i, v in enumerate(self.vehicles) if v.seconds_since_position() > cfg.lost_link_timeout_s]
+            for i in list(lost_since):
+                if i not in stale:
+                    self._event(f"{self.vehicles[i].name}: telemetry back after {now - lost_since.pop(i):.2f} s")
+            for i in stale:
+                if i not in lost_since:
+                    lost_since[i] = now
+                    self._event(f"{self.vehicles[i].name}: no telemetry for {cfg.lost_link_timeout_s:g} s")
+            if stale:
+                oldest = min(lost_since[i] for i in stale)
+                if cfg.lost_link_action == "abort" or now - oldest >= cfg.lost_link_abort_s:
+                    raise FormationAborted(
+                        f"lost link to {', '.join(self.vehicles[i].name for i in stale)}"
+                    )
+                for i, v in enumerate(self.vehicles):
+                    if i not in stale:
+                        v.send_velocity_ned(0.0, 0.0, self._vd(v))
+                self.holding = True
+                next_tick += period
+                self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
+                continue
+            self.holding = False
+            pos = np.array([self._pos(v) for v in self.vehicles])  # (n+1, 2)
+            vel = np.array([self._vel(v) for v in self.vehicles])
+            # ---- separation (3-D) and geofence guards
+            p3 = np.array([v.state.pos_ned_m for v in self.vehicles], float)
+            diff = p3[:, None, :] - p3[None, :, :]
+            dist = np.sqrt((diff ** 2).sum(-1))[np.triu_indices(n + 1, 1)]
+            dmin = float(dist.min())
+            self.summary.min_separation_m = min(self.summary.min_separation_m, dmin)
+            if dmin < cfg.min_separation_m:
+                raise FormationAborted(f"minimum separation {dmin:.2f} m < {cfg.min_separation_m:g} m")
+            far = np.hypot(pos[:, 0], pos[:, 1]).max()
+            if far > cfg.geofence_radius_m:
+                raise FormationAborted(f"geofence: {far:.0f} m from the origin > {cfg.geofence_radius_m:g} m")
+            # ---- neighbour states through the links
+            for i in range(n + 1):
+                self.links.publish(i, now, vel[i], pos[i])
+            phase = "runup" if now < self.t_engage_s else "formation"
+            # leader: its target velocity
+            self._send(self.vehicles[0], self.vbar.copy())
+            cmds = np.zeros((n, 2))
+            us = np.zeros((n, 2))
+            delays = np.full((n, 2), np.nan)
+            for i in range(n):
+                me = i + 1
+                v_i = vel[me]
+                d1 = pos[0] - pos[me] - self.offsets[i]
+                e_spacing[i] = d1
+                e_vel[i] = v_i - self.vbar
+                if phase == "runup":
+                    # moving slot: initial spacing error delta0 and velocity error z0 at t_engage
+                    t_rel = now - self.t_engage_s
+                    tz = min(3.0, cfg.runup_s)
+                    shift = self.z0[i] * max(t_rel, -tz)
+                    slot = pos[0] - self.offsets[i] - self.delta0[i] + shift
+                    v_slot = vel[0] + (self.z0[i] if t_rel > -tz else 0.0)
+                    cmd = v_slot + cfg.runup_gain_1_s * (slot - pos[me])
+                    cmds[i] = cmd
+                    self._send(self.vehicles[me], cmd, self._runup_altitude_m(i, t_rel))
+                    continue
+                else:
+                    leader_view = self.links.view(me, 0, now)
+                    v1 = leader_view[0] if leader_view is not None else self.vbar
+                    delays[i, 0] = leader_view[1] if leader_view is not None else math.nan
+                    dji, vj = [], []
+                    for j in self.nb[i]:
+                        dji.append(pos[j + 1] - pos[me] - (self.offsets[i] - self.offsets[j]))
+                        view = self.links.view(me, j + 1, now)
+                        vj.append(view[0] if view is not None else v_i)
+                        delays[i, 1] = view[1] if view is not None else math.nan
+                    u = np.array([
+                        control_accel(self.gains[i][ax], d1[ax], [d[ax] for d in dji], v1[ax],
+                                      [w[ax] for w in vj], v_i[ax])
+                        for ax in (0, 1)
+                    ])
+                    us[i] = u
+                    T = cfg.velocity_time_constant_s
+                    step = T * u
+                    lim = T * cfg.accel_max_m_s2
+                    norm = float(np.hypot(*step))
+                    if norm > lim > 0:
+                        step *= lim / norm
+                    cmd = v_i + step if T > 0 else v_i + u * period
+                cmds[i] = cmd
+                self._send(self.vehicles[me], cmd)
+            self.tick_latency_s.append(self.clock.now() - t_read)
+            self.summary.ticks += 1
+            if phase == "formation":
+                if math.isnan(self.summary.worst_spacing_error_m):
+                    self._event("formation engaged")
+                err_s = float(np.abs(e_spacing).max())
+                err_v = float(np.abs(e_vel).max())
+                worst = max(worst, err_s)
+                self.summary.worst_spacing_error_m = worst
+                if err_s >= SPACING_TOL_M or err_v >= VELOCITY_TOL_M_S:
+                    last_bad = now
+                self.summary.final_spacing_error_m = err_s
+                self.summary.final_velocity_error_m_s = err_v
+                self.summary.formation_duration_s = now - self.t_engage_s
+            if self._csv is not None:
+                row: list[Any] = [f"{now:.4f}", phase]
+                for i, v in enumerate(self.vehicles):
+                    row += [f"{pos[i, 0]:.4f}", f"{pos[i, 1]:.4f}", f"{v.state.relative_alt_m:.3f}",
+                            f"{vel[i, 0]:.4f}", f"{vel[i, 1]:.4f}", f"{v.seconds_since_position():.4f}"]
+                for i in range(n):
+                    row += [f"{e_spacing[i, 0]:.4f}", f"{e_spacing[i, 1]:.4f}", f"{e_vel[i, 0]:.4f}",
+                            f"{e_vel[i, 1]:.4f}", f"{us[i, 0]:.4f}", f"{us[i, 1]:.4f}",
+                            f"{cmds[i, 0]:.4f}", f"{cmds[i, 1]:.4f}", f"{delays[i, 0]:.5f}", f"{delays[i, 1]:.5f}"]
+                self._csv.writerow(row)
+            sec = int(now - self.t_engage_s) if phase == "formation" else -1
+            if self.on_second and phase == "formation" and sec != last_second:
+                last_second = sec
+                self.on_second(
+                    f"t={now - self.t_engage_s:5.1f} s  spacing err max {float(np.abs(e_spacing).max()):.3f} m  "
+                    f"velocity err max {float(np.abs(e_vel).max()):.3f} m/s  min sep {dmin:.2f} m"
+                )
+            next_tick += period
+            self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
+        self.summary.converged = (
+            self.summary.final_spacing_error_m < SPACING_TOL_M
+            and self.summary.final_velocity_error_m_s < VELOCITY_TOL_M_S
+        )
+        self.summary.settling_time_s = max(last_bad - self.t_engage_s, 0.0) if self.summary.converged else math.nan
+        self.summary.outcome = "converged" if self.summary.converged else "not converged"
+        self._event(self.summary.outcome)

@@ -1,0 +1,571 @@
+"""One MAVLink vehicle endpoint: connect, identify, command, cache telemetry, send set-points.
+
+A :class:`Vehicle` owns a byte transport (a pymavlink ``mavutil`` connection
+for ``udpin:``/``udpout:``/``tcp:``/serial strings, or an in-memory link to an
+in-process sitl_mock) and its own pymavlink ``MAVLink`` parser, so UDP and
+in-memory runs take the same encode/decode path. It never blocks on its own:
+waits go through the injected clock (``clock.sleep``), which on a virtual
+clock steps the simulation.
+
+Positions are reported in one common local NED frame: GLOBAL_POSITION_INT is
+converted with pymap3d relative to a shared reference (the leader's first
+fix, or a configured origin). LOCAL_POSITION_NED is *not* used for that —
+every autopilot has its own local origin.
+
+Typed errors: :class:`EndpointError` (cannot open), :class:`LinkLost` (no
+heartbeat in time), :class:`CommandDenied`, :class:`CommandTimeout`,
+:class:`NotReady`.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, field
+from typing import Any, Callable, BinaryIO
+
+import pymap3d
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from .clock import Clock
+
+__all__ = [
+    "VehicleError",
+    "EndpointError",
+    "LinkLost",
+    "CommandDenied",
+    "CommandTimeout",
+    "NotReady",
+    "Transport",
+    "MavutilTransport",
+    "MemoryTransport",
+    "open_transport",
+    "TlogWriter",
+    "VehicleState",
+    "Vehicle",
+    "COPTER_MODES",
+    "PX4_MODES",
+    "VELOCITY_TYPE_MASK",
+]
+
+#: SET_POSITION_TARGET_* type_mask: velocity only (ignore position, acceleration, yaw, yaw rate).
+VELOCITY_TYPE_MASK = 0x0DC7
+
+COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
+#: PX4 (main mode, sub mode) as packed into custom_mode bytes 2 and 3.
+PX4_MODES = {
+    "POSCTL": (3, 0),
+    "OFFBOARD": (6, 0),
+    "AUTO.TAKEOFF": (4, 2),
+    "AUTO.LOITER": (4, 3),
+    "AUTO.RTL": (4, 5),
+    "AUTO.LAND": (4, 6),
+}
+
+
+class VehicleError(Exception):
+    """Base class of the vehicle link's errors; the message names the endpoint."""
+
+
+class EndpointError(VehicleError):
+    """The endpoint could not be opened (bad string, port in use, unreachable)."""
+
+
+class LinkLost(VehicleError):
+    """No heartbeat from the vehicle within the timeout."""
+
+
+class CommandDenied(VehicleError):
+    """The autopilot answered a command with a refusal (result code in ``.result``)."""
+
+    def __init__(self, message: str, result: int):
+        super().__init__(message)
+        self.result = result
+
+
+class CommandTimeout(VehicleError):
+    """No COMMAND_ACK (or no mode change) after all retries."""
+
+
+class NotReady(VehicleError):
+    """The vehicle did not become ready (GPS/EKF) in time; the message says what was missing."""
+
+
+# --------------------------------------------------------------------------- #
+# Transports
+# --------------------------------------------------------------------------- #
+
+
+class Transport:
+    """Bytes in and out. ``recv`` never blocks; it returns ``b""`` when nothing is waiting."""
+
+    name = "?"
+
+    def recv(self) -> bytes:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def write(self, data: bytes) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release the endpoint."""
+
+    def fileno(self) -> int | None:
+        """A selectable file descriptor, if any."""
+        return None
+
+
+class MavutilTransport(Transport):
+    """A pymavlink ``mavutil`` connection (udpin/udpout/tcp/serial) used as a byte pipe."""
+
+    def __init__(self, conn: Any, name: str):
+        self.conn = conn
+        self.name = name
+
+    def recv(self) -> bytes:
+        out = bytearray()
+        for _ in range(64):  # drain, bounded
+            try:
+                data = self.conn.recv()
+            except OSError:  # ECONNREFUSED on udpout before the peer exists, resets on tcp
+                break
+            if not data:
+                break
+            out += data if isinstance(data, (bytes, bytearray)) else data.encode("latin-1")
+        return bytes(out)
+
+    def write(self, data: bytes) -> None:
+        try:
+            self.conn.write(data)
+        except OSError:
+            pass  # a vanished peer shows up as a lost link, not a crash
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+    def fileno(self) -> int | None:
+        try:
+            return self.conn.fd if self.conn.fd is not None else self.conn.port.fileno()
+        except AttributeError:
+            return None
+
+
+class MemoryTransport(Transport):
+    """An in-memory link (``sitl_mock.Fleet.memory_link(i)``: ``write(bytes)``, ``read() -> bytes``)."""
+
+    def __init__(self, link: Any, name: str = "memory"):
+        self.link = link
+        self.name = name
+
+    def recv(self) -> bytes:
+        return self.link.read()
+
+    def write(self, data: bytes) -> None:
+        self.link.write(bytes(data))
+
+
+def open_transport(connection: str, source_system: int = 255) -> Transport:
+    """Open a pymavlink connection string as a :class:`Transport`.
+
+    Raises
+    ------
+    EndpointError
+        With the endpoint and the reason (e.g. the port is in use).
+    """
+    if not isinstance(connection, str) or not connection.strip():
+        raise EndpointError(f"bad connection string {connection!r}")
+    try:
+        conn = mavutil.mavlink_connection(
+            connection, source_system=source_system, source_component=mavlink.MAV_COMP_ID_MISSIONPLANNER,
+            autoreconnect=False,
+        )
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        raise EndpointError(f"{connection}: cannot open: {reason}") from None
+    except Exception as exc:  # pymavlink raises plain Exceptions for bad strings
+        raise EndpointError(f"{connection}: cannot open: {exc}") from None
+    return MavutilTransport(conn, connection)
+
+
+class TlogWriter:
+    """A MAVLink telemetry log (.tlog): each packet prefixed by its big-endian µs timestamp.
+
+    The format mavlogdump and MAVProxy read. Both directions go into one file.
+    Flushed on every :meth:`flush` and on :meth:`close`.
+    """
+
+    def __init__(self, path: str, epoch_s: float = 0.0):
+        self._f: BinaryIO = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self.path = path
+        self.epoch_s = epoch_s
+        self.packets = 0
+
+    def write(self, t_s: float, packet: bytes) -> None:
+        usec = int((self.epoch_s + t_s) * 1e6) & ~3
+        self._f.write(struct.pack(">Q", usec) + packet)
+        self.packets += 1
+
+    def flush(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            self._f.close()
+
+
+class _LoggingFile:
+    """File-like sink for pymavlink's encoder: writes to the transport and to the tlog."""
+
+    def __init__(self, vehicle: "Vehicle"):
+        self.v = vehicle
+
+    def write(self, data: bytes) -> None:
+        self.v.transport.write(data)
+        self.v.counters["tx_packets"] += 1
+        if self.v.tlog is not None:
+            self.v.tlog.write(self.v.clock.now(), bytes(data))
+
+
+# --------------------------------------------------------------------------- #
+# State
+# --------------------------------------------------------------------------- #
+
+
+@dataclass
+class VehicleState:
+    """The latest telemetry of one vehicle (SI units, common NED frame).
+
+    ``t_rx_s`` is the receive time on the bridge's clock; ``time_boot_ms`` the
+    autopilot's own stamp of the same GLOBAL_POSITION_INT.
+    """
+
+    t_rx_s: float = math.nan
+    time_boot_ms: int = 0
+    lat_deg: float = math.nan
+    lon_deg: float = math.nan
+    alt_m: float = math.nan
+    relative_alt_m: float = math.nan
+    pos_ned_m: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    vel_ned_m_s: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    have_position: bool = False
+
+
+@dataclass
+class _Ack:
+    result: int
+    t_s: float
+
+
+class Vehicle:
+    """One vehicle endpoint.
+
+    Parameters
+    ----------
+    name : str
+        For messages and logs (e.g. ``"leader"``, ``"follower2"``).
+    transport : Transport
+    clock : Clock
+    target_system : int, optional
+        System id to talk to; default: the first heartbeat's.
+    dialect : {"auto", "ardupilot", "px4"}
+        ``auto`` decides from the heartbeat's autopilot field.
+    tlog : TlogWriter, optional
+        Shared log of every packet in and out.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        transport: Transport,
+        clock: Clock,
+        target_system: int | None = None,
+        dialect: str = "auto",
+        tlog: TlogWriter | None = None,
+    ):
+        if dialect not in ("auto", "ardupilot", "px4"):
+            raise ValueError(f"dialect must be auto, ardupilot or px4, got {dialect!r}")
+        self.name = name
+        self.transport = transport
+        self.clock = clock
+        self.tlog = tlog
+        self.target_system = target_system
+        self.target_component = 1
+        self.dialect = dialect
+        self.mav = mavlink.MAVLink(_LoggingFile(self), srcSystem=255, srcComponent=mavlink.MAV_COMP_ID_MISSIONPLANNER)
+        self.mav.robust_parsing = True
+        self.state = VehicleState()
+        self.origin: tuple[float, float, float] | None = None
+        self.counters: dict[str, int] = {
+            "rx_packets": 0, "rx_bad": 0, "rx_other_system": 0, "tx_packets": 0,
+        }
+        self.last_heartbeat_s = -math.inf
+        self.custom_mode = -1
+        self.base_mode = 0
+        self.system_status = 0
+        self.autopilot = -1
+        self.armed = False
+        self.gps_fix_type = 0
+        self.ekf_flags = 0
+        self.ekf_seen = False
+        self.statustext: list[tuple[float, str]] = []
+        self._acks: dict[int, _Ack] = {}
+        self.listeners: list[Callable[[Any], None]] = []
+        self.extended_landed_state = 0
+        #: Called on every iteration of a wait (e.g. to keep other vehicles' set-points streaming).
+        self.idle_hook: Callable[[], None] | None = None
+        self.last_setpoint: tuple[float, float, float] | None = None
+        self.last_setpoint_s = -math.inf
+
+    # ------------------------------------------------------------ receive
+    def poll(self) -> int:
+        """Read and handle everything waiting; return the number of messages handled."""
+        data = self.transport.recv()
+        if not data:
+            return 0
+        now = self.clock.now()
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed input even in robust mode
+            self.counters["rx_bad"] += 1
+            self.mav.buf = bytearray()
+            self.mav.buf_index = 0
+            return 0
+        n = 0
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.counters["rx_bad"] += 1
+                continue
+            if self.tlog is not None:
+                self.tlog.write(now, bytes(m.get_msgbuf()))
+            src = m.get_srcSystem()
+            if self.target_system is None and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                self.target_system = src
+            if src != self.target_system:
+                self.counters["rx_other_system"] += 1
+                continue
+            self.counters["rx_packets"] += 1
+            self._handle(m, now)
+            for cb in self.listeners:
+                cb(m)
+            n += 1
+        return n
+
+    def _handle(self, m: Any, now: float) -> None:
+        t = m.get_type()
+        if t == "GLOBAL_POSITION_INT":
+            s = self.state
+            s.t_rx_s = now
+            s.time_boot_ms = m.time_boot_ms
+            s.lat_deg = m.lat * 1e-7
+            s.lon_deg = m.lon * 1e-7
+            s.alt_m = m.alt * 1e-3
+            s.relative_alt_m = m.relative_alt * 1e-3
+            s.vel_ned_m_s = (m.vx * 1e-2, m.vy * 1e-2, m.vz * 1e-2)
+            if self.origin is not None:
+                s.pos_ned_m = tuple(pymap3d.geodetic2ned(s.lat_deg, s.lon_deg, s.alt_m, *self.origin))
+            s.have_position = True
+        elif t == "HEARTBEAT":
+            if m.get_srcComponent() != 1 and m.type == mavlink.MAV_TYPE_GCS:
+                return
+            self.last_heartbeat_s = now
+            self.custom_mode = m.custom_mode
+            self.base_mode = m.base_mode
+            self.system_status = m.system_status
+            self.autopilot = m.autopilot
+            self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            if self.dialect == "auto":
+                if m.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+                    self.dialect = "px4"
+                elif m.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+                    self.dialect = "ardupilot"
+        elif t == "COMMAND_ACK":
+            self._acks[m.command] = _Ack(m.result, now)
+        elif t == "GPS_RAW_INT":
+            self.gps_fix_type = m.fix_type
+        elif t == "EKF_STATUS_REPORT":
+            self.ekf_flags = m.flags
+            self.ekf_seen = True
+        elif t == "STATUSTEXT":
+            text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
+            self.statustext.append((now, text.rstrip("\x00")))
+            del self.statustext[:-50]
+        elif t == "EXTENDED_SYS_STATE":
+            self.extended_landed_state = m.landed_state
+
+    # ------------------------------------------------------------ waits
+    def wait_for(self, predicate: Callable[[], bool], timeout_s: float, step_s: float = 0.01) -> bool:
+        """Poll until ``predicate()`` is true or ``timeout_s`` passes on the clock."""
+        deadline = self.clock.now() + timeout_s
+        while True:
+            self.poll()
+            if predicate():
+                return True
+            if self.clock.now() >= deadline:
+                return False
+            if self.idle_hook is not None:
+                self.idle_hook()
+            else:
+                self.keep_setpoint_alive()
+            self.clock.sleep(step_s)
+
+    def keep_setpoint_alive(self, period_s: float = 0.1) -> None:
+        """Resend the last velocity set-point if it is older than ``period_s``.
+
+        PX4 leaves OFFBOARD when set-points drop below 2 Hz and ArduPilot stops
+        after GUID_TIMEOUT; commands that wait for an ACK must not starve them.
+        """
+        if self.last_setpoint is not None and self.clock.now() - self.last_setpoint_s >= period_s:
+            self.send_velocity_ned(*self.last_setpoint)
+
+    def wait_heartbeat(self, timeout_s: float = 10.0) -> None:
+        """Wait for the first heartbeat from the vehicle (sends ours meanwhile, for udpout peers)."""
+        deadline = self.clock.now() + timeout_s
+        while self.clock.now() < deadline or self.last_heartbeat_s == -math.inf:
+            self.send_heartbeat()
+            if self.wait_for(lambda: self.last_heartbeat_s > -math.inf, min(1.0, max(deadline - self.clock.now(), 0.0))):
+                return
+            if self.clock.now() >= deadline:
+                break
+        raise LinkLost(f"{self.name} ({self.transport.name}): no heartbeat within {timeout_s:g} s")
+
+    @property
+    def mode(self) -> str:
+        """The flight mode as a name (``GUIDED``, ``OFFBOARD`` …) or ``MODE(n)``."""
+        if self.dialect == "px4":
+            main, sub = (self.custom_mode >> 16) & 0xFF, (self.custom_mode >> 24) & 0xFF
+            for name, (mm, ss) in PX4_MODES.items():
+                if mm == main and (ss == sub or ss == 0 and main != 4):
+                    return name
+            return f"MODE({main},{sub})"
+        for name, num in COPTER_MODES.items():
+            if num == self.custom_mode:
+                return name
+        return f"MODE({self.custom_mode})"
+
+    def seconds_since_heartbeat(self) -> float:
+        return self.clock.now() - self.last_heartbeat_s
+
+    def seconds_since_position(self) -> float:
+        t = self.state.t_rx_s
+        return math.inf if math.isnan(t) else self.clock.now() - t
+
+    # ------------------------------------------------------------ send
+    def send_heartbeat(self) -> None:
+        self.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def request_streams(self, position_rate_hz: float = 20.0) -> None:
+        """Ask for the telemetry the bridge needs (ArduPilot Copter streams nothing until asked)."""
+        us = int(1e6 / position_rate_hz)
+        wanted = [
+            (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, us),
+            (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 200_000),
+            (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 500_000),
+            (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 500_000),
+        ]
+        if self.dialect == "ardupilot":
+            wanted.append((mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 500_000))
+        for msg_id, interval in wanted:
+            self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, wait=False)
+        if self.dialect == "ardupilot":
+            # older firmware and some routers only honour the legacy request
+            self.mav.request_data_stream_send(self.target_system or 1, self.target_component,
+                                              mavlink.MAV_DATA_STREAM_POSITION, int(position_rate_hz), 1)
+
+    def command_long(
+        self, command: int, p1: float = 0, p2: float = 0, p3: float = 0, p4: float = 0,
+        p5: float = 0, p6: float = 0, p7: float = 0, wait: bool = True,
+        timeout_s: float = 1.5, retries: int = 3,
+    ) -> int:
+        """Send COMMAND_LONG; with ``wait`` retry until a COMMAND_ACK arrives.
+
+        Returns the MAV_RESULT. Raises :class:`CommandDenied` on DENIED/FAILED/
+        UNSUPPORTED/TEMPORARILY_REJECTED after the last try, :class:`CommandTimeout`
+        when no ACK arrives.
+        """
+        tgt = self.target_system or 1
+        last = None
+        for attempt in range(retries if wait else 1):
+            self._acks.pop(command, None)
+            self.mav.command_long_send(tgt, self.target_component, command, attempt, p1, p2, p3, p4, p5, p6, p7)
+            if not wait:
+                return -1
+            if self.wait_for(lambda: command in self._acks and self._acks[command].result != mavlink.MAV_RESULT_IN_PROGRESS,
+                             timeout_s):
+                last = self._acks[command].result
+                if last == mavlink.MAV_RESULT_ACCEPTED:
+                    return last
+                if last != mavlink.MAV_RESULT_TEMPORARILY_REJECTED:
+                    break
+        name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] else str(command)
+        if last is None:
+            raise CommandTimeout(f"{self.name}: no COMMAND_ACK for {name} after {retries} tries")
+        rname = mavlink.enums["MAV_RESULT"][last].name if last in mavlink.enums["MAV_RESULT"] else str(last)
+        why = self.last_statustext()
+        raise CommandDenied(f"{self.name}: {name} refused ({rname}){': ' + why if why else ''}", last)
+
+    def last_statustext(self, within_s: float = 5.0) -> str:
+        now = self.clock.now()
+        recent = [t for ts, t in self.statustext if now - ts <= within_s]
+        return recent[-1] if recent else ""
+
+    def set_mode(self, name: str, timeout_s: float = 3.0) -> None:
+        """Change flight mode by name and wait until the heartbeat reports it."""
+        if self.dialect == "px4":
+            if name not in PX4_MODES:
+                raise ValueError(f"unknown PX4 mode {name!r}")
+            main, sub = PX4_MODES[name]
+            self.command_long(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+        else:
+            if name not in COPTER_MODES:
+                raise ValueError(f"unknown Copter mode {name!r}")
+            self.command_long(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                              COPTER_MODES[name])
+        if not self.wait_for(lambda: self.mode == name, timeout_s):
+            raise CommandTimeout(f"{self.name}: mode {name} acknowledged but heartbeat still says {self.mode}")
+
+    def arm(self, timeout_s: float = 3.0) -> None:
+        self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        if not self.wait_for(lambda: self.armed, timeout_s):
+            raise CommandTimeout(f"{self.name}: arm acknowledged but the vehicle reports disarmed")
+
+    def takeoff(self, altitude_m: float) -> None:
+        self.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, altitude_m)
+
+    def land(self) -> None:
+        self.set_mode("AUTO.LAND" if self.dialect == "px4" else "LAND")
+
+    def hold(self) -> None:
+        """Brake and hold position (Copter BRAKE then LOITER-like; PX4 AUTO.LOITER)."""
+        self.set_mode("AUTO.LOITER" if self.dialect == "px4" else "BRAKE")
+
+    def send_velocity_ned(self, vn_m_s: float, ve_m_s: float, vd_m_s: float) -> None:
+        """A velocity-only set-point in LOCAL_NED (type_mask 0x0DC7), the same for both dialects."""
+        now = self.clock.now()
+        t_ms = int(now * 1000) & 0xFFFFFFFF
+        self.last_setpoint = (vn_m_s, ve_m_s, vd_m_s)
+        self.last_setpoint_s = now
+        self.mav.set_position_target_local_ned_send(
+            t_ms, self.target_system or 1, self.target_component, mavlink.MAV_FRAME_LOCAL_NED,
+            VELOCITY_TYPE_MASK, 0, 0, 0, vn_m_s, ve_m_s, vd_m_s, 0, 0, 0, 0, 0,
+        )
+
+    def readiness(self) -> str:
+        """What the vehicle still lacks before it can arm ('' when ready)."""
+        if self.gps_fix_type < 3:
+            return f"GPS fix type {self.gps_fix_type} (< 3D)"
+        if self.dialect == "ardupilot" and self.ekf_seen:
+            need = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_ABS)
+            if self.ekf_flags & need != need:
+                return f"EKF flags 0x{self.ekf_flags:x} lack horizontal position"
+        if not self.state.have_position:
+            return "no GLOBAL_POSITION_INT yet"
+        return ""
+
+    def close(self) -> None:
+        self.transport.close()
