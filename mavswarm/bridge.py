@@ -294,7 +294,14 @@ class Bridge:
         self.summary.events.append((round(self.clock.now(), 3), text))
 
     def _pos(self, v: Vehicle) -> np.ndarray:
-        return np.array(v.state.pos_ned_m[:2], float)
+        """Horizontal position extrapolated to now with the reported velocity.
+
+        Telemetry from different vehicles arrives at different instants; at
+        7 m/s a 25 ms difference is 0.18 m of apparent spacing error. The
+        extrapolation is bounded to 0.25 s (older data is a lost link anyway).
+        """
+        age = min(max(v.seconds_since_position(), 0.0), 0.25)
+        return np.array(v.state.pos_ned_m[:2], float) + age * np.array(v.state.vel_ned_m_s[:2], float)
 
     def _runup_altitude_m(self, i: int, t_rel_s: float) -> float:
         """Follower ``i`` (0-based) joins at a staggered altitude and descends before t = 0.

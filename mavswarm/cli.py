@@ -103,6 +103,69 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_fly(args: argparse.Namespace) -> int:
+    import dataclasses
+    import signal
+    import time
+    from pathlib import Path
+
+    from .bridge import Bridge, FormationAborted
+    from .clock import WallClock
+    from .vehicle import TlogWriter, Vehicle, VehicleError, open_transport
+
+    if args.duration is not None and not args.duration > 0:
+        raise UsageError(f"--duration must be > 0, got {args.duration:g}")
+    if args.rate is not None and not 0 < args.rate <= 400:
+        raise UsageError(f"--rate must be in (0, 400] Hz, got {args.rate:g}")
+    if not args.speedup > 0:
+        raise UsageError(f"--speedup must be > 0, got {args.speedup:g}")
+    sc = load_scenario(args.config)
+    if sc.vehicles is None:
+        raise ConfigError(args.config, "vehicles", "required to fly: leader and follower endpoints")
+    if args.rate is not None:
+        sc = dataclasses.replace(sc, bridge=dataclasses.replace(sc.bridge, rate_hz=args.rate))
+    log_dir = Path(args.log_dir) / time.strftime("fly-%Y%m%d-%H%M%S")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    clock = WallClock(args.speedup)
+    tlog = TlogWriter(str(log_dir / "flight.tlog"), epoch_s=time.time())
+    stop = {"signal": 0}
+
+    def on_signal(signum, _frame):
+        stop["signal"] = signum
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    vehicles = []
+    try:
+        eps = [sc.vehicles.leader, *sc.vehicles.followers]
+        for ep in eps:
+            vehicles.append(Vehicle(ep.role, open_transport(ep.connection), clock, ep.system_id,
+                                    sc.vehicles.dialect, tlog))
+        bridge = Bridge(sc, vehicles, clock, log_dir=log_dir, stop_requested=lambda: stop["signal"] != 0,
+                        on_second=lambda line: print(line, flush=True))
+        print(f"mavswarm fly: logs in {log_dir}", flush=True)
+        try:
+            bridge.setup()
+        except (VehicleError, FormationAborted) as exc:
+            bridge.summary.outcome = f"aborted: {exc}"
+            bridge.hold_all(str(exc))
+            bridge._close_records()
+            print(f"mavswarm fly: {exc}", file=sys.stderr)
+            return EXIT_FAILED if not stop["signal"] else 128 + stop["signal"]
+        summary = bridge.run(args.duration)
+        d = summary.to_dict()
+        print(f"mavswarm fly: {summary.outcome}; settling {d['settling_time_s']} s, worst spacing error "
+              f"{d['worst_spacing_error_m']} m, min separation {d['min_separation_m']} m", flush=True)
+        if stop["signal"]:
+            return 128 + stop["signal"]
+        return EXIT_OK if summary.converged else EXIT_FAILED
+    finally:
+        tlog.close()
+        for v in vehicles:
+            v.close()
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mavswarm",
@@ -126,6 +189,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also estimate each reliability from N simulated network draws")
     a.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo (default 0)")
     a.set_defaults(func=_cmd_analyze)
+
+    f = sub.add_parser(
+        "fly",
+        help="fly the formation on MAVLink vehicles (sitl_mock, ArduPilot SITL, PX4 SITL)",
+        description="Fly a scenario's formation with the paper's control law. Exit status: 0 converged, "
+        "1 not converged or aborted by a guard, 2 bad input, 128+N stopped by signal N.",
+    )
+    f.add_argument("config", help="scenario YAML with a vehicles: section (e.g. configs/mock.yaml)")
+    f.add_argument("--duration", type=float, default=None, metavar="S", help="formation time after the run-up")
+    f.add_argument("--rate", type=float, default=None, metavar="HZ", help="control rate (default: the config's)")
+    f.add_argument("--log-dir", default="runs", metavar="DIR", help="where logs go (default: runs/)")
+    f.add_argument("--speedup", type=float, default=1.0, metavar="N",
+                   help="simulated seconds per wall second (only against sitl-mock --speedup N)")
+    f.set_defaults(func=_cmd_fly)
     return p
 
 
@@ -146,6 +223,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_INTERRUPTED
     except BrokenPipeError:
         return EXIT_OK
+    except OSError as exc:  # e.g. the log directory cannot be written
+        print(f"mavswarm {args.command}: {exc.strerror or exc}: {getattr(exc, 'filename', '') or ''}", file=sys.stderr)
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":  # pragma: no cover

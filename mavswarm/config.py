@@ -362,7 +362,7 @@ class BridgeConfig:
     rate_hz: float = 20.0
     velocity_time_constant_s: float = 0.6
     speed_max_m_s: float = 10.0
-    accel_max_m_s2: float = 3.0
+    accel_max_m_s2: float = 1.6
     altitude_gain_1_s: float = 1.0
     min_separation_m: float = 1.0
     lost_link_timeout_s: float = 1.0
@@ -655,14 +655,47 @@ def _bridge(node: Node) -> BridgeConfig:
     return out
 
 
-def load_scenario_text(text: str, source: str = "<string>") -> Scenario:
-    """Validate a scenario given as YAML text."""
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _resolve_extends(data: dict, source: str, base_dir: Path | None, depth: int = 0) -> dict:
+    """``extends: FILE`` (relative to the config, or ``paper-triangle`` for the embedded one)."""
+    if "extends" not in data:
+        return data
+    ref = data["extends"]
+    if not isinstance(ref, str) or not ref.strip():
+        raise ConfigError(source, "extends", f"expected a file name, found {_show(ref)}")
+    if depth > 5:
+        raise ConfigError(source, "extends", "too many levels of extends")
+    if ref in ("paper-triangle", "paper-triangle.yaml") and not (base_dir and (base_dir / ref).exists()):
+        path = default_scenario_path()
+    else:
+        path = (base_dir or Path.cwd()) / ref
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(source, "extends", f"cannot read {ref!r}: {exc.strerror or exc}") from None
+    base = parse_yaml(text, str(path))
+    if not isinstance(base, dict):
+        raise ConfigError(str(path), "", f"expected a mapping at the top level, found {_show(base)}")
+    base = _resolve_extends(base, str(path), path.parent, depth + 1)
+    rest = {k: v for k, v in data.items() if k != "extends"}
+    return _deep_merge(base, rest)
+
+
+def load_scenario_text(text: str, source: str = "<string>", base_dir: Path | None = None) -> Scenario:
+    """Validate a scenario given as YAML text (``base_dir`` resolves ``extends``)."""
     data = parse_yaml(text, source)
     if data is None:
         raise ConfigError(source, "", "the file is empty; expected a scenario mapping")
-    root = Node(data, source)
     if not isinstance(data, dict):
         raise ConfigError(source, "", f"expected a mapping at the top level, found {_show(data)}")
+    data = _resolve_extends(data, source, base_dir)
+    root = Node(data, source)
     try:
         return _build(root)
     except ConfigError:
@@ -690,7 +723,7 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         raise ConfigError(source, "", "is a directory, expected a YAML file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(source, "", f"cannot read: {exc.__class__.__name__}: {exc}") from None
-    return load_scenario_text(text, source)
+    return load_scenario_text(text, source, Path(p).parent)
 
 
 def default_scenario_path() -> Path:

@@ -330,6 +330,7 @@ def simulate_formation(
     delay_fn: LinkDelayFn | None = None,
     neighbours: Sequence[Sequence[int]] | None = None,
     leader_pos0_m: np.ndarray | None = None,
+    accel_max_m_s2: float | None = None,
 ) -> FormationTrajectory:
     """Simulate leader and followers at position level with per-link delays.
 
@@ -357,6 +358,9 @@ def simulate_formation(
         As in :func:`error_matrices`.
     leader_pos0_m : ndarray (2,), optional
         Default: the origin.
+    accel_max_m_s2 : float, optional
+        Horizontal acceleration limit of the followers (the autopilot's); the
+        commanded acceleration is scaled down to this norm. ``None``: unlimited.
 
     Returns
     -------
@@ -404,6 +408,10 @@ def simulate_formation(
                 # delta_j,i = x_j - x_i - xbar_j,i, xbar_j,i = xbar_1,i - xbar_1,j
                 dji = pos[k, j + 1] - pos[k, me] - (offsets[i] - offsets[j])
                 u = u + gah[i] * dji + gbh[i] * (delayed_vel(k, t, j + 1, me) - vel[k, me])
+            if accel_max_m_s2 is not None:
+                norm = float(np.hypot(u[0], u[1]))
+                if norm > accel_max_m_s2:
+                    u = u * (accel_max_m_s2 / norm)
             acc[k, i] = u
         # semi-implicit Euler on followers, exact on the leader
         vel[k + 1, 1:] = vel[k, 1:] + dt_s * acc[k]

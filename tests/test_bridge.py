@@ -1,0 +1,257 @@
+"""Closed-loop formation flights against sitl_mock: in-memory on the virtual clock and over real UDP."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from mavswarm.bridge import Bridge
+from mavswarm.clock import VirtualClock
+from mavswarm.config import load_scenario
+from mavswarm.control import simulate_formation
+from mavswarm.vehicle import MemoryTransport, TlogWriter, Vehicle
+from sitl_mock import Fleet
+from sitl_mock import VirtualClock as MockClock
+
+REPO = Path(__file__).resolve().parents[1]
+NAMES = ["leader", "follower2", "follower3"]
+
+
+def mock_scenario(**bridge):
+    sc = load_scenario(REPO / "configs" / "mock.yaml")
+    return dataclasses.replace(sc, bridge=dataclasses.replace(sc.bridge, **bridge)) if bridge else sc
+
+
+def in_memory(personality, sc, tmp_path):
+    fleet = Fleet(count=3, personality=personality, clock=MockClock())
+    clock = VirtualClock()
+    clock.on_advance(fleet.step)
+    tlog = TlogWriter(str(tmp_path / "flight.tlog"))
+    vs = [Vehicle(NAMES[i], MemoryTransport(fleet.memory_link(i), f"mem{i}"), clock, i + 1, tlog=tlog)
+          for i in range(3)]
+    return fleet, clock, Bridge(sc, vs, clock, log_dir=tmp_path), tlog
+
+
+def read_formation(csv_path):
+    rows = [r for r in csv.DictReader(open(csv_path)) if r["phase"] == "formation"]
+    t = np.array([float(r["t_s"]) for r in rows])
+    P = np.array([[[float(r[f"{n}_n_m"]), float(r[f"{n}_e_m"])] for n in NAMES] for r in rows])
+    V = np.array([[[float(r[f"{n}_vn_m_s"]), float(r[f"{n}_ve_m_s"])] for n in NAMES] for r in rows])
+    E = np.array([[[float(r[f"{n}_{k}"]) for k in ("dx_m", "dy_m", "zx_m_s", "zy_m_s")] for n in NAMES[1:]]
+                  for r in rows])
+    return t - t[0], P, V, E
+
+
+def rms_vs_reference(sc, csv_path):
+    """RMS distance of the logged errors from the reference simulator's, relative to the initial error norm."""
+    t, P, V, E = read_formation(csv_path)
+    offs = np.array([f.offset_m for f in sc.formation.followers])
+    ft = simulate_formation([(f.gains_x, f.gains_y) for f in sc.formation.followers], offs,
+                            np.array(sc.formation.leader_velocity_m_s), P[0, 1:], V[0, 1:], t[-1], 1e-3,
+                            leader_pos0_m=P[0, 0], accel_max_m_s2=sc.bridge.accel_max_m_s2)
+    idx = np.clip(np.round(t / 1e-3).astype(int), 0, len(ft.t_s) - 1)
+    ref = np.concatenate([ft.spacing_error_m[idx], ft.velocity_error_m_s[idx]], axis=2)
+    return float(np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / np.linalg.norm(E[0])), E
+
+
+def assert_converged_within_30_s(E, t_rate_hz=20.0):
+    # spacing errors < 0.2 m and velocity errors < 0.1 m/s from some time before 30 s on
+    k30 = int(30 * t_rate_hz) - 1
+    sp = np.abs(E[..., :2]).max(axis=(1, 2))
+    ve = np.abs(E[..., 2:]).max(axis=(1, 2))
+    ok = (sp < 0.2) & (ve < 0.1)
+    assert ok[k30 - 20:].all(), (sp[-20:], ve[-20:])
+
+
+@pytest.mark.parametrize("personality", ["ardupilot", "px4"])
+def test_in_memory_closed_loop_converges_and_matches_the_reference(personality, tmp_path):
+    sc = mock_scenario()
+    fleet, clock, bridge, tlog = in_memory(personality, sc, tmp_path)
+    bridge.setup()
+    for v in fleet.vehicles:
+        assert v.armed and abs(v.alt_m - fleet.vehicles[0].alt_m) < 1.0
+    summary = bridge.run(30.0)
+    tlog.close()
+    assert summary.outcome == "converged", summary.events
+    assert summary.min_separation_m > 1.3
+    rel, E = rms_vs_reference(sc, tmp_path / "ticks.csv")
+    assert np.linalg.norm(E[0]) > 1.0  # it started genuinely off target
+    assert rel < 0.10, rel
+    assert_converged_within_30_s(E)
+    # ended safe: holding, not flying away
+    expected = "AUTO.LOITER" if personality == "px4" else "BRAKE"
+    assert all(v.mode == expected for v in bridge.vehicles)
+    fleet.step(5.0)
+    assert max(np.hypot(*v.velocity_ned_m_s[:2]) for v in fleet.vehicles) < 0.3
+    # records: CSV has every tick, tlog parses, summary written
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["outcome"] == "converged" and s["ticks"] == summary.ticks
+    m = mavutil.mavlink_connection(str(tmp_path / "flight.tlog"))
+    kinds = set()
+    while (msg := m.recv_match()) is not None:
+        kinds.add(msg.get_type())
+    assert {"GLOBAL_POSITION_INT", "SET_POSITION_TARGET_LOCAL_NED", "HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK"} <= kinds
+
+
+def test_lost_link_guard_holds_the_others_then_aborts(tmp_path):
+    sc = mock_scenario(lost_link_timeout_s=1.0, lost_link_abort_s=3.0)
+    fleet, clock, bridge, _ = in_memory("ardupilot", sc, tmp_path)
+    bridge.setup()
+    killed = {"done": False}
+
+    def kill_at(dt):
+        if not killed["done"] and clock.now() > bridge.t_engage_s + 5.0:
+            fleet.kill(2)
+            killed["done"] = True
+    clock.on_advance(kill_at)
+    summary = bridge.run(30.0)
+    assert summary.outcome.startswith("aborted: lost link to follower3"), summary.outcome
+    events = [e for _, e in summary.events]
+    assert any("follower3: no telemetry" in e for e in events)
+    t_lost = next(t for t, e in summary.events if "no telemetry" in e)
+    t_abort = next(t for t, e in summary.events if e.startswith("hold: lost link"))
+    assert 2.9 <= t_abort - t_lost <= 3.2
+    assert bridge.vehicles[0].mode == "BRAKE" and bridge.vehicles[1].mode == "BRAKE"
+    fleet.step(6.0)
+    assert np.hypot(*fleet.vehicles[0].velocity_ned_m_s[:2]) < 0.3
+
+
+def test_minimum_separation_guard_stops_a_collision_course(tmp_path):
+    sc = mock_scenario()
+    fs = list(sc.formation.followers)
+    # follower 3's slot on top of follower 2's: the law drives them into each other
+    fs[1] = dataclasses.replace(fs[1], offset_m=(fs[0].offset_m[0] + 0.3, fs[0].offset_m[1]))
+    sc = dataclasses.replace(sc, formation=dataclasses.replace(sc.formation, followers=tuple(fs)))
+    fleet, clock, bridge, _ = in_memory("ardupilot", sc, tmp_path)
+    bridge.setup()
+    summary = bridge.run(30.0)
+    assert summary.outcome.startswith("aborted: minimum separation"), summary.outcome
+    assert summary.min_separation_m < sc.bridge.min_separation_m
+    assert summary.min_separation_m > 0.5  # stopped in time at 20 Hz
+    assert all(v.mode == "BRAKE" for v in bridge.vehicles)
+
+
+def free_udp_base():
+    """A base port with base, base+10, base+20 free on 127.0.0.1."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + 20 > 65535:
+            continue
+        try:
+            socks = []
+            for k in range(3):
+                x = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(x)
+                x.bind(("127.0.0.1", base + 10 * k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for x in socks:
+                x.close()
+    raise RuntimeError("no free ports")
+
+
+def start_mock(personality, base, speedup):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sitl_mock.cli", "--count", "3", "--personality", personality,
+         "--base-port", str(base), "--speedup", str(speedup), "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ready = 0
+    deadline = time.monotonic() + 20
+    while ready < 3 and time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        ready += "ready" in line
+    assert ready == 3, proc.stderr.read() if proc.poll() is not None else "mock did not become ready"
+    return proc
+
+
+def write_udp_config(tmp_path, base, personality):
+    text = (REPO / "configs" / "mock.yaml").read_text()
+    for k in range(3):
+        text = text.replace(f"udpout:127.0.0.1:{5760 + 10 * k}", f"udpout:127.0.0.1:{base + 10 * k}")
+    text = text.replace("extends: paper-triangle.yaml", f"extends: {REPO / 'configs' / 'paper-triangle.yaml'}")
+    cfg = tmp_path / f"{personality}.yaml"
+    cfg.write_text(text)
+    return cfg
+
+
+@pytest.mark.parametrize("personality", ["ardupilot", "px4"])
+def test_udp_closed_loop_with_the_cli(personality, tmp_path):
+    speedup = 5
+    base = free_udp_base()
+    mock = start_mock(personality, base, speedup)
+    try:
+        cfg = write_udp_config(tmp_path, base, personality)
+        r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(cfg), "--speedup", str(speedup),
+                            "--duration", "30", "--log-dir", str(tmp_path / "runs")],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+        assert "converged" in r.stdout
+        run = next((tmp_path / "runs").iterdir())
+        sc = load_scenario(cfg)
+        rel, E = rms_vs_reference(sc, run / "ticks.csv")
+        assert rel < 0.10, rel
+        assert_converged_within_30_s(E)
+        assert json.loads((run / "summary.json").read_text())["converged"] is True
+    finally:
+        mock.terminate()
+        mock.wait(timeout=10)
+
+
+def test_sigterm_mid_run_leaves_vehicles_holding_and_logs_complete(tmp_path):
+    speedup = 5
+    base = free_udp_base()
+    mock = start_mock("ardupilot", base, speedup)
+    try:
+        cfg = write_udp_config(tmp_path, base, "ardupilot")
+        proc = subprocess.Popen([sys.executable, "-m", "mavswarm.cli", "fly", str(cfg), "--speedup", str(speedup),
+                                 "--log-dir", str(tmp_path / "runs")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        # wait for the formation to be engaged (live lines start), then SIGTERM
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if line.startswith("t=  2"):
+                break
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 128 + signal.SIGTERM, err
+        run = next((tmp_path / "runs").iterdir())
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["outcome"] == "interrupted"
+        assert any(e["event"] == "hold: interrupted" for e in summary["events"])
+        rows = list(csv.DictReader(open(run / "ticks.csv")))
+        assert rows and rows[-1]["phase"] == "formation" and len(rows[-1]) == len(rows[0])
+        # the tlog parses to the end and holds the BRAKE commands
+        m = mavutil.mavlink_connection(str(run / "flight.tlog"))
+        brake = 0
+        while (msg := m.recv_match()) is not None:
+            if msg.get_type() == "COMMAND_LONG" and msg.command == 176 and int(msg.param2) == 17:
+                brake += 1
+        assert brake >= 3
+        # and the vehicles really are braking: a fresh client sees BRAKE (17) and slowing
+        c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base}", source_system=250)
+        c.mav.heartbeat_send(6, 8, 0, 0, 0)
+        hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+        assert hb is not None and hb.custom_mode == 17
+        c.close()
+    finally:
+        mock.terminate()
+        mock.wait(timeout=10)
