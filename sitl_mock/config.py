@@ -1,0 +1,228 @@
+"""Configuration of the mock vehicles (:class:`MockConfig`) and its loader."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = ["MockConfig", "ConfigError", "load_config"]
+
+
+class ConfigError(ValueError):
+    """A configuration value or file is invalid (message is one clear line)."""
+
+
+@dataclass
+class MockConfig:
+    """Behaviour of every mock vehicle in a fleet.
+
+    All quantities are SI; names carry units.  Defaults reproduce what was
+    measured on ArduCopter SITL / PX4 SIH on this project's machine, except
+    ``ekf_ready_delay_s`` which defaults small for tests (real ArduCopter
+    SITL: about 43 s).
+
+    Parameters
+    ----------
+    velocity_tau_s : float
+        Time constant of the first-order lag from commanded to actual velocity.
+    accel_max_m_s2 : float
+        Horizontal acceleration limit.  With ``velocity_tau_s = 0.6`` a
+        0 -> 5 m/s step reaches 4.9 m/s after 3.9 s (ArduCopter: ~4 s).
+    accel_max_z_m_s2 : float
+        Vertical acceleration limit.
+    speed_max_m_s : float
+        Horizontal speed limit (WPNAV_SPEED / MPC_XY_VEL_MAX).
+    climb_speed_m_s, descent_speed_m_s : float
+        Vertical speed limits up and down (WPNAV_SPEED_UP/DN, MPC_Z_VEL_MAX_UP/DN).
+    land_speed_m_s : float
+        Final descent speed when landing (LAND_SPEED / MPC_LAND_SPEED).
+    land_slow_alt_m : float
+        Below this height the final ``land_speed_m_s`` applies (LAND_ALT_LOW).
+    position_gain_1_s : float
+        Proportional gain of the position loop (m/s per m of error).
+    takeoff_alt_m : float
+        Default takeoff height when a command gives none (PX4 MIS_TAKEOFF_ALT).
+    rtl_alt_m : float
+        Return altitude above home (RTL_ALT).
+    ekf_ready_delay_s : float
+        Seconds after boot until the estimator has a GPS position: before it,
+        arming and position modes are refused and GPS_RAW_INT has no 3-D fix.
+    guided_timeout_s : float
+        ArduPilot GUID_TIMEOUT: velocity/acceleration targets older than this
+        are dropped and the vehicle brakes to a stop.
+    offboard_loss_timeout_s : float
+        PX4 COM_OF_LOSS_T.
+    offboard_loss_action : int
+        PX4 COM_OBL_RC_ACT: 0 position (with no RC: descend and land), 1 altitude,
+        2 manual (both like 0), 3 return, 4 land, 5 hold, 6 terminate, 7 disarm.
+    offboard_min_rate_hz : float
+        Set-point rate that counts as a live offboard stream (PX4: 2 Hz).
+    disarm_delay_s : float
+        Auto-disarm when armed on the ground without taking off (DISARM_DELAY,
+        COM_DISARM_PRFLT).
+    land_disarm_delay_s : float
+        Disarm this long after touchdown (PX4 COM_DISARM_LAND; ArduPilot 0).
+    instance_offset_ned_m : tuple of float
+        Home of instance ``i`` is the fleet home moved by ``i`` times this.
+    gps_noise_m : float
+        Standard deviation of white noise on reported horizontal position.
+    velocity_noise_m_s : float
+        Standard deviation of white noise on reported velocity.
+    wind_ned_m_s : tuple of float
+        Constant wind.
+    wind_tracking_error : float
+        Fraction of the wind the velocity loop leaves uncorrected while airborne.
+    battery_capacity_mah, hover_current_a : float
+        Battery model: linear discharge at the hover current while armed.
+    physics_dt_s : float
+        Largest physics sub-step.
+    telemetry_rates_hz : dict
+        Overrides of default stream rates, by message name (e.g.
+        ``{"GLOBAL_POSITION_INT": 50}``); 0 disables.
+    rx_queue_limit_bytes : int
+        Input bytes buffered per link between steps; excess is dropped and
+        counted (flood protection).
+    peer_timeout_s : float
+        A UDP peer silent for this long (wall clock) stops receiving telemetry.
+    """
+
+    velocity_tau_s: float = 0.6
+    accel_max_m_s2: float = 1.6
+    accel_max_z_m_s2: float = 2.5
+    speed_max_m_s: float = 10.0
+    climb_speed_m_s: float = 2.5
+    descent_speed_m_s: float = 1.5
+    land_speed_m_s: float = 0.5
+    land_slow_alt_m: float = 10.0
+    position_gain_1_s: float = 1.0
+    takeoff_alt_m: float = 2.5
+    rtl_alt_m: float = 15.0
+    ekf_ready_delay_s: float = 2.0
+    guided_timeout_s: float = 3.0
+    offboard_loss_timeout_s: float = 1.0
+    offboard_loss_action: int = 0
+    offboard_min_rate_hz: float = 2.0
+    disarm_delay_s: float = 10.0
+    land_disarm_delay_s: float = 2.0
+    instance_offset_ned_m: tuple = (0.0, 5.0, 0.0)
+    gps_noise_m: float = 0.0
+    velocity_noise_m_s: float = 0.0
+    wind_ned_m_s: tuple = (0.0, 0.0, 0.0)
+    wind_tracking_error: float = 0.1
+    battery_capacity_mah: float = 5000.0
+    hover_current_a: float = 15.0
+    physics_dt_s: float = 0.02
+    telemetry_rates_hz: dict = field(default_factory=dict)
+    rx_queue_limit_bytes: int = 65536
+    peer_timeout_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Check every field; raise :class:`ConfigError` naming the first bad one."""
+        positive = ("velocity_tau_s", "accel_max_m_s2", "accel_max_z_m_s2", "speed_max_m_s",
+                    "climb_speed_m_s", "descent_speed_m_s", "land_speed_m_s", "position_gain_1_s",
+                    "takeoff_alt_m", "guided_timeout_s", "offboard_loss_timeout_s",
+                    "offboard_min_rate_hz", "battery_capacity_mah", "physics_dt_s", "peer_timeout_s")
+        non_negative = ("land_slow_alt_m", "rtl_alt_m", "ekf_ready_delay_s", "disarm_delay_s",
+                        "land_disarm_delay_s", "gps_noise_m", "velocity_noise_m_s",
+                        "wind_tracking_error", "hover_current_a")
+        for name in positive + non_negative:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"{name}: expected a finite number, got {v!r}")
+            if name in positive and v <= 0:
+                raise ConfigError(f"{name}: expected > 0, got {v!r}")
+            if v < 0:
+                raise ConfigError(f"{name}: expected >= 0, got {v!r}")
+            setattr(self, name, float(v))
+        if self.physics_dt_s > 0.1:
+            raise ConfigError(f"physics_dt_s: expected <= 0.1, got {self.physics_dt_s!r}")
+        if isinstance(self.offboard_loss_action, bool) or self.offboard_loss_action not in range(8):
+            raise ConfigError(f"offboard_loss_action: expected an integer 0..7, got {self.offboard_loss_action!r}")
+        for name in ("instance_offset_ned_m", "wind_ned_m_s"):
+            v = getattr(self, name)
+            if (not isinstance(v, (list, tuple)) or len(v) != 3
+                    or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+                raise ConfigError(f"{name}: expected three finite numbers [n, e, d], got {v!r}")
+            setattr(self, name, tuple(float(x) for x in v))
+        if isinstance(self.rx_queue_limit_bytes, bool) or not isinstance(self.rx_queue_limit_bytes, int) \
+                or self.rx_queue_limit_bytes < 280:
+            raise ConfigError(f"rx_queue_limit_bytes: expected an integer >= 280, got {self.rx_queue_limit_bytes!r}")
+        if not isinstance(self.telemetry_rates_hz, dict):
+            raise ConfigError(f"telemetry_rates_hz: expected a mapping of message name to Hz, got {self.telemetry_rates_hz!r}")
+        from .vehicle import TELEMETRY_MESSAGES  # local import: vehicle imports config
+        for k, v in self.telemetry_rates_hz.items():
+            if k not in TELEMETRY_MESSAGES:
+                raise ConfigError(f"telemetry_rates_hz.{k}: unknown message; expected one of {', '.join(sorted(TELEMETRY_MESSAGES))}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or v > 1000:
+                raise ConfigError(f"telemetry_rates_hz.{k}: expected a rate 0..1000 Hz, got {v!r}")
+
+    def replace(self, **changes: Any) -> "MockConfig":
+        """Return a copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)
+
+
+def load_config(path: str | Path) -> MockConfig:
+    """Load a :class:`MockConfig` from a YAML, JSON or TOML file.
+
+    The file holds a mapping of :class:`MockConfig` field names, either at the
+    top level or under a ``sitl_mock`` key.
+
+    Parameters
+    ----------
+    path : str or Path
+        File to read; the suffix selects the format (``.yaml``/``.yml``,
+        ``.json``, ``.toml``).
+
+    Returns
+    -------
+    MockConfig
+
+    Raises
+    ------
+    ConfigError
+        Unreadable file, bad syntax, unknown key or bad value; the message
+        names the file and the key.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read config file ({e.strerror or e})") from None
+    suffix = p.suffix.lower()
+    try:
+        if suffix in (".yaml", ".yml"):
+            import yaml
+            data = yaml.safe_load(text)
+        elif suffix == ".json":
+            data = json.loads(text)
+        elif suffix == ".toml":
+            import tomllib
+            data = tomllib.loads(text)
+        else:
+            raise ConfigError(f"{p}: unknown config format {suffix!r}; expected .yaml, .yml, .json or .toml")
+    except ConfigError:
+        raise
+    except Exception as e:  # parser errors of three libraries
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ConfigError(f"{p}: syntax error: {first}") from None
+    if data is None:
+        data = {}
+    if isinstance(data, dict) and "sitl_mock" in data:
+        data = data["sitl_mock"]
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a mapping of settings at the top level")
+    names = {f.name for f in dataclasses.fields(MockConfig)}
+    for k in data:
+        if k not in names:
+            raise ConfigError(f"{p}: {k}: unknown setting; expected one of {', '.join(sorted(names))}")
+    try:
+        return MockConfig(**data)
+    except ConfigError as e:
+        raise ConfigError(f"{p}: {e}") from None

@@ -1,0 +1,235 @@
+"""A fleet of mock vehicles on one clock, with in-memory links."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from typing import Any, Callable, Sequence
+
+from .clock import VirtualClock, WallClock
+from .config import MockConfig
+from .geo import LocalFrame
+from .vehicle import MockVehicle, make_vehicle
+
+__all__ = ["Fleet", "MemoryLink", "DEFAULT_HOME", "signing_key_from_text"]
+
+#: ArduPilot SITL's default home (CMAC, Canberra): lat, lon, alt AMSL.
+DEFAULT_HOME = (-35.363261, 149.165230, 584.0)
+
+
+def signing_key_from_text(text: str) -> bytes:
+    """Turn a signing secret into the 32-byte MAVLink 2 key.
+
+    Parameters
+    ----------
+    text : str
+        64 hexadecimal digits (the key itself) or any other passphrase, which
+        is hashed with SHA-256 (the MAVProxy ``signing setup`` convention).
+
+    Returns
+    -------
+    bytes
+        32-byte key.
+    """
+    t = text.strip()
+    if not t:
+        raise ValueError("signing key is empty")
+    if len(t) == 64:
+        try:
+            return bytes.fromhex(t)
+        except ValueError:
+            pass
+    return hashlib.sha256(t.encode("utf-8")).digest()
+
+
+class MemoryLink:
+    """In-memory byte transport between one client and one vehicle.
+
+    Bytes written by the client are queued and parsed by the vehicle at the
+    next :meth:`Fleet.step`; bytes the vehicle produces accumulate until
+    :meth:`read`.  The encode/decode path is exactly the one UDP uses.
+    """
+
+    def __init__(self, fleet: "Fleet", index: int) -> None:
+        self._fleet = fleet
+        self.index = index
+        self._inbox: list[bytes] = []
+        self._inbox_bytes = 0
+        self._out = bytearray()
+        self.frames_out = 0
+
+    def write(self, data: bytes) -> None:
+        """Queue client -> vehicle bytes (excess beyond ``rx_queue_limit_bytes`` is dropped and counted)."""
+        if not data:
+            return
+        v = self._fleet.vehicles[self.index]
+        if not v.alive:
+            v.counters["rx_dropped_dead"] += len(data)
+            return
+        room = v.cfg.rx_queue_limit_bytes - self._inbox_bytes
+        if len(data) > room:
+            v.counters["flood_dropped_bytes"] += len(data) - max(room, 0)
+            data = data[:max(room, 0)]
+            if not data:
+                return
+        self._inbox.append(bytes(data))
+        self._inbox_bytes += len(data)
+
+    def read(self) -> bytes:
+        """Return everything the vehicle sent since the last read (``b""`` if nothing)."""
+        out = bytes(self._out)
+        self._out.clear()
+        return out
+
+    def _deliver(self, frames: Sequence[bytes]) -> None:
+        for f in frames:
+            self._out += f
+        self.frames_out += len(frames)
+        if len(self._out) > 8 * 1024 * 1024:  # nobody reads: keep memory bounded
+            del self._out[: len(self._out) - 4 * 1024 * 1024]
+
+    def _pump(self) -> None:
+        if not self._inbox:
+            return
+        v = self._fleet.vehicles[self.index]
+        inbox, self._inbox, self._inbox_bytes = self._inbox, [], 0
+        for chunk in inbox:
+            v.feed(chunk, ("mem", id(self)))
+
+
+class Fleet:
+    """N mock vehicles sharing one clock.
+
+    Parameters
+    ----------
+    count : int
+        Number of vehicles; vehicle ``i`` has system id ``i + 1``, component 1.
+    personality : {"ardupilot", "px4"}
+        Autopilot personality of every vehicle.
+    clock : VirtualClock or WallClock, optional
+        Time source (default: a new :class:`VirtualClock` at 0).
+    home : tuple of float, optional
+        ``(lat_deg, lon_deg, alt_m)`` of vehicle 0's home; vehicle ``i``'s home
+        is moved by ``i * config.instance_offset_ned_m``.  Each vehicle's
+        LOCAL_POSITION_NED origin is its own home.
+    config : MockConfig, optional
+        Behaviour (each vehicle gets its own copy, changed by PARAM_SET).
+    seed : int
+        Seed of the noise generators (vehicle ``i`` uses a stream derived from
+        ``seed`` and ``i``).
+    signing_key : bytes, optional
+        32-byte MAVLink 2 signing key for every vehicle.
+    """
+
+    def __init__(self, count: int = 1, personality: str = "ardupilot", clock: Any = None,
+                 home: tuple[float, float, float] = DEFAULT_HOME, config: MockConfig | None = None,
+                 seed: int = 0, signing_key: bytes | None = None) -> None:
+        if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 250:
+            raise ValueError(f"count: expected an integer 1..250, got {count!r}")
+        if personality not in ("ardupilot", "px4"):
+            raise ValueError(f"personality: expected 'ardupilot' or 'px4', got {personality!r}")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("signing_key: expected 32 bytes")
+        lat, lon, alt = (float(x) for x in home)
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            raise ValueError(f"home: latitude/longitude out of range: {home!r}")
+        self.count = count
+        self.personality = personality
+        self.clock = clock if clock is not None else VirtualClock()
+        self.config = config if config is not None else MockConfig()
+        self.seed = int(seed)
+        base = LocalFrame(lat, lon, alt)
+        on, oe, od = self.config.instance_offset_ned_m
+        t0 = self.clock.now()
+        self.vehicles: list[MockVehicle] = [
+            make_vehicle(personality, index=i, sysid=i + 1, home=base.offset(on * i, oe * i, od * i),
+                         config=self.config, clock=self.clock, seed=self.seed, signing_key=signing_key, t_s=t0)
+            for i in range(count)
+        ]
+        self._links: dict[int, MemoryLink] = {}
+        self._sinks: list[list[Callable[[Sequence[bytes]], None]]] = [[] for _ in range(count)]
+
+    # -------------------------------------------------------------- links
+    def memory_link(self, i: int) -> MemoryLink:
+        """Return the in-memory link to vehicle ``i`` (created on first use, then the same object)."""
+        self._check(i)
+        link = self._links.get(i)
+        if link is None:
+            link = MemoryLink(self, i)
+            self._links[i] = link
+            self._sinks[i].append(link._deliver)
+        return link
+
+    def add_sink(self, i: int, sink: Callable[[Sequence[bytes]], None]) -> None:
+        """Register a callable that receives every list of frames vehicle ``i`` sends (used by servers)."""
+        self._check(i)
+        self._sinks[i].append(sink)
+
+    def remove_sink(self, i: int, sink: Callable[[Sequence[bytes]], None]) -> None:
+        """Unregister a sink added with :meth:`add_sink`."""
+        if sink in self._sinks[i]:
+            self._sinks[i].remove(sink)
+
+    def _check(self, i: int) -> None:
+        if not 0 <= i < self.count:
+            raise IndexError(f"vehicle index {i} out of range 0..{self.count - 1}")
+
+    # -------------------------------------------------------------- time
+    def step(self, dt_s: float) -> float:
+        """Advance the virtual clock by ``dt_s`` and run every vehicle up to it.
+
+        Queued input bytes are processed first, then physics, timeouts and
+        telemetry run in sub-steps of at most ``config.physics_dt_s``; the
+        produced frames are delivered to the links.
+
+        Parameters
+        ----------
+        dt_s : float
+            Seconds of simulated time (>= 0).
+
+        Returns
+        -------
+        float
+            The clock time after the step.
+        """
+        if not hasattr(self.clock, "advance"):
+            raise TypeError("Fleet.step() needs a VirtualClock; with a WallClock call update()")
+        self._pump()
+        self.clock.advance(dt_s)
+        return self.update()
+
+    def update(self) -> float:
+        """Run every vehicle up to ``clock.now()`` (any clock); return that time."""
+        self._pump()
+        now = self.clock.now()
+        for v in self.vehicles:
+            v.advance_to(now)
+        self.flush()
+        return now
+
+    def _pump(self) -> None:
+        for link in self._links.values():
+            link._pump()
+
+    def flush(self) -> None:
+        """Deliver frames produced so far (e.g. replies generated while feeding) to all sinks."""
+        for i, v in enumerate(self.vehicles):
+            if v.outbox:
+                frames = v.take_output()
+                for sink in self._sinks[i]:
+                    sink(frames)
+
+    # -------------------------------------------------------------- failures
+    def kill(self, i: int) -> None:
+        """Failure injection: vehicle ``i`` stops sending and receiving (state frozen)."""
+        self._check(i)
+        v = self.vehicles[i]
+        v.alive = False
+        v.outbox.clear()
+
+    def restart(self, i: int) -> None:
+        """Reboot vehicle ``i``: same sysid, new boot (time_boot_ms from 0), on the ground, disarmed."""
+        self._check(i)
+        v = self.vehicles[i]
+        v.alive = True
+        v.boot(self.clock.now())

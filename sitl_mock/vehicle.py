@@ -1,0 +1,1639 @@
+"""One mock vehicle: point-mass physics, autopilot logic and the MAVLink endpoint.
+
+A vehicle never touches a socket.  Transports feed it bytes with
+:meth:`MockVehicle.feed` and collect the encoded frames it produces from
+:attr:`MockVehicle.outbox`; time only moves when :meth:`MockVehicle.advance_to`
+is called.  The same pymavlink encoder/decoder is used whatever the
+transport (memory link, UDP or TCP).
+
+Two personalities share the physics and the protocol services:
+:class:`ArduPilotVehicle` (ArduCopter conventions) and :class:`PX4Vehicle`
+(PX4 multicopter conventions).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import random
+import struct
+from typing import Any, Callable
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from .geo import LocalFrame
+
+__all__ = ["MockVehicle", "ArduPilotVehicle", "PX4Vehicle", "TELEMETRY_MESSAGES", "make_vehicle"]
+
+M = mavlink
+G_M_S2 = 9.80665
+
+#: Telemetry messages the mock can stream, by name -> message id.
+TELEMETRY_MESSAGES = {
+    "HEARTBEAT": M.MAVLINK_MSG_ID_HEARTBEAT,
+    "SYS_STATUS": M.MAVLINK_MSG_ID_SYS_STATUS,
+    "SYSTEM_TIME": M.MAVLINK_MSG_ID_SYSTEM_TIME,
+    "GPS_RAW_INT": M.MAVLINK_MSG_ID_GPS_RAW_INT,
+    "ATTITUDE": M.MAVLINK_MSG_ID_ATTITUDE,
+    "LOCAL_POSITION_NED": M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    "GLOBAL_POSITION_INT": M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    "VFR_HUD": M.MAVLINK_MSG_ID_VFR_HUD,
+    "BATTERY_STATUS": M.MAVLINK_MSG_ID_BATTERY_STATUS,
+    "HOME_POSITION": M.MAVLINK_MSG_ID_HOME_POSITION,
+    "EXTENDED_SYS_STATE": M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    "EKF_STATUS_REPORT": M.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+}
+_NAME_BY_ID = {v: k for k, v in TELEMETRY_MESSAGES.items()}
+
+# ArduPilot REQUEST_DATA_STREAM groups (GCS_Common stream tables, reduced to what the mock has).
+_AP_STREAMS = {
+    M.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT"),
+    M.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
+    M.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
+    M.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
+    M.MAV_DATA_STREAM_EXTRA3: ("SYSTEM_TIME", "BATTERY_STATUS", "EKF_STATUS_REPORT", "EXTENDED_SYS_STATE"),
+    M.MAV_DATA_STREAM_RAW_SENSORS: (),
+    M.MAV_DATA_STREAM_RC_CHANNELS: (),
+    M.MAV_DATA_STREAM_RAW_CONTROLLER: (),
+}
+
+_FORCE_MAGIC = 21196
+_EPS_S = 1e-6
+
+# SET_POSITION_TARGET type_mask bits
+_POS_IGNORE = 0x007
+_VEL_IGNORE = 0x038
+_ACC_IGNORE = 0x1C0
+_YAW_IGNORE = 0x400
+_YAW_RATE_IGNORE = 0x800
+
+_SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+            | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+            | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_SENSOR_BATTERY)
+_NOT_READY_BAD = M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_PREARM_CHECK
+
+
+def _f32_from_i32(v: int) -> float:
+    return struct.unpack("<f", struct.pack("<i", int(v)))[0]
+
+
+def _i32_from_f32(v: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", v))[0]
+
+
+def _clamp(v: float, lo: float, hi: float) -> float:
+    return lo if v < lo else hi if v > hi else v
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclasses.dataclass
+class _Param:
+    name: str
+    ptype: int
+    get: Callable[[], float]
+    set: Callable[[float], None]
+    lo: float = -math.inf
+    hi: float = math.inf
+
+
+class MockVehicle:
+    """Base class: physics, telemetry scheduling, protocol services.
+
+    Parameters
+    ----------
+    index : int
+        Instance number in the fleet (0-based).
+    sysid : int
+        MAVLink system id (component id is always 1).
+    home : LocalFrame
+        Home and local origin of this vehicle.
+    config : MockConfig
+        Behaviour; the vehicle keeps its own copy (parameters change it).
+    clock : VirtualClock or WallClock
+        Source of time, read only for ``unix_epoch_s`` (time is passed to
+        :meth:`advance_to`).
+    seed : int
+        Seed of this vehicle's noise generator.
+    signing_key : bytes or None
+        32-byte MAVLink 2 signing secret; when given, unsigned or wrongly
+        signed input is rejected and counted, and output is signed.
+    """
+
+    personality = "base"
+    autopilot_type = M.MAV_AUTOPILOT_GENERIC
+
+    def __init__(self, index: int, sysid: int, home: LocalFrame, config: Any, clock: Any,
+                 seed: int = 0, signing_key: bytes | None = None, t_s: float = 0.0) -> None:
+        self.index = int(index)
+        self.sysid = int(sysid)
+        self.compid = 1
+        self.home = home
+        self.cfg = dataclasses.replace(config)
+        self.clock = clock
+        self.seed = int(seed)
+        self.signing_key = signing_key
+        self.alive = True
+        self.outbox: list[bytes] = []
+        self.counters: dict[str, int] = collections.defaultdict(int)
+        self._parsers: "collections.OrderedDict[Any, mavlink.MAVLink]" = collections.OrderedDict()
+        self._params: dict[str, _Param] = {}
+        self._param_order: list[str] = []
+        self._define_params()
+        self.boot(t_s)
+
+    # ------------------------------------------------------------------ state
+    def boot(self, t_s: float) -> None:
+        """(Re)start the autopilot at time ``t_s``: new boot, state reset, same sysid."""
+        self.t_s = float(t_s)
+        self.t_boot_s = float(t_s)
+        self.ready_seen = False
+        self.mav = mavlink.MAVLink(None, self.sysid, self.compid)
+        self.mav.robust_parsing = True
+        if self.signing_key is not None:
+            self.mav.signing.secret_key = self.signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = 0
+            self.mav.signing.timestamp = self._signing_timestamp()
+        self._parsers.clear()
+        self.rng = random.Random(self.seed * 1000003 + self.index)
+        self.pn = self.pe = self.pd = 0.0
+        self.vn = self.ve = self.vd = 0.0
+        self.an = self.ae = self.ad = 0.0
+        self.yaw_rad = 0.0
+        self.yaw_target_rad: float | None = None
+        self.yaw_rate_rad_s = 0.0
+        self.armed = False
+        self.landed = True
+        self.has_flown = False
+        self._landed_since_s = self.t_s
+        self._armed_at_s = self.t_s
+        self.consumed_mah = 0.0
+        self.mode = self.initial_mode()
+        self._ctl: tuple = ("idle",)
+        self._last_setpoint_s = -math.inf
+        self._setpoint_times: collections.deque = collections.deque(maxlen=4)
+        self._missions: dict[int, list] = {0: [], 1: [], 2: []}
+        self._upload: dict | None = None
+        self._ready_announced = False
+        self._failsafe = False
+        self._pending_reboot_s: float | None = None
+        self._stream_interval_s: dict[int, float] = {}
+        self._next_due_s: dict[int, float] = {}
+        self._generators: dict[int, Callable[[], Any]] = {
+            TELEMETRY_MESSAGES["HEARTBEAT"]: self._msg_heartbeat,
+            TELEMETRY_MESSAGES["SYS_STATUS"]: self._msg_sys_status,
+            TELEMETRY_MESSAGES["SYSTEM_TIME"]: self._msg_system_time,
+            TELEMETRY_MESSAGES["GPS_RAW_INT"]: self._msg_gps_raw_int,
+            TELEMETRY_MESSAGES["ATTITUDE"]: self._msg_attitude,
+            TELEMETRY_MESSAGES["LOCAL_POSITION_NED"]: self._msg_local_position_ned,
+            TELEMETRY_MESSAGES["GLOBAL_POSITION_INT"]: self._msg_global_position_int,
+            TELEMETRY_MESSAGES["VFR_HUD"]: self._msg_vfr_hud,
+            TELEMETRY_MESSAGES["BATTERY_STATUS"]: self._msg_battery_status,
+            TELEMETRY_MESSAGES["HOME_POSITION"]: self._msg_home_position,
+            TELEMETRY_MESSAGES["EXTENDED_SYS_STATE"]: self._msg_extended_sys_state,
+            TELEMETRY_MESSAGES["EKF_STATUS_REPORT"]: self._msg_ekf_status_report,
+            M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
+        }
+        rates = dict(self.default_rates_hz())
+        rates["HEARTBEAT"] = 1.0
+        rates.update(self.cfg.telemetry_rates_hz)
+        for name, hz in rates.items():
+            self._set_interval(TELEMETRY_MESSAGES[name], 1.0 / hz if hz > 0 else 0.0)
+        self.counters["boots"] += 1
+
+    # -------------------------------------------------------- introspection
+    @property
+    def position_ned_m(self) -> tuple[float, float, float]:
+        """Position in this vehicle's own local NED frame (origin = its home), metres."""
+        return (self.pn, self.pe, self.pd)
+
+    @property
+    def velocity_ned_m_s(self) -> tuple[float, float, float]:
+        """Velocity over ground, NED, m/s."""
+        return (self.vn, self.ve, self.vd)
+
+    @property
+    def lat_deg(self) -> float:
+        """Latitude of the true position, degrees."""
+        return self.home.to_geodetic(self.pn, self.pe, self.pd)[0]
+
+    @property
+    def lon_deg(self) -> float:
+        """Longitude of the true position, degrees."""
+        return self.home.to_geodetic(self.pn, self.pe, self.pd)[1]
+
+    @property
+    def alt_m(self) -> float:
+        """Altitude (AMSL) of the true position, metres."""
+        return self.home.to_geodetic(self.pn, self.pe, self.pd)[2]
+
+    @property
+    def ready(self) -> bool:
+        """True once the estimator has a GPS position (``ekf_ready_delay_s`` after boot)."""
+        return self.t_s - self.t_boot_s >= self.cfg.ekf_ready_delay_s - _EPS_S
+
+    @property
+    def time_boot_ms(self) -> int:
+        """Milliseconds since (re)boot, simulated time."""
+        return int((self.t_s - self.t_boot_s) * 1000.0) & 0xFFFFFFFF
+
+    def message_rates_hz(self) -> dict[str, float]:
+        """Current stream rates by message name (0 = off)."""
+        return {_NAME_BY_ID[k]: (1.0 / v if v > 0 else 0.0) for k, v in self._stream_interval_s.items()
+                if k in _NAME_BY_ID}
+
+    def get_param(self, name: str) -> float:
+        """Return the current value of parameter ``name``."""
+        return self._params[name].get()
+
+    # -------------------------------------------------------------- personality hooks
+    def initial_mode(self) -> str:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def default_rates_hz(self) -> dict[str, float]:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _define_params(self) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- params
+    def _add_param(self, name: str, ptype: int, get: Callable[[], float], set_: Callable[[float], None],
+                   lo: float = -math.inf, hi: float = math.inf) -> None:
+        self._params[name] = _Param(name, ptype, get, set_, lo, hi)
+        self._param_order.append(name)
+
+    def _cfg_param(self, name: str, attr: str, scale: float = 1.0, ptype: int = M.MAV_PARAM_TYPE_REAL32,
+                   lo: float = 0.0, hi: float = math.inf) -> None:
+        def get() -> float:
+            return getattr(self.cfg, attr) / scale
+
+        def set_(v: float) -> None:
+            setattr(self.cfg, attr, float(v) * scale)
+
+        self._add_param(name, ptype, get, set_, lo, hi)
+
+    def _encode_param_value(self, p: _Param) -> float:
+        v = p.get()
+        if p.ptype == M.MAV_PARAM_TYPE_REAL32:
+            return float(v)
+        return float(int(round(v)))
+
+    def _decode_param_value(self, p: _Param, raw: float) -> float:
+        if p.ptype == M.MAV_PARAM_TYPE_REAL32:
+            return float(raw)
+        return float(int(round(raw)))
+
+    # ------------------------------------------------------------------- I/O
+    def _signing_timestamp(self) -> int:
+        # 10 us units since 2015-01-01, from the injected clock
+        return max(0, int((self.clock.unix_epoch_s + self.t_s - 1420070400.0) * 1e5))
+
+    def _parser(self, channel: Any) -> mavlink.MAVLink:
+        p = self._parsers.get(channel)
+        if p is None:
+            p = mavlink.MAVLink(None, 255, 0)
+            p.robust_parsing = True
+            if self.signing_key is not None:
+                p.signing.secret_key = self.signing_key
+                p.signing.timestamp = self._signing_timestamp()
+                p.signing.allow_unsigned_callback = _allow_unsigned
+            self._parsers[channel] = p
+            while len(self._parsers) > 64:
+                self._parsers.popitem(last=False)
+        return p
+
+    def feed(self, data: bytes, channel: Any = "mem") -> None:
+        """Parse bytes received from a client and act on every complete message.
+
+        Parameters
+        ----------
+        data : bytes
+            Raw bytes (any framing; garbage is counted and dropped).
+        channel : hashable
+            Identifies the byte stream (one parser per peer / connection).
+        """
+        if not self.alive or not data:
+            return
+        self.counters["rx_bytes"] += len(data)
+        parser = self._parser(channel)
+        try:
+            msgs = parser.parse_buffer(data)
+        except Exception:  # pymavlink should not raise in robust mode; never let it crash us
+            self.counters["parse_errors"] += 1
+            parser.buf = bytearray()
+            parser.buf_index = 0
+            return
+        if not msgs:
+            return
+        for m in msgs:
+            self._dispatch(m)
+
+    def _dispatch(self, m: Any) -> None:
+        mtype = m.get_type()
+        if mtype == "BAD_DATA":
+            reason = getattr(m, "reason", "") or ""
+            self.counters["bad_data"] += 1
+            if "signature" in reason:
+                raw = bytes(getattr(m, "data", b"") or b"")
+                if len(raw) > 2 and raw[0] == 0xFD and raw[2] & 0x01:
+                    self.counters["bad_signature"] += 1
+                else:
+                    self.counters["unsigned_rejected"] += 1
+            elif "CRC" in reason:
+                self.counters["bad_crc"] += 1
+            elif "unknown MAVLink message ID" in reason or "msgId" in reason and "unknown" in reason:
+                self.counters["unknown_msgid"] += 1
+            return
+        if mtype.startswith("UNKNOWN_"):
+            self.counters["unknown_msgid"] += 1
+            return
+        self.counters["rx_msgs"] += 1
+        ts = getattr(m, "target_system", None)
+        if ts is not None and ts not in (0, self.sysid):
+            self.counters["other_sysid"] += 1
+            return
+        tc = getattr(m, "target_component", None)
+        if tc is not None and tc not in (0, self.compid) and mtype not in ("TIMESYNC",):
+            self.counters["other_component"] += 1
+            return
+        handler = self._handlers.get(mtype)
+        if handler is None:
+            self.counters["ignored_msgs"] += 1
+            return
+        try:
+            handler(self, m)
+        except Exception:  # a malformed field must not kill the vehicle
+            self.counters["handler_errors"] += 1
+
+    def send(self, msg: Any) -> None:
+        """Encode one message with this vehicle's MAVLink 2 encoder and queue it."""
+        if not self.alive:
+            return
+        mav = self.mav
+        buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) & 0xFF
+        self.outbox.append(buf)
+        self.counters["tx_msgs"] += 1
+
+    def take_output(self) -> list[bytes]:
+        """Return and clear the frames produced since the last call."""
+        out = self.outbox
+        self.outbox = []
+        return out
+
+    def statustext(self, severity: int, text: str) -> None:
+        """Send a STATUSTEXT (truncated to 50 characters)."""
+        self.send(self.mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
+
+    # -------------------------------------------------------------- streams
+    def _set_interval(self, msgid: int, interval_s: float) -> None:
+        if interval_s > 0:
+            self._stream_interval_s[msgid] = interval_s
+            self._next_due_s[msgid] = self.t_s
+        else:
+            self._stream_interval_s[msgid] = 0.0
+            self._next_due_s.pop(msgid, None)
+        self._active = [(k, v, self._generators[k]) for k, v in self._stream_interval_s.items() if v > 0]
+
+    def _run_streams(self) -> None:
+        t = self.t_s + _EPS_S
+        due = self._next_due_s
+        for msgid, interval, gen in self._active:
+            d = due[msgid]
+            if t >= d:
+                msg = gen()
+                if msg is not None:
+                    self.send(msg)
+                d += interval
+                if d < t:
+                    d = self.t_s + interval
+                due[msgid] = d
+
+    # -------------------------------------------------------------- time
+    def advance_to(self, t_s: float) -> None:
+        """Run physics, timers and telemetry up to time ``t_s`` in sub-steps of at most ``physics_dt_s``."""
+        if not self.alive:
+            self.t_s = max(self.t_s, t_s)
+            return
+        max_dt = self.cfg.physics_dt_s
+        while self.t_s < t_s - 1e-9:
+            dt = t_s - self.t_s
+            if dt > max_dt:
+                dt = max_dt
+            self.t_s += dt
+            self._physics(dt)
+            self._logic()
+            if not self.alive:
+                return
+            self._run_streams()
+
+    def _physics(self, dt: float) -> None:
+        cfg = self.cfg
+        cn, ce, cd = self._commanded_velocity()
+        if not self.armed:
+            if self.pd < 0.0:  # unpowered in the air: fall
+                self.vn *= 0.99
+                self.ve *= 0.99
+                self.vd += G_M_S2 * dt
+            else:
+                self.vn = self.ve = self.vd = 0.0
+        else:
+            # horizontal: speed limit, first-order lag, acceleration limit
+            sh = math.hypot(cn, ce)
+            if sh > cfg.speed_max_m_s:
+                k = cfg.speed_max_m_s / sh
+                cn *= k
+                ce *= k
+            cd = _clamp(cd, -cfg.climb_speed_m_s, cfg.descent_speed_m_s)
+            alpha = 1.0 - math.exp(-dt / cfg.velocity_tau_s)
+            dvn = (cn - self.vn) * alpha
+            dve = (ce - self.ve) * alpha
+            dvd = (cd - self.vd) * alpha
+            lim = cfg.accel_max_m_s2 * dt
+            h = math.hypot(dvn, dve)
+            if h > lim:
+                k = lim / h
+                dvn *= k
+                dve *= k
+            limz = cfg.accel_max_z_m_s2 * dt
+            dvd = _clamp(dvd, -limz, limz)
+            self.an, self.ae, self.ad = dvn / dt, dve / dt, dvd / dt
+            self.vn += dvn
+            self.ve += dve
+            self.vd += dvd
+            if self.landed and cd >= -0.1:
+                self.vn = self.ve = self.vd = 0.0
+                self.an = self.ae = self.ad = 0.0
+        wn = we = wd = 0.0
+        if not self.landed and cfg.wind_tracking_error > 0.0:
+            w = cfg.wind_ned_m_s
+            k = cfg.wind_tracking_error
+            wn, we, wd = w[0] * k, w[1] * k, w[2] * k
+        self.pn += (self.vn + wn) * dt
+        self.pe += (self.ve + we) * dt
+        self.pd += (self.vd + wd) * dt
+        climbing = self.armed and cd < -0.1
+        if self.pd >= 0.0:
+            self.pd = 0.0
+            if self.vd > 0.0:
+                self.vd = 0.0
+            if not self.landed and not climbing:
+                self.landed = True
+                self._landed_since_s = self.t_s
+                self.vn = self.ve = self.vd = 0.0
+        elif self.landed and self.pd < -0.05:
+            self.landed = False
+            self.has_flown = True
+        # yaw
+        if self.yaw_target_rad is not None:
+            err = _wrap_pi(self.yaw_target_rad - self.yaw_rad)
+            step = math.radians(90.0) * dt
+            self.yaw_rad = _wrap_pi(self.yaw_rad + _clamp(err, -step, step))
+        elif self.yaw_rate_rad_s:
+            self.yaw_rad = _wrap_pi(self.yaw_rad + self.yaw_rate_rad_s * dt)
+        if self.armed:
+            self.consumed_mah += cfg.hover_current_a * dt / 3.6
+
+    def _hold_velocity(self, n: float, e: float, d: float) -> tuple[float, float, float]:
+        k = self.cfg.position_gain_1_s
+        return ((n - self.pn) * k, (e - self.pe) * k, (d - self.pd) * k)
+
+    def _commanded_velocity(self) -> tuple[float, float, float]:
+        """Velocity set-point of the current controller state ``self._ctl``."""
+        c = self._ctl
+        kind = c[0]
+        if kind == "vel":
+            _, vn, ve, vd, an, ae, ad, t0 = c
+            if an or ae or ad:
+                dt = self.t_s - t0
+                return (vn + an * dt, ve + ae * dt, vd + ad * dt)
+            return (vn, ve, vd)
+        if kind == "hold":
+            return self._hold_velocity(c[1], c[2], c[3])
+        if kind == "posvel":
+            _, n, e, d, vn, ve, vd, t0 = c
+            dt = self.t_s - t0
+            hn, he, hd = self._hold_velocity(n + vn * dt, e + ve * dt, d + vd * dt)
+            return (vn + hn, ve + he, vd + hd)
+        if kind == "takeoff":
+            hn, he, hd = self._hold_velocity(c[1], c[2], c[3])
+            return (hn, he, min(hd, -0.3) if self.pd > c[3] + 0.3 else hd)
+        if kind == "land":
+            hn, he, _ = self._hold_velocity(c[1], c[2], 0.0)
+            height = -self.pd
+            vdown = self.cfg.descent_speed_m_s if height > self.cfg.land_slow_alt_m else self.cfg.land_speed_m_s
+            return (hn, he, vdown)
+        if kind == "rtl":
+            _, phase, alt_d = c
+            if phase == "climb":
+                return (0.0, 0.0, (alt_d - self.pd) * self.cfg.position_gain_1_s - 0.3)
+            if phase == "return":
+                return self._hold_velocity(0.0, 0.0, alt_d)
+        if kind == "brake":
+            return (0.0, 0.0, 0.0)
+        return (0.0, 0.0, 0.0)
+
+    def _logic(self) -> None:
+        """Per-step state machines common to both personalities."""
+        if not self.ready_seen and self.ready:
+            self.ready_seen = True
+            self.on_ready()
+        c = self._ctl
+        kind = c[0]
+        if kind == "takeoff" and self.pd <= c[3] + 0.1:
+            self.on_takeoff_complete()
+        elif kind == "rtl":
+            _, phase, alt_d = c
+            if phase == "climb" and self.pd <= alt_d + 0.2:
+                self._ctl = ("rtl", "return", alt_d)
+            elif phase == "return" and math.hypot(self.pn, self.pe) < 0.5:
+                self._ctl = ("land", 0.0, 0.0)
+        elif kind == "brake" and self.armed and math.hypot(self.vn, self.ve) < 0.05:
+            self._ctl = ("hold", self.pn, self.pe, self.pd)
+        # auto-disarm on the ground
+        if self.armed and self.landed:
+            if self.has_flown and kind == "land":
+                if self.t_s - self._landed_since_s >= self.cfg.land_disarm_delay_s - _EPS_S:
+                    self.disarm("landed")
+            elif self.t_s - max(self._landed_since_s, self._armed_at_s) >= self.cfg.disarm_delay_s - _EPS_S:
+                self.disarm("auto disarm")
+        if self._pending_reboot_s is not None and self.t_s >= self._pending_reboot_s:
+            self._pending_reboot_s = None
+            self.boot(self.t_s)
+
+    ready_seen = False
+
+    def on_ready(self) -> None:
+        """Called once when the estimator becomes ready."""
+
+    def on_takeoff_complete(self) -> None:
+        """Called when a takeoff climb reaches its altitude."""
+        c = self._ctl
+        self._ctl = ("hold", c[1], c[2], c[3])
+
+    def arm(self) -> None:
+        """Arm the motors (no checks)."""
+        self.armed = True
+        self._armed_at_s = self.t_s
+        self._landed_since_s = self.t_s
+        self.has_flown = not self.landed
+
+    def disarm(self, reason: str = "") -> None:
+        """Disarm the motors."""
+        self.armed = False
+        self._ctl = ("idle",)
+        self.has_flown = False
+
+    # ------------------------------------------------------------ messages
+    def _noisy_position(self) -> tuple[float, float, float]:
+        s = self.cfg.gps_noise_m
+        if s > 0.0:
+            g = self.rng.gauss
+            return (self.pn + g(0.0, s), self.pe + g(0.0, s), self.pd + g(0.0, s * 1.5))
+        return (self.pn, self.pe, self.pd)
+
+    def _noisy_velocity(self) -> tuple[float, float, float]:
+        s = self.cfg.velocity_noise_m_s
+        if s > 0.0:
+            g = self.rng.gauss
+            return (self.vn + g(0.0, s), self.ve + g(0.0, s), self.vd + g(0.0, s))
+        return (self.vn, self.ve, self.vd)
+
+    def system_status(self) -> int:
+        """MAV_STATE of the vehicle."""
+        if self._failsafe and self.armed:
+            return M.MAV_STATE_CRITICAL
+        if not self.ready_seen:
+            return M.MAV_STATE_UNINIT if self.personality == "ardupilot" else M.MAV_STATE_STANDBY
+        return M.MAV_STATE_ACTIVE if self.armed and not self.landed else M.MAV_STATE_STANDBY
+
+    def _msg_heartbeat(self) -> Any:
+        base_mode, custom_mode = self.heartbeat_modes()
+        if self.armed:
+            base_mode |= M.MAV_MODE_FLAG_SAFETY_ARMED
+        return self.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, self.autopilot_type, base_mode,
+                                         custom_mode, self.system_status(), 3)
+
+    def heartbeat_modes(self) -> tuple[int, int]:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _battery(self) -> tuple[int, int, int]:
+        remaining = max(0.0, 1.0 - self.consumed_mah / self.cfg.battery_capacity_mah)
+        voltage_mv = int(12600 - 2100 * (1.0 - remaining)) - (300 if self.armed else 0)
+        current_ca = int(self.cfg.hover_current_a * 100) if self.armed else 50
+        return voltage_mv, current_ca, int(round(remaining * 100))
+
+    def _msg_sys_status(self) -> Any:
+        health = _SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK
+        if not self.ready:
+            health &= ~_NOT_READY_BAD
+        v, c, r = self._battery()
+        return self.mav.sys_status_encode(_SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK,
+                                          _SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK, health,
+                                          200, v, c, r, 0, 0, 0, 0, 0, 0)
+
+    def _msg_system_time(self) -> Any:
+        return self.mav.system_time_encode(int((self.clock.unix_epoch_s + self.t_s) * 1e6), self.time_boot_ms)
+
+    def _msg_gps_raw_int(self) -> Any:
+        t_us = int((self.t_s - self.t_boot_s) * 1e6)
+        if not self.ready:
+            return self.mav.gps_raw_int_encode(t_us, M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 9999, 9999, 0, 65535, 0)
+        n, e, d = self._noisy_position()
+        lat, lon, alt = self.home.to_geodetic(n, e, d)
+        vn, ve, _ = self._noisy_velocity()
+        gs = math.hypot(vn, ve)
+        cog = int(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) if gs > 0.2 else 65535
+        return self.mav.gps_raw_int_encode(t_us, M.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                           int(round(alt * 1000)), 70, 110, int(gs * 100), cog, 12)
+
+    def _msg_attitude(self) -> Any:
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        a_fwd = self.an * c + self.ae * s
+        a_right = -self.an * s + self.ae * c
+        return self.mav.attitude_encode(self.time_boot_ms, math.atan2(a_right, G_M_S2), -math.atan2(a_fwd, G_M_S2),
+                                        self.yaw_rad, 0.0, 0.0, self.yaw_rate_rad_s)
+
+    def _msg_local_position_ned(self) -> Any:
+        if not self.ready:
+            return None
+        n, e, d = self._noisy_position()
+        vn, ve, vd = self._noisy_velocity()
+        return self.mav.local_position_ned_encode(self.time_boot_ms, n, e, d, vn, ve, vd)
+
+    def _msg_global_position_int(self) -> Any:
+        hdg = int(math.degrees(self.yaw_rad) % 360.0 * 100)
+        if not self.ready:
+            return self.global_position_not_ready(hdg)
+        n, e, d = self._noisy_position()
+        lat, lon, alt = self.home.to_geodetic(n, e, d)
+        vn, ve, vd = self._noisy_velocity()
+        return self.mav.global_position_int_encode(self.time_boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                                   int(round(alt * 1000)), int(round((self.home.alt_m - alt) * -1000)),
+                                                   int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)), hdg)
+
+    def global_position_not_ready(self, hdg: int) -> Any:
+        """GLOBAL_POSITION_INT before the estimator has a position (None = not sent)."""
+        return None
+
+    def _msg_vfr_hud(self) -> Any:
+        gs = math.hypot(self.vn, self.ve)
+        throttle = 0 if not self.armed else (15 if self.landed else 50)
+        return self.mav.vfr_hud_encode(gs, gs, int(math.degrees(self.yaw_rad) % 360.0), throttle,
+                                       self.home.alt_m - self.pd, -self.vd)
+
+    def _msg_battery_status(self) -> Any:
+        v, c, r = self._battery()
+        cells = [v] + [65535] * 9
+        return self.mav.battery_status_encode(0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, cells,
+                                              c, int(self.consumed_mah), -1, r)
+
+    def _msg_home_position(self) -> Any:
+        if not self.ready:
+            return None
+        h = self.home
+        return self.mav.home_position_encode(int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)),
+                                             int(round(h.alt_m * 1000)), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+                                             0.0, 0.0, 0.0, int((self.t_s - self.t_boot_s) * 1e6))
+
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE for EXTENDED_SYS_STATE."""
+        if self.landed:
+            return M.MAV_LANDED_STATE_ON_GROUND
+        kind = self._ctl[0]
+        if kind == "takeoff":
+            return M.MAV_LANDED_STATE_TAKEOFF
+        if kind == "land":
+            return M.MAV_LANDED_STATE_LANDING
+        return M.MAV_LANDED_STATE_IN_AIR
+
+    def _msg_extended_sys_state(self) -> Any:
+        return self.mav.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, self.landed_state())
+
+    def _msg_ekf_status_report(self) -> Any:
+        if self.ready:
+            flags = (M.EKF_ATTITUDE | M.EKF_VELOCITY_HORIZ | M.EKF_VELOCITY_VERT | M.EKF_POS_HORIZ_REL
+                     | M.EKF_POS_HORIZ_ABS | M.EKF_POS_VERT_ABS | M.EKF_PRED_POS_HORIZ_REL | M.EKF_PRED_POS_HORIZ_ABS)
+            return self.mav.ekf_status_report_encode(flags, 0.02, 0.02, 0.02, 0.01, 0.0)
+        flags = M.EKF_ATTITUDE | M.EKF_VELOCITY_VERT | M.EKF_POS_VERT_ABS | M.EKF_CONST_POS_MODE
+        return self.mav.ekf_status_report_encode(flags, 0.5, 1.0, 0.1, 0.05, 0.0)
+
+    def _msg_autopilot_version(self) -> Any:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    # ------------------------------------------------------------ handlers
+    def _ack(self, m: Any, command: int, result: int) -> None:
+        self.send(self.mav.command_ack_encode(command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+
+    def _h_command_long(self, m: Any) -> None:
+        params = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
+        self._command(m, m.command, params, None)
+
+    def _h_command_int(self, m: Any) -> None:
+        params = (m.param1, m.param2, m.param3, m.param4, m.x, m.y, m.z)
+        self._command(m, m.command, params, m.frame)
+
+    def _command(self, m: Any, command: int, p: tuple, frame: int | None) -> None:
+        self.counters["commands"] += 1
+        handler = self._commands.get(command)
+        if handler is None:
+            result = M.MAV_RESULT_UNSUPPORTED
+            after = None
+        else:
+            out = handler(self, p, frame, m)
+            result, after = out if isinstance(out, tuple) else (out, None)
+        self._ack(m, command, result)
+        if after is not None:
+            after()
+
+    def _cmd_request_message(self, p: tuple, frame: Any, m: Any) -> Any:
+        msgid = int(p[0])
+        gen = self._generators.get(msgid)
+        if gen is None:
+            return M.MAV_RESULT_UNSUPPORTED
+        msg = gen()
+        if msg is None:
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
+        return M.MAV_RESULT_ACCEPTED, lambda: self.send(msg)
+
+    def _cmd_autopilot_capabilities(self, p: tuple, frame: Any, m: Any) -> Any:
+        return M.MAV_RESULT_ACCEPTED, lambda: self.send(self._msg_autopilot_version())
+
+    def _cmd_get_home(self, p: tuple, frame: Any, m: Any) -> Any:
+        msg = self._msg_home_position()
+        if msg is None:
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
+        return M.MAV_RESULT_ACCEPTED, lambda: self.send(msg)
+
+    def _cmd_set_message_interval(self, p: tuple, frame: Any, m: Any) -> Any:
+        msgid, interval_us = int(p[0]), p[1]
+        if msgid not in self._generators or msgid == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return M.MAV_RESULT_FAILED
+        if interval_us < 0:
+            self._set_interval(msgid, 0.0)
+        elif interval_us == 0:
+            name = _NAME_BY_ID[msgid]
+            hz = {"HEARTBEAT": 1.0, **self.default_rates_hz(), **self.cfg.telemetry_rates_hz}.get(name, 0.0)
+            self._set_interval(msgid, 1.0 / hz if hz > 0 else 0.0)
+        else:
+            self._set_interval(msgid, max(interval_us * 1e-6, 0.001))
+        return M.MAV_RESULT_ACCEPTED
+
+    def _cmd_get_message_interval(self, p: tuple, frame: Any, m: Any) -> Any:
+        msgid = int(p[0])
+        if msgid not in self._generators:
+            return M.MAV_RESULT_FAILED
+        iv = self._stream_interval_s.get(msgid, 0.0)
+        us = int(iv * 1e6) if iv > 0 else -1
+        return M.MAV_RESULT_ACCEPTED, lambda: self.send(self.mav.message_interval_encode(msgid, us))
+
+    def _cmd_reboot(self, p: tuple, frame: Any, m: Any) -> Any:
+        if int(p[0]) not in (1, 3):
+            return M.MAV_RESULT_UNSUPPORTED
+        if self.armed:
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
+        self._pending_reboot_s = self.t_s + 0.2
+        return M.MAV_RESULT_ACCEPTED
+
+    def _h_request_data_stream(self, m: Any) -> None:
+        self.counters["ignored_msgs"] += 1
+
+    def _h_timesync(self, m: Any) -> None:
+        if m.tc1 == 0:
+            now_ns = int((self.t_s - self.t_boot_s) * 1e9)
+            self.send(self.mav.timesync_encode(now_ns, m.ts1))
+
+    def _h_ping(self, m: Any) -> None:
+        if m.target_system == 0:
+            self.send(self.mav.ping_encode(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent()))
+
+    # params
+    def _send_param(self, name: str) -> None:
+        p = self._params[name]
+        self.send(self.mav.param_value_encode(name.encode("ascii"), self._encode_param_value(p), p.ptype,
+                                              len(self._param_order), self._param_order.index(name)))
+
+    def _h_param_request_list(self, m: Any) -> None:
+        for name in self._param_order:
+            self._send_param(name)
+
+    def _h_param_request_read(self, m: Any) -> None:
+        if m.param_index >= 0:
+            if m.param_index < len(self._param_order):
+                self._send_param(self._param_order[m.param_index])
+            else:
+                self.counters["param_unknown"] += 1
+            return
+        name = _param_name(m.param_id)
+        if name in self._params:
+            self._send_param(name)
+        else:
+            self.counters["param_unknown"] += 1
+
+    def _h_param_set(self, m: Any) -> None:
+        name = _param_name(m.param_id)
+        p = self._params.get(name)
+        if p is None:
+            self.counters["param_unknown"] += 1
+            self.statustext(M.MAV_SEVERITY_WARNING, f"Unknown parameter {name}")
+            return
+        v = self._decode_param_value(p, m.param_value)
+        if math.isfinite(v) and p.lo <= v <= p.hi:
+            p.set(v)
+        else:
+            self.counters["param_rejected"] += 1
+            self.statustext(M.MAV_SEVERITY_WARNING, f"Param {name} out of range")
+        self._send_param(name)
+
+    # missions
+    def _mission_items(self, mission_type: int) -> list:
+        return self._missions.setdefault(mission_type, [])
+
+    def _h_mission_request_list(self, m: Any) -> None:
+        mt = getattr(m, "mission_type", 0)
+        self.send(self.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(),
+                                                len(self._mission_items(mt)), mt))
+
+    def _send_mission_item(self, m: Any, as_int: bool) -> None:
+        mt = getattr(m, "mission_type", 0)
+        items = self._mission_items(mt)
+        if not 0 <= m.seq < len(items):
+            self.send(self.mav.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(),
+                                                  M.MAV_MISSION_INVALID_SEQUENCE, mt))
+            return
+        it = items[m.seq]
+        if as_int:
+            self.send(self.mav.mission_item_int_encode(m.get_srcSystem(), m.get_srcComponent(), m.seq, it["frame"],
+                                                       it["command"], 0, 1, *it["params"], it["x"], it["y"], it["z"], mt))
+        else:
+            self.send(self.mav.mission_item_encode(m.get_srcSystem(), m.get_srcComponent(), m.seq, it["frame"],
+                                                   it["command"], 0, 1, *it["params"], it["x"] * 1e-7, it["y"] * 1e-7,
+                                                   it["z"], mt))
+
+    def _h_mission_request_int(self, m: Any) -> None:
+        self._send_mission_item(m, True)
+
+    def _h_mission_request(self, m: Any) -> None:
+        self._send_mission_item(m, False)
+
+    def _h_mission_clear_all(self, m: Any) -> None:
+        mt = getattr(m, "mission_type", 0)
+        if mt == M.MAV_MISSION_TYPE_ALL:
+            for k in list(self._missions):
+                self._missions[k] = self._empty_mission(k)
+        else:
+            self._missions[mt] = self._empty_mission(mt)
+        self.send(self.mav.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(), M.MAV_MISSION_ACCEPTED, mt))
+
+    def _empty_mission(self, mission_type: int) -> list:
+        return []
+
+    def _h_mission_count(self, m: Any) -> None:
+        mt = getattr(m, "mission_type", 0)
+        if m.count == 0:
+            self._missions[mt] = self._empty_mission(mt)
+            self._upload = None
+            self.send(self.mav.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(), M.MAV_MISSION_ACCEPTED, mt))
+            return
+        if m.count > 700:
+            self.send(self.mav.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(), M.MAV_MISSION_NO_SPACE, mt))
+            return
+        self._upload = {"type": mt, "count": m.count, "items": [], "src": (m.get_srcSystem(), m.get_srcComponent())}
+        self.send(self.mav.mission_request_int_encode(m.get_srcSystem(), m.get_srcComponent(), 0, mt))
+
+    def _h_mission_item_int(self, m: Any, as_int: bool = True) -> None:
+        up = self._upload
+        mt = getattr(m, "mission_type", 0)
+        if up is None or mt != up["type"]:
+            self.counters["mission_unexpected"] += 1
+            return
+        if m.seq != len(up["items"]):
+            # re-request the one we want (client resend or out of order)
+            self.send(self.mav.mission_request_int_encode(m.get_srcSystem(), m.get_srcComponent(), len(up["items"]), mt))
+            return
+        x, y = (m.x, m.y) if as_int else (int(round(m.x * 1e7)), int(round(m.y * 1e7)))
+        up["items"].append({"frame": m.frame, "command": m.command, "params": (m.param1, m.param2, m.param3, m.param4),
+                            "x": x, "y": y, "z": m.z})
+        if len(up["items"]) == up["count"]:
+            self._missions[mt] = up["items"]
+            self._upload = None
+            self.send(self.mav.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(), M.MAV_MISSION_ACCEPTED, mt))
+        else:
+            self.send(self.mav.mission_request_int_encode(m.get_srcSystem(), m.get_srcComponent(), len(up["items"]), mt))
+
+    def _h_mission_item(self, m: Any) -> None:
+        self._h_mission_item_int(m, as_int=False)
+
+    def _h_mission_ack(self, m: Any) -> None:
+        pass
+
+    # set-points
+    def _h_set_position_target_local_ned(self, m: Any) -> None:
+        self._setpoint(m.coordinate_frame, m.type_mask, (m.x, m.y, m.z), (m.vx, m.vy, m.vz),
+                       (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate)
+
+    def _h_set_position_target_global_int(self, m: Any) -> None:
+        frame = m.coordinate_frame
+        mask = m.type_mask
+        pos = None
+        if (mask & _POS_IGNORE) == 0:
+            if frame in (M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL):
+                alt = m.alt
+            elif frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                           M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT):
+                alt = self.home.alt_m + m.alt
+            else:
+                self.counters["bad_frame"] += 1
+                return
+            pos = self.home.to_ned(m.lat_int * 1e-7, m.lon_int * 1e-7, alt)
+        elif frame not in (M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+                           M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT):
+            self.counters["bad_frame"] += 1
+            return
+        self._setpoint(M.MAV_FRAME_LOCAL_NED, mask, pos or (0.0, 0.0, 0.0), (m.vx, m.vy, m.vz),
+                       (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate)
+
+    def _setpoint(self, frame: int, mask: int, pos: tuple, vel: tuple, acc: tuple, yaw: float, yaw_rate: float) -> None:
+        use_pos = (mask & _POS_IGNORE) == 0
+        use_vel = (mask & _VEL_IGNORE) == 0
+        use_acc = (mask & _ACC_IGNORE) == 0
+        if frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED, M.MAV_FRAME_BODY_NED,
+                         M.MAV_FRAME_BODY_OFFSET_NED):
+            self.counters["bad_frame"] += 1
+            return
+        if not (use_pos or use_vel or use_acc):
+            self.counters["setpoint_ignored"] += 1
+            return
+        if not all(math.isfinite(x) for x in (pos if use_pos else ()) + (vel if use_vel else ()) + (acc if use_acc else ())):
+            self.counters["setpoint_ignored"] += 1
+            return
+        px, py, pz = pos
+        vx, vy, vz = vel if use_vel else (0.0, 0.0, 0.0)
+        ax, ay, az = acc if use_acc else (0.0, 0.0, 0.0)
+        if frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED):
+            c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+            px, py = px * c - py * s, px * s + py * c
+            vx, vy = vx * c - vy * s, vx * s + vy * c
+            ax, ay = ax * c - ay * s, ax * s + ay * c
+        if use_pos and frame != M.MAV_FRAME_LOCAL_NED:
+            px, py, pz = px + self.pn, py + self.pe, pz + self.pd
+        yaw_t = None if (mask & _YAW_IGNORE) or not math.isfinite(yaw) else float(yaw)
+        yaw_r = None if (mask & _YAW_RATE_IGNORE) or not math.isfinite(yaw_rate) else float(yaw_rate)
+        self.counters["setpoints"] += 1
+        self.on_setpoint(use_pos, use_vel, use_acc, (px, py, pz), (vx, vy, vz), (ax, ay, az), yaw_t, yaw_r)
+
+    def _apply_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
+                        yaw_t: float | None, yaw_r: float | None) -> None:
+        if use_pos and use_vel:
+            self._ctl = ("posvel", *pos, *vel, self.t_s)
+        elif use_pos:
+            self._ctl = ("hold", *pos)
+        elif use_vel:
+            self._ctl = ("vel", *vel, *acc, self.t_s)
+        else:
+            # acceleration only: integrate from the current velocity
+            self._ctl = ("vel", self.vn, self.ve, self.vd, *acc, self.t_s)
+        if yaw_t is not None:
+            self.yaw_target_rad = _wrap_pi(yaw_t)
+            self.yaw_rate_rad_s = 0.0
+        elif yaw_r is not None:
+            self.yaw_target_rad = None
+            self.yaw_rate_rad_s = yaw_r
+
+    def on_setpoint(self, *args: Any) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    _handlers: dict[str, Callable[["MockVehicle", Any], None]] = {}
+    _commands: dict[int, Callable[..., Any]] = {}
+
+
+def _param_name(pid: Any) -> str:
+    if isinstance(pid, (bytes, bytearray)):
+        pid = pid.decode("ascii", "replace")
+    return str(pid).split("\x00", 1)[0].strip()
+
+
+def _allow_unsigned(mav: Any, msg_id: int) -> bool:
+    # Like ArduPilot: only RADIO_STATUS may arrive unsigned on a signed link.
+    return msg_id in (M.MAVLINK_MSG_ID_RADIO_STATUS,)
+
+
+MockVehicle._handlers = {
+    "COMMAND_LONG": MockVehicle._h_command_long,
+    "COMMAND_INT": MockVehicle._h_command_int,
+    "REQUEST_DATA_STREAM": MockVehicle._h_request_data_stream,
+    "TIMESYNC": MockVehicle._h_timesync,
+    "PING": MockVehicle._h_ping,
+    "PARAM_REQUEST_LIST": MockVehicle._h_param_request_list,
+    "PARAM_REQUEST_READ": MockVehicle._h_param_request_read,
+    "PARAM_SET": MockVehicle._h_param_set,
+    "MISSION_REQUEST_LIST": MockVehicle._h_mission_request_list,
+    "MISSION_REQUEST_INT": MockVehicle._h_mission_request_int,
+    "MISSION_REQUEST": MockVehicle._h_mission_request,
+    "MISSION_CLEAR_ALL": MockVehicle._h_mission_clear_all,
+    "MISSION_COUNT": MockVehicle._h_mission_count,
+    "MISSION_ITEM_INT": MockVehicle._h_mission_item_int,
+    "MISSION_ITEM": MockVehicle._h_mission_item,
+    "MISSION_ACK": MockVehicle._h_mission_ack,
+    "SET_POSITION_TARGET_LOCAL_NED": MockVehicle._h_set_position_target_local_ned,
+    "SET_POSITION_TARGET_GLOBAL_INT": MockVehicle._h_set_position_target_global_int,
+}
+MockVehicle._commands = {
+    M.MAV_CMD_REQUEST_MESSAGE: MockVehicle._cmd_request_message,
+    M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: MockVehicle._cmd_autopilot_capabilities,
+    M.MAV_CMD_GET_HOME_POSITION: MockVehicle._cmd_get_home,
+    M.MAV_CMD_SET_MESSAGE_INTERVAL: MockVehicle._cmd_set_message_interval,
+    M.MAV_CMD_GET_MESSAGE_INTERVAL: MockVehicle._cmd_get_message_interval,
+    M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: MockVehicle._cmd_reboot,
+}
+
+
+# ============================================================== ArduPilot
+class ArduPilotVehicle(MockVehicle):
+    """ArduCopter personality.
+
+    Copter flight modes (custom_mode numbers): STABILIZE 0, ALT_HOLD 2,
+    GUIDED 4, LOITER 5, RTL 6, LAND 9, BRAKE 17.  Streams nothing but
+    HEARTBEAT until a client asks (REQUEST_DATA_STREAM / SET_MESSAGE_INTERVAL),
+    like Copter with SRx_ parameters at 0.
+    """
+
+    personality = "ardupilot"
+    autopilot_type = M.MAV_AUTOPILOT_ARDUPILOTMEGA
+    MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
+    MODE_NAMES = {v: k for k, v in MODES.items()}
+    _NEEDS_POSITION = ("GUIDED", "LOITER", "RTL", "BRAKE")
+    _ARMABLE = ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER")
+
+    def initial_mode(self) -> str:
+        return "STABILIZE"
+
+    def default_rates_hz(self) -> dict[str, float]:
+        return {}
+
+    def _define_params(self) -> None:
+        def set_sysid(v: float) -> None:
+            self._next_sysid = int(v)  # takes effect at reboot, as on Copter
+        self._next_sysid = self.sysid
+        self._add_param("SYSID_THISMAV", M.MAV_PARAM_TYPE_INT16, lambda: self._next_sysid, set_sysid, 1, 255)
+        self._add_param("FRAME_CLASS", M.MAV_PARAM_TYPE_INT8, lambda: 1.0, lambda v: None, 1, 1)
+        self._add_param("ARMING_CHECK", M.MAV_PARAM_TYPE_INT32, lambda: self._arming_check,
+                        lambda v: setattr(self, "_arming_check", int(v)), 0, 0x7FFFFFFF)
+        self._arming_check = 1
+        self._cfg_param("GUID_TIMEOUT", "guided_timeout_s", lo=0.1, hi=5.0)
+        self._cfg_param("WPNAV_SPEED", "speed_max_m_s", 0.01, lo=10, hi=2000)
+        self._cfg_param("WPNAV_SPEED_UP", "climb_speed_m_s", 0.01, lo=10, hi=1000)
+        self._cfg_param("WPNAV_SPEED_DN", "descent_speed_m_s", 0.01, lo=10, hi=500)
+        self._cfg_param("LAND_SPEED", "land_speed_m_s", 0.01, M.MAV_PARAM_TYPE_INT16, lo=30, hi=200)
+        self._cfg_param("LAND_ALT_LOW", "land_slow_alt_m", 0.01, M.MAV_PARAM_TYPE_INT16, lo=100, hi=10000)
+        self._cfg_param("RTL_ALT", "rtl_alt_m", 0.01, M.MAV_PARAM_TYPE_INT32, lo=0, hi=800000)
+        self._cfg_param("DISARM_DELAY", "disarm_delay_s", 1.0, M.MAV_PARAM_TYPE_INT8, lo=0, hi=127)
+        self._cfg_param("MOCK_VEL_TAU", "velocity_tau_s", lo=0.01, hi=10)
+        self._cfg_param("MOCK_ACCEL_MAX", "accel_max_m_s2", lo=0.1, hi=50)
+
+    def boot(self, t_s: float) -> None:
+        if getattr(self, "_next_sysid", None) is not None:
+            self.sysid = self._next_sysid
+        super().boot(t_s)
+        self._missions[0] = self._empty_mission(0)
+
+    def _empty_mission(self, mission_type: int) -> list:
+        if mission_type != 0:
+            return []
+        h = self.home
+        return [{"frame": M.MAV_FRAME_GLOBAL, "command": M.MAV_CMD_NAV_WAYPOINT, "params": (0.0, 0.0, 0.0, 0.0),
+                 "x": int(round(h.lat_deg * 1e7)), "y": int(round(h.lon_deg * 1e7)), "z": h.alt_m}]
+
+    def heartbeat_modes(self) -> tuple[int, int]:
+        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if self.mode in ("GUIDED", "LOITER", "RTL", "BRAKE"):
+            base |= M.MAV_MODE_FLAG_GUIDED_ENABLED
+        return base, self.MODES[self.mode]
+
+    def global_position_not_ready(self, hdg: int) -> Any:
+        # Copter streams GLOBAL_POSITION_INT with a zero position until the EKF has an origin.
+        return self.mav.global_position_int_encode(self.time_boot_ms, 0, 0, 0, 0, 0, 0, 0, hdg)
+
+    def on_ready(self) -> None:
+        self.statustext(M.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
+
+    def _msg_autopilot_version(self) -> Any:
+        caps = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+                | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+        version = (4 << 24) | (5 << 16) | (7 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL
+        return self.mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                 0x1209, 0x5740, 0x4D4F434B00000000 | self.sysid)
+
+    # ---- modes
+    def set_mode(self, name: str) -> tuple[bool, str]:
+        """Try to switch flight mode; return (ok, reason)."""
+        if name not in self.MODES:
+            return False, "Unknown mode"
+        if name in self._NEEDS_POSITION and not self.ready:
+            return False, f"Mode change to {name} failed: requires position"
+        self.mode = name
+        if name == "GUIDED":
+            self._ctl = ("hold", self.pn, self.pe, self.pd) if not self.landed else ("idle",)
+        elif name == "LOITER":
+            self._ctl = ("hold", self.pn, self.pe, self.pd) if not self.landed else ("idle",)
+        elif name == "BRAKE":
+            self._ctl = ("brake",) if not self.landed else ("idle",)
+        elif name == "LAND":
+            self._ctl = ("land", self.pn, self.pe) if not self.landed else ("idle",)
+        elif name == "RTL":
+            if self.landed:
+                self._ctl = ("idle",)
+            else:
+                self._ctl = ("rtl", "climb", min(self.pd, -self.cfg.rtl_alt_m))
+        else:  # STABILIZE / ALT_HOLD without sticks: hover in place
+            self._ctl = ("brake",) if not self.landed else ("idle",)
+        return True, ""
+
+    def _cmd_do_set_mode(self, p: tuple, frame: Any, m: Any) -> Any:
+        if not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return M.MAV_RESULT_UNSUPPORTED
+        return self._mode_result(int(p[1]))
+
+    def _mode_result(self, number: int) -> int:
+        name = self.MODE_NAMES.get(number)
+        if name is None:
+            self.statustext(M.MAV_SEVERITY_WARNING, f"Mode change to {number} failed: unknown mode")
+            return M.MAV_RESULT_FAILED
+        ok, reason = self.set_mode(name)
+        if not ok:
+            self.statustext(M.MAV_SEVERITY_WARNING, reason)
+            # ArduPilot's _set_mode_common answers FAILED when set_mode() refuses.
+            return M.MAV_RESULT_FAILED
+        return M.MAV_RESULT_ACCEPTED
+
+    def _h_set_mode(self, m: Any) -> None:
+        if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self._mode_result(int(m.custom_mode))
+
+    def _cmd_arm_disarm(self, p: tuple, frame: Any, m: Any) -> Any:
+        force = int(round(p[1])) == _FORCE_MAGIC
+        if p[0] == 1.0:
+            if self.armed:
+                return M.MAV_RESULT_ACCEPTED
+            if not force:
+                if self.mode not in self._ARMABLE:
+                    self.statustext(M.MAV_SEVERITY_CRITICAL, "Arm: Mode not armable")
+                    return M.MAV_RESULT_FAILED
+                if not self.ready and self._arming_check:
+                    self.statustext(M.MAV_SEVERITY_CRITICAL, "PreArm: Need Position Estimate")
+                    return M.MAV_RESULT_FAILED
+                if not self.ready and self.mode in self._NEEDS_POSITION:
+                    self.statustext(M.MAV_SEVERITY_CRITICAL, "Arm: Mode requires position")
+                    return M.MAV_RESULT_FAILED
+            self.arm()
+            self.statustext(M.MAV_SEVERITY_INFO, "Arming motors")
+            return M.MAV_RESULT_ACCEPTED
+        if p[0] == 0.0:
+            if not self.armed:
+                return M.MAV_RESULT_ACCEPTED
+            if not self.landed and not force:
+                self.statustext(M.MAV_SEVERITY_CRITICAL, "Disarm: not landed")
+                return M.MAV_RESULT_FAILED
+            self.disarm("gcs")
+            return M.MAV_RESULT_ACCEPTED
+        return M.MAV_RESULT_DENIED
+
+    def disarm(self, reason: str = "") -> None:
+        was = self.armed
+        super().disarm(reason)
+        if was:
+            self.statustext(M.MAV_SEVERITY_INFO, "Disarming motors")
+
+    def _cmd_takeoff(self, p: tuple, frame: Any, m: Any) -> Any:
+        alt = p[6]
+        if self.mode != "GUIDED" or not self.armed or not self.landed or not math.isfinite(alt) or alt <= 0:
+            # Copter: do_user_takeoff() false -> MAV_RESULT_FAILED
+            return M.MAV_RESULT_FAILED
+        self._ctl = ("takeoff", self.pn, self.pe, -float(alt))
+        return M.MAV_RESULT_ACCEPTED
+
+    def _cmd_land(self, p: tuple, frame: Any, m: Any) -> Any:
+        return self._mode_result(self.MODES["LAND"])
+
+    def _cmd_rtl(self, p: tuple, frame: Any, m: Any) -> Any:
+        return self._mode_result(self.MODES["RTL"])
+
+    def _cmd_change_speed(self, p: tuple, frame: Any, m: Any) -> Any:
+        if p[1] > 0:
+            self.cfg.speed_max_m_s = float(p[1])
+            return M.MAV_RESULT_ACCEPTED
+        return M.MAV_RESULT_FAILED
+
+    def _cmd_condition_yaw(self, p: tuple, frame: Any, m: Any) -> Any:
+        if self.mode != "GUIDED":
+            return M.MAV_RESULT_FAILED
+        angle = math.radians(p[0])
+        if p[3]:
+            angle = self.yaw_rad + angle * (-1.0 if p[2] < 0 else 1.0)
+        self.yaw_target_rad = _wrap_pi(angle)
+        return M.MAV_RESULT_ACCEPTED
+
+    def _cmd_reposition(self, p: tuple, frame: Any, m: Any) -> Any:
+        if self.mode != "GUIDED" or not self.armed or self.landed:
+            return M.MAV_RESULT_FAILED
+        lat, lon = _latlon_from_params(p, frame)
+        n, e, d = self.home.to_ned(lat, lon, self.home.alt_m + p[6] if math.isfinite(p[6]) else self.alt_m)
+        self._ctl = ("hold", n, e, d)
+        return M.MAV_RESULT_ACCEPTED
+
+    def _h_request_data_stream(self, m: Any) -> None:
+        rate = m.req_message_rate if m.start_stop else 0
+        ids = []
+        if m.req_stream_id == M.MAV_DATA_STREAM_ALL:
+            for names in _AP_STREAMS.values():
+                ids.extend(names)
+        else:
+            ids.extend(_AP_STREAMS.get(m.req_stream_id, ()))
+        for name in ids:
+            self._set_interval(TELEMETRY_MESSAGES[name], 1.0 / rate if rate > 0 else 0.0)
+
+    # ---- set-points and timeouts
+    def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
+                    yaw_t: float | None, yaw_r: float | None) -> None:
+        if self.mode != "GUIDED" or not self.armed or self.landed:
+            self.counters["setpoint_ignored"] += 1
+            return
+        self._last_setpoint_s = self.t_s
+        self._apply_setpoint(use_pos, use_vel, use_acc, pos, vel, acc, yaw_t, yaw_r)
+
+    def _logic(self) -> None:
+        c = self._ctl
+        if c[0] in ("vel", "posvel") and self.t_s - c[-1] > self.cfg.guided_timeout_s:
+            # GUID_TIMEOUT: velocity / acceleration target dropped, brake to a stop and hover
+            if c[0] == "vel":
+                self._ctl = ("brake",)
+            else:
+                _, n, e, d, vn, ve, vd, _t0 = c
+                t = self.cfg.guided_timeout_s
+                self._ctl = ("hold", n + vn * t, e + ve * t, d + vd * t)
+            self.counters["guided_timeouts"] += 1
+        super()._logic()
+
+
+ArduPilotVehicle._handlers = {**MockVehicle._handlers, "SET_MODE": ArduPilotVehicle._h_set_mode,
+                              "REQUEST_DATA_STREAM": ArduPilotVehicle._h_request_data_stream}
+ArduPilotVehicle._commands = {
+    **MockVehicle._commands,
+    M.MAV_CMD_DO_SET_MODE: ArduPilotVehicle._cmd_do_set_mode,
+    M.MAV_CMD_COMPONENT_ARM_DISARM: ArduPilotVehicle._cmd_arm_disarm,
+    M.MAV_CMD_NAV_TAKEOFF: ArduPilotVehicle._cmd_takeoff,
+    M.MAV_CMD_NAV_LAND: ArduPilotVehicle._cmd_land,
+    M.MAV_CMD_NAV_RETURN_TO_LAUNCH: ArduPilotVehicle._cmd_rtl,
+    M.MAV_CMD_DO_CHANGE_SPEED: ArduPilotVehicle._cmd_change_speed,
+    M.MAV_CMD_CONDITION_YAW: ArduPilotVehicle._cmd_condition_yaw,
+    M.MAV_CMD_DO_REPOSITION: ArduPilotVehicle._cmd_reposition,
+}
+
+
+def _latlon_from_params(p: tuple, frame: Any) -> tuple[float, float]:
+    if frame is None:  # COMMAND_LONG: degrees as float
+        return float(p[4]), float(p[5])
+    return p[4] * 1e-7, p[5] * 1e-7
+
+
+# ============================================================== PX4
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
+PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
+
+
+def px4_custom_mode(name: str) -> int:
+    """Pack a PX4 mode name (``"OFFBOARD"``, ``"AUTO.LOITER"`` ...) into HEARTBEAT.custom_mode.
+
+    PX4's ``px4_custom_mode`` union: bits 16-23 main mode, bits 24-31 sub mode.
+    """
+    main, _, sub = name.partition(".")
+    return (PX4_MAIN[main] << 16) | ((PX4_AUTO_SUB[sub] if sub else 0) << 24)
+
+
+def px4_mode_name(main: int, sub: int) -> str | None:
+    """Inverse of :func:`px4_custom_mode` from main and sub mode numbers (None if unknown)."""
+    mains = {v: k for k, v in PX4_MAIN.items()}
+    subs = {v: k for k, v in PX4_AUTO_SUB.items()}
+    m = mains.get(main)
+    if m is None:
+        return None
+    if m == "AUTO":
+        s = subs.get(sub)
+        return None if s is None else f"AUTO.{s}"
+    return m
+
+
+class PX4Vehicle(MockVehicle):
+    """PX4 multicopter personality.
+
+    Modes: MANUAL, ALTCTL, POSCTL, AUTO.{TAKEOFF, LOITER, MISSION, RTL, LAND},
+    OFFBOARD; custom_mode packs main mode in bits 16-23 and sub mode in
+    24-31.  Telemetry streams by default.  OFFBOARD requires a live
+    set-point stream (> ``offboard_min_rate_hz``); losing it for
+    COM_OF_LOSS_T triggers COM_OBL_RC_ACT.
+    """
+
+    personality = "px4"
+    autopilot_type = M.MAV_AUTOPILOT_PX4
+    MODES = ("MANUAL", "ALTCTL", "POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "AUTO.RTL", "AUTO.LAND",
+             "OFFBOARD", "STABILIZED", "ACRO", "AUTO.READY")
+    _ARMABLE = ("MANUAL", "ALTCTL", "POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "OFFBOARD",
+                "STABILIZED", "ACRO", "AUTO.READY")
+    _NEEDS_POSITION = ("POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "AUTO.RTL", "OFFBOARD")
+
+    def initial_mode(self) -> str:
+        return "AUTO.LOITER"
+
+    def default_rates_hz(self) -> dict[str, float]:
+        return {"SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "GPS_RAW_INT": 1.0, "GLOBAL_POSITION_INT": 5.0,
+                "LOCAL_POSITION_NED": 5.0, "ATTITUDE": 10.0, "VFR_HUD": 4.0, "BATTERY_STATUS": 0.5,
+                "HOME_POSITION": 0.5, "SYSTEM_TIME": 1.0}
+
+    def _define_params(self) -> None:
+        I32, F = M.MAV_PARAM_TYPE_INT32, M.MAV_PARAM_TYPE_REAL32
+        self._add_param("MAV_SYS_ID", I32, lambda: self.sysid, lambda v: None, 1, 255)
+        self._cfg_param("COM_OF_LOSS_T", "offboard_loss_timeout_s", lo=0.0, hi=60.0)
+        self._cfg_param("COM_OBL_RC_ACT", "offboard_loss_action", ptype=I32, lo=0, hi=7)
+        self._cfg_param("COM_DISARM_LAND", "land_disarm_delay_s", lo=0, hi=20)
+        self._cfg_param("COM_DISARM_PRFLT", "disarm_delay_s", lo=0, hi=20)
+        self._cfg_param("MIS_TAKEOFF_ALT", "takeoff_alt_m", lo=0, hi=80)
+        self._cfg_param("MPC_XY_VEL_MAX", "speed_max_m_s", lo=0, hi=20)
+        self._cfg_param("MPC_Z_VEL_MAX_UP", "climb_speed_m_s", lo=0.5, hi=8)
+        self._cfg_param("MPC_Z_VEL_MAX_DN", "descent_speed_m_s", lo=0.5, hi=4)
+        self._cfg_param("MPC_LAND_SPEED", "land_speed_m_s", lo=0.6, hi=4)
+        self._cfg_param("RTL_RETURN_ALT", "rtl_alt_m", lo=0, hi=150)
+        self._cfg_param("MOCK_VEL_TAU", "velocity_tau_s", lo=0.01, hi=10)
+        self._cfg_param("MOCK_ACCEL_MAX", "accel_max_m_s2", lo=0.1, hi=50)
+
+    def _cfg_param(self, name: str, attr: str, scale: float = 1.0, ptype: int = M.MAV_PARAM_TYPE_REAL32,
+                   lo: float = 0.0, hi: float = math.inf) -> None:
+        if ptype == M.MAV_PARAM_TYPE_INT32:
+            def get() -> float:
+                return float(getattr(self.cfg, attr))
+
+            def set_(v: float) -> None:
+                setattr(self.cfg, attr, int(v))
+            self._add_param(name, ptype, get, set_, lo, hi)
+        else:
+            super()._cfg_param(name, attr, scale, ptype, lo, hi)
+
+    # PX4 encodes integer parameters bytewise in the float field
+    def _encode_param_value(self, p: _Param) -> float:
+        if p.ptype == M.MAV_PARAM_TYPE_REAL32:
+            return float(p.get())
+        return _f32_from_i32(int(p.get()))
+
+    def _decode_param_value(self, p: _Param, raw: float) -> float:
+        if p.ptype == M.MAV_PARAM_TYPE_REAL32:
+            return float(raw)
+        return float(_i32_from_f32(raw))
+
+    def heartbeat_modes(self) -> tuple[int, int]:
+        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.mode in ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED"):
+            base |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+        elif self.mode.startswith("AUTO") or self.mode == "OFFBOARD":
+            base |= M.MAV_MODE_FLAG_AUTO_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+        return base, px4_custom_mode(self.mode)
+
+    def _msg_autopilot_version(self) -> Any:
+        caps = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+                | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+        version = (1 << 24) | (15 << 16) | (0 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL
+        return self.mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                 0x26AC, 0x0011, 0x50583400000000 | self.sysid)
+
+    # ---- offboard stream
+    def offboard_stream_live(self) -> bool:
+        """True if set-points currently arrive faster than ``offboard_min_rate_hz``."""
+        ts = self._setpoint_times
+        period = 1.0 / self.cfg.offboard_min_rate_hz
+        if len(ts) < 2 or self.t_s - ts[-1] > period + _EPS_S:
+            return False
+        return (ts[-1] - ts[0]) / (len(ts) - 1) <= period + _EPS_S
+
+    def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
+                    yaw_t: float | None, yaw_r: float | None) -> None:
+        self._last_setpoint_s = self.t_s
+        self._setpoint_times.append(self.t_s)
+        self._offboard_sp = (use_pos, use_vel, use_acc, pos, vel, acc, yaw_t, yaw_r)
+        if self.mode == "OFFBOARD":
+            self._apply_offboard()
+
+    def _apply_offboard(self) -> None:
+        sp = getattr(self, "_offboard_sp", None)
+        if sp is None:
+            return
+        if self.landed and self.armed:
+            use_pos, use_vel, _, pos, vel, _, _, _ = sp
+            climbing = (use_vel and vel[2] < -0.1) or (use_pos and pos[2] < self.pd - 0.3)
+            if not climbing:
+                self._ctl = ("idle",)
+                return
+        self._apply_setpoint(*sp)
+        if self._ctl[0] == "vel":  # PX4 holds the last set-point, no GUID_TIMEOUT
+            c = self._ctl
+            self._ctl = (*c[:-1], self.t_s)
+
+    # ---- modes
+    def set_mode(self, name: str) -> tuple[bool, str]:
+        """Try to switch flight mode; return (ok, reason)."""
+        if name not in self.MODES:
+            return False, "Mode not supported"
+        if name in self._NEEDS_POSITION and not self.ready:
+            return False, "Switching to mode failed: no valid global position"
+        if name == "OFFBOARD" and not self.offboard_stream_live():
+            return False, "Switching to Offboard is currently not available"
+        self._enter_mode(name)
+        return True, ""
+
+    def _enter_mode(self, name: str) -> None:
+        self.mode = name
+        self._failsafe = False
+        hold = ("hold", self.pn, self.pe, self.pd) if not self.landed else ("idle",)
+        if name == "OFFBOARD":
+            self._ctl = hold
+            self._apply_offboard()
+        elif name == "AUTO.TAKEOFF":
+            alt = self._pending_takeoff_alt_m if getattr(self, "_pending_takeoff_alt_m", None) else self.cfg.takeoff_alt_m
+            self._pending_takeoff_alt_m = None
+            self._ctl = ("takeoff_wait", self.pn, self.pe, -alt)
+            if self.armed:
+                self._start_takeoff()
+        elif name == "AUTO.LAND":
+            self._ctl = ("land", self.pn, self.pe) if not self.landed else ("idle",)
+        elif name == "AUTO.RTL":
+            self._ctl = ("rtl", "climb", min(self.pd, -self.cfg.rtl_alt_m)) if not self.landed else ("idle",)
+        else:
+            self._ctl = hold
+
+    def _start_takeoff(self) -> None:
+        c = self._ctl
+        if c[0] == "takeoff_wait":
+            self._ctl = ("takeoff", c[1], c[2], c[3])
+
+    def on_takeoff_complete(self) -> None:
+        super().on_takeoff_complete()
+        self.mode = "AUTO.LOITER"
+
+    def _mode_from_numbers(self, main: int, sub: int) -> int:
+        name = px4_mode_name(main, sub)
+        if name is None and main == PX4_MAIN["AUTO"] and sub == 0:
+            name = "AUTO.LOITER"
+        if name is None:
+            return M.MAV_RESULT_UNSUPPORTED
+        ok, reason = self.set_mode(name)
+        if not ok:
+            self.statustext(M.MAV_SEVERITY_CRITICAL, reason)
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
+        return M.MAV_RESULT_ACCEPTED
+
+    def _cmd_do_set_mode(self, p: tuple, frame: Any, m: Any) -> Any:
+        if not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return M.MAV_RESULT_UNSUPPORTED
+        return self._mode_from_numbers(int(p[1]), int(p[2]))
+
+    def _h_set_mode(self, m: Any) -> None:
+        if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            cm = int(m.custom_mode)
+            self._mode_from_numbers((cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+
+    def _cmd_arm_disarm(self, p: tuple, frame: Any, m: Any) -> Any:
+        force = int(round(p[1])) == _FORCE_MAGIC
+        if p[0] == 1.0:
+            if self.armed:
+                return M.MAV_RESULT_ACCEPTED
+            if not force:
+                reason = None
+                if not self.ready:
+                    reason = "Arming denied: Resolve system health failures first"
+                elif self.mode not in self._ARMABLE:
+                    reason = "Arming denied: not available in this mode"
+                elif self.mode == "OFFBOARD" and not self.offboard_stream_live():
+                    reason = "Arming denied: offboard signal lost"
+                if reason:
+                    self.statustext(M.MAV_SEVERITY_CRITICAL, reason)
+                    return M.MAV_RESULT_TEMPORARILY_REJECTED
+            self.arm()
+            if self._ctl[0] == "takeoff_wait":
+                self._start_takeoff()
+            elif self.mode == "OFFBOARD":
+                self._apply_offboard()
+            return M.MAV_RESULT_ACCEPTED
+        if p[0] == 0.0:
+            if not self.armed:
+                return M.MAV_RESULT_ACCEPTED
+            if not self.landed and not force:
+                self.statustext(M.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
+                return M.MAV_RESULT_TEMPORARILY_REJECTED
+            self.disarm("gcs")
+            return M.MAV_RESULT_ACCEPTED
+        return M.MAV_RESULT_DENIED
+
+    def _cmd_takeoff(self, p: tuple, frame: Any, m: Any) -> Any:
+        if not self.ready:
+            self.statustext(M.MAV_SEVERITY_CRITICAL, "Takeoff denied: no valid global position")
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
+        if not self.landed:
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
+        alt_amsl = p[6]
+        if math.isfinite(alt_amsl):
+            rel = alt_amsl - self.home.alt_m
+            self._pending_takeoff_alt_m = rel if rel > 0.5 else self.cfg.takeoff_alt_m
+        else:
+            self._pending_takeoff_alt_m = self.cfg.takeoff_alt_m
+        self._enter_mode("AUTO.TAKEOFF")
+        return M.MAV_RESULT_ACCEPTED
+
+    def _cmd_land(self, p: tuple, frame: Any, m: Any) -> Any:
+        self._enter_mode("AUTO.LAND")
+        return M.MAV_RESULT_ACCEPTED
+
+    def _cmd_rtl(self, p: tuple, frame: Any, m: Any) -> Any:
+        ok, reason = self.set_mode("AUTO.RTL")
+        return M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_TEMPORARILY_REJECTED
+
+    def _cmd_reposition(self, p: tuple, frame: Any, m: Any) -> Any:
+        if not self.ready or self.landed or not self.armed:
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
+        lat, lon = _latlon_from_params(p, frame)
+        alt = p[6] if math.isfinite(p[6]) else self.alt_m
+        n, e, d = self.home.to_ned(lat, lon, alt)
+        self.mode = "AUTO.LOITER"
+        self._ctl = ("hold", n, e, d)
+        return M.MAV_RESULT_ACCEPTED
+
+    def _cmd_change_speed(self, p: tuple, frame: Any, m: Any) -> Any:
+        if p[1] > 0:
+            self.cfg.speed_max_m_s = float(p[1])
+            return M.MAV_RESULT_ACCEPTED
+        return M.MAV_RESULT_DENIED
+
+    def _logic(self) -> None:
+        if self.mode == "OFFBOARD" and self.armed and not self.landed:
+            if self.t_s - self._last_setpoint_s > self.cfg.offboard_loss_timeout_s:
+                self._offboard_failsafe()
+        super()._logic()
+
+    def _offboard_failsafe(self) -> None:
+        act = int(self.cfg.offboard_loss_action)
+        self.counters["offboard_failsafes"] += 1
+        self.statustext(M.MAV_SEVERITY_CRITICAL, "Failsafe activated: No offboard signal")
+        if act == 3:
+            self._enter_mode("AUTO.RTL")
+        elif act == 4:
+            self._enter_mode("AUTO.LAND")
+        elif act == 5:
+            self._enter_mode("AUTO.LOITER")
+        elif act in (6, 7):
+            self.mode = "AUTO.LOITER"
+            self.disarm("failsafe")
+        else:
+            # Position / Altitude / Manual with no RC sticks: PX4 descends (measured on SIH).
+            self._enter_mode({0: "POSCTL", 1: "ALTCTL", 2: "MANUAL"}[act])
+            self._ctl = ("land", self.pn, self.pe)
+        self._failsafe = True
+
+    def landed_state(self) -> int:
+        if self._ctl[0] == "takeoff_wait":
+            return M.MAV_LANDED_STATE_ON_GROUND
+        return super().landed_state()
+
+
+PX4Vehicle._handlers = {**MockVehicle._handlers, "SET_MODE": PX4Vehicle._h_set_mode}
+PX4Vehicle._commands = {
+    **MockVehicle._commands,
+    M.MAV_CMD_DO_SET_MODE: PX4Vehicle._cmd_do_set_mode,
+    M.MAV_CMD_COMPONENT_ARM_DISARM: PX4Vehicle._cmd_arm_disarm,
+    M.MAV_CMD_NAV_TAKEOFF: PX4Vehicle._cmd_takeoff,
+    M.MAV_CMD_NAV_LAND: PX4Vehicle._cmd_land,
+    M.MAV_CMD_NAV_RETURN_TO_LAUNCH: PX4Vehicle._cmd_rtl,
+    M.MAV_CMD_DO_REPOSITION: PX4Vehicle._cmd_reposition,
+    M.MAV_CMD_DO_CHANGE_SPEED: PX4Vehicle._cmd_change_speed,
+}
+
+
+def make_vehicle(personality: str, **kwargs: Any) -> MockVehicle:
+    """Create a vehicle of the given personality (``"ardupilot"`` or ``"px4"``)."""
+    if personality == "ardupilot":
+        return ArduPilotVehicle(**kwargs)
+    if personality == "px4":
+        return PX4Vehicle(**kwargs)
+    raise ValueError(f"personality: expected 'ardupilot' or 'px4', got {personality!r}")
