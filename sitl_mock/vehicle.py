@@ -85,6 +85,14 @@ def _i32_from_f32(v: float) -> int:
     return struct.unpack("<i", struct.pack("<f", v))[0]
 
 
+def _ival(x: float) -> int:
+    """int() of a command parameter; NaN / inf (unused parameters) give 0."""
+    try:
+        return int(round(x)) if math.isfinite(x) else 0
+    except (TypeError, ValueError):
+        return 0
+
+
 def _clamp(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
@@ -142,6 +150,8 @@ class MockVehicle:
         self.alive = True
         self.outbox: list[bytes] = []
         self.counters: dict[str, int] = collections.defaultdict(int)
+        #: message types received but not acted upon (e.g. GCS HEARTBEAT), with counts
+        self.ignored_types: dict[str, int] = collections.Counter()
         self._parsers: "collections.OrderedDict[Any, mavlink.MAVLink]" = collections.OrderedDict()
         self._params: dict[str, _Param] = {}
         self._param_order: list[str] = []
@@ -366,6 +376,7 @@ class MockVehicle:
         handler = self._handlers.get(mtype)
         if handler is None:
             self.counters["ignored_msgs"] += 1
+            self.ignored_types[mtype] += 1
             return
         try:
             handler(self, m)
@@ -754,7 +765,7 @@ class MockVehicle:
             after()
 
     def _cmd_request_message(self, p: tuple, frame: Any, m: Any) -> Any:
-        msgid = int(p[0])
+        msgid = _ival(p[0])
         gen = self._generators.get(msgid)
         if gen is None:
             return M.MAV_RESULT_UNSUPPORTED
@@ -773,7 +784,9 @@ class MockVehicle:
         return M.MAV_RESULT_ACCEPTED, lambda: self.send(msg)
 
     def _cmd_set_message_interval(self, p: tuple, frame: Any, m: Any) -> Any:
-        msgid, interval_us = int(p[0]), p[1]
+        msgid, interval_us = _ival(p[0]), p[1]
+        if not math.isfinite(interval_us):
+            return M.MAV_RESULT_DENIED
         if msgid not in self._generators or msgid == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return M.MAV_RESULT_FAILED
         if interval_us < 0:
@@ -787,7 +800,7 @@ class MockVehicle:
         return M.MAV_RESULT_ACCEPTED
 
     def _cmd_get_message_interval(self, p: tuple, frame: Any, m: Any) -> Any:
-        msgid = int(p[0])
+        msgid = _ival(p[0])
         if msgid not in self._generators:
             return M.MAV_RESULT_FAILED
         iv = self._stream_interval_s.get(msgid, 0.0)
@@ -795,7 +808,7 @@ class MockVehicle:
         return M.MAV_RESULT_ACCEPTED, lambda: self.send(self.mav.message_interval_encode(msgid, us))
 
     def _cmd_reboot(self, p: tuple, frame: Any, m: Any) -> Any:
-        if int(p[0]) not in (1, 3):
+        if _ival(p[0]) not in (1, 3):
             return M.MAV_RESULT_UNSUPPORTED
         if self.armed:
             return M.MAV_RESULT_TEMPORARILY_REJECTED
@@ -1161,9 +1174,9 @@ class ArduPilotVehicle(MockVehicle):
         return True, ""
 
     def _cmd_do_set_mode(self, p: tuple, frame: Any, m: Any) -> Any:
-        if not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if not _ival(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return M.MAV_RESULT_UNSUPPORTED
-        return self._mode_result(int(p[1]))
+        return self._mode_result(_ival(p[1]))
 
     def _mode_result(self, number: int) -> int:
         name = self.MODE_NAMES.get(number)
@@ -1182,7 +1195,7 @@ class ArduPilotVehicle(MockVehicle):
             self._mode_result(int(m.custom_mode))
 
     def _cmd_arm_disarm(self, p: tuple, frame: Any, m: Any) -> Any:
-        force = int(round(p[1])) == _FORCE_MAGIC
+        force = _ival(p[1]) == _FORCE_MAGIC
         if p[0] == 1.0:
             if self.armed:
                 return M.MAV_RESULT_ACCEPTED
@@ -1422,12 +1435,13 @@ class PX4Vehicle(MockVehicle):
 
     # ---- offboard stream
     def offboard_stream_live(self) -> bool:
-        """True if set-points currently arrive faster than ``offboard_min_rate_hz``."""
-        ts = self._setpoint_times
-        period = 1.0 / self.cfg.offboard_min_rate_hz
-        if len(ts) < 2 or self.t_s - ts[-1] > period + _EPS_S:
-            return False
-        return (ts[-1] - ts[0]) / (len(ts) - 1) <= period + _EPS_S
+        """True if the last set-point is younger than ``1 / offboard_min_rate_hz`` (0.5 s at 2 Hz).
+
+        PX4's offboard check only looks at the age of the last set-point, so a
+        client may send one set-point and switch at once while it keeps
+        streaming (MAVSDK's ``set_velocity_ned(); start()`` does exactly that).
+        """
+        return self.t_s - self._last_setpoint_s <= 1.0 / self.cfg.offboard_min_rate_hz + _EPS_S
 
     def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
                     yaw_t: float | None, yaw_r: float | None) -> None:
@@ -1506,9 +1520,9 @@ class PX4Vehicle(MockVehicle):
         return M.MAV_RESULT_ACCEPTED
 
     def _cmd_do_set_mode(self, p: tuple, frame: Any, m: Any) -> Any:
-        if not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if not _ival(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return M.MAV_RESULT_UNSUPPORTED
-        return self._mode_from_numbers(int(p[1]), int(p[2]))
+        return self._mode_from_numbers(_ival(p[1]), _ival(p[2]))
 
     def _h_set_mode(self, m: Any) -> None:
         if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
@@ -1516,7 +1530,7 @@ class PX4Vehicle(MockVehicle):
             self._mode_from_numbers((cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
 
     def _cmd_arm_disarm(self, p: tuple, frame: Any, m: Any) -> Any:
-        force = int(round(p[1])) == _FORCE_MAGIC
+        force = _ival(p[1]) == _FORCE_MAGIC
         if p[0] == 1.0:
             if self.armed:
                 return M.MAV_RESULT_ACCEPTED
