@@ -43,7 +43,8 @@ class MockConfig:
     land_slow_alt_m : float
         Below this height the final ``land_speed_m_s`` applies (LAND_ALT_LOW).
     position_gain_1_s : float
-        Proportional gain of the position loop (m/s per m of error).
+        Proportional gain of the position loop (m/s per m of error); 0.5 with
+        ``velocity_tau_s = 0.6`` gives a damping ratio of 0.9 (no visible overshoot).
     takeoff_alt_m : float
         Default takeoff height when a command gives none (PX4 MIS_TAKEOFF_ALT).
     rtl_alt_m : float
@@ -98,7 +99,7 @@ class MockConfig:
     descent_speed_m_s: float = 1.5
     land_speed_m_s: float = 0.5
     land_slow_alt_m: float = 10.0
-    position_gain_1_s: float = 1.0
+    position_gain_1_s: float = 0.5
     takeoff_alt_m: float = 2.5
     rtl_alt_m: float = 15.0
     ekf_ready_delay_s: float = 2.0

@@ -1,0 +1,166 @@
+"""Test helpers for sitl_mock: a tiny pymavlink client over a memory link, free ports, waiting."""
+
+from __future__ import annotations
+
+import socket
+import time
+from typing import Any, Callable
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl_mock import Fleet, MockConfig, VirtualClock
+
+M = mavlink
+
+
+class MemClient:
+    """A GCS (sysid 255, compid 190) talking to one vehicle over ``fleet.memory_link(i)``.
+
+    Every received message is kept in :attr:`log` (with the virtual time of the
+    step that delivered it) so tests can assert on whole exchanges.
+    """
+
+    def __init__(self, fleet: Fleet, i: int = 0, sysid: int = 255, compid: int = 190,
+                 signing_key: bytes | None = None) -> None:
+        self.fleet = fleet
+        self.i = i
+        self.link = fleet.memory_link(i)
+        self.mav = mavlink.MAVLink(None, sysid, compid)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = 1
+        self.log: list[tuple[float, Any]] = []
+        self.target = fleet.vehicles[i].sysid
+
+    # sending -----------------------------------------------------------
+    def send(self, msg: Any) -> bytes:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        self.link.write(buf)
+        return buf
+
+    def raw(self, data: bytes) -> None:
+        self.link.write(data)
+
+    def command_long(self, command: int, *params: float, target: int | None = None) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(self.mav.command_long_encode(self.target if target is None else target, 1, command, 0, *p))
+
+    def command_int(self, command: int, frame: int, p1: float = 0, p2: float = 0, p3: float = 0, p4: float = 0,
+                    x: int = 0, y: int = 0, z: float = 0) -> None:
+        self.send(self.mav.command_int_encode(self.target, 1, frame, command, 0, 0, p1, p2, p3, p4, x, y, z))
+
+    def velocity(self, vn: float, ve: float, vd: float, frame: int = M.MAV_FRAME_LOCAL_NED,
+                 mask: int = 0x0DC7) -> None:
+        self.send(self.mav.set_position_target_local_ned_encode(0, self.target, 1, frame, mask, 0, 0, 0,
+                                                                vn, ve, vd, 0, 0, 0, 0, 0))
+
+    # receiving ---------------------------------------------------------
+    def pump(self) -> list[Any]:
+        msgs = self.mav.parse_buffer(self.link.read()) or []
+        t = self.fleet.clock.now()
+        msgs = [m for m in msgs if m.get_type() != "BAD_DATA"]
+        self.log.extend((t, m) for m in msgs)
+        return msgs
+
+    def step(self, dt_s: float, n: int = 1) -> list[Any]:
+        out = []
+        for _ in range(n):
+            self.fleet.step(dt_s)
+            out.extend(self.pump())
+        return out
+
+    def of_type(self, mtype: str) -> list[Any]:
+        return [m for _, m in self.log if m.get_type() == mtype]
+
+    def wait(self, mtype: str, cond: Callable[[Any], bool] = lambda m: True, timeout_s: float = 5.0,
+             dt_s: float = 0.02) -> Any:
+        """Step the virtual clock until a matching message arrives; fail after ``timeout_s`` simulated."""
+        t_end = self.fleet.clock.now() + timeout_s
+        while self.fleet.clock.now() <= t_end:
+            for m in self.step(dt_s):
+                if m.get_type() == mtype and cond(m):
+                    return m
+        raise AssertionError(f"no {mtype} matching condition within {timeout_s} s (virtual)")
+
+    def ack(self, command: int, timeout_s: float = 1.0) -> int:
+        return self.wait("COMMAND_ACK", lambda m: m.command == command, timeout_s).result
+
+    def run_until(self, cond: Callable[[], bool], timeout_s: float, dt_s: float = 0.02) -> float:
+        """Step until ``cond()``; return the virtual time it took.  Fails on timeout."""
+        t0 = self.fleet.clock.now()
+        while not cond():
+            if self.fleet.clock.now() - t0 > timeout_s:
+                raise AssertionError(f"condition not met within {timeout_s} s (virtual)")
+            self.step(dt_s)
+        return self.fleet.clock.now() - t0
+
+
+def make_fleet(count: int = 1, personality: str = "ardupilot", **cfg: Any) -> tuple[Fleet, VirtualClock]:
+    clock = VirtualClock()
+    fleet = Fleet(count=count, personality=personality, clock=clock, config=MockConfig(**cfg))
+    return fleet, clock
+
+
+def ready_vehicle(personality: str = "ardupilot", **cfg: Any) -> tuple[Fleet, MemClient]:
+    """A fleet of one whose estimator is ready (boot delay elapsed)."""
+    fleet, _ = make_fleet(1, personality, **cfg)
+    c = MemClient(fleet)
+    c.step(0.1, int(fleet.config.ekf_ready_delay_s / 0.1) + 2)
+    return fleet, c
+
+
+def ap_set_mode(c: MemClient, name: str) -> int:
+    from sitl_mock import ArduPilotVehicle
+    c.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ArduPilotVehicle.MODES[name])
+    return c.ack(M.MAV_CMD_DO_SET_MODE)
+
+
+def px4_set_mode(c: MemClient, name: str) -> int:
+    from sitl_mock import px4_custom_mode
+    cm = px4_custom_mode(name)
+    c.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, (cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+    return c.ack(M.MAV_CMD_DO_SET_MODE)
+
+
+def ap_airborne(alt_m: float = 10.0, **cfg: Any) -> tuple[Fleet, MemClient]:
+    """ArduPilot vehicle in GUIDED, armed, hovering at ``alt_m``."""
+    fleet, c = ready_vehicle("ardupilot", **cfg)
+    assert ap_set_mode(c, "GUIDED") == M.MAV_RESULT_ACCEPTED
+    c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert c.ack(M.MAV_CMD_COMPONENT_ARM_DISARM) == M.MAV_RESULT_ACCEPTED
+    c.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m)
+    assert c.ack(M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
+    v = fleet.vehicles[0]
+    c.run_until(lambda: v._ctl[0] == "hold" and abs(v.vd) < 0.05, 30.0)
+    return fleet, c
+
+
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def free_tcp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def wait_for(cond: Callable[[], Any], timeout_s: float, what: str, poll_s: float = 0.01) -> Any:
+    """Poll ``cond`` on the wall clock until truthy; fail with ``what`` after ``timeout_s``."""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        r = cond()
+        if r:
+            return r
+        if time.monotonic() > t_end:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(poll_s)
