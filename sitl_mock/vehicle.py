@@ -570,7 +570,7 @@ class MockVehicle:
             self._ctl = ("hold", self.pn, self.pe, self.pd)
         # auto-disarm on the ground
         if self.armed and self.landed:
-            if self.has_flown and kind == "land":
+            if self.has_flown and self._touchdown_disarms(kind):
                 if self.t_s - self._landed_since_s >= self.cfg.land_disarm_delay_s - _EPS_S:
                     self.disarm("landed")
             elif self.t_s - max(self._landed_since_s, self._armed_at_s) >= self.cfg.disarm_delay_s - _EPS_S:
@@ -580,6 +580,10 @@ class MockVehicle:
             self.boot(self.t_s)
 
     ready_seen = False
+
+    def _touchdown_disarms(self, kind: str) -> bool:
+        """Whether a touchdown after flight disarms after ``land_disarm_delay_s`` (else ``disarm_delay_s``)."""
+        return kind == "land"
 
     def on_ready(self) -> None:
         """Called once when the estimator becomes ready."""
@@ -1624,6 +1628,10 @@ class PX4Vehicle(MockVehicle):
             self._enter_mode({0: "POSCTL", 1: "ALTCTL", 2: "MANUAL"}[act])
             self._ctl = ("land", self.pn, self.pe)
         self._failsafe = True
+
+    def _touchdown_disarms(self, kind: str) -> bool:
+        # PX4's land detector disarms COM_DISARM_LAND after any touchdown
+        return True
 
     def landed_state(self) -> int:
         if self._ctl[0] == "takeoff_wait":
