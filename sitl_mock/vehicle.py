@@ -808,7 +808,7 @@ class MockVehicle:
         if msgid not in self._generators:
             return M.MAV_RESULT_FAILED
         iv = self._stream_interval_s.get(msgid, 0.0)
-        us = int(iv * 1e6) if iv > 0 else -1
+        us = int(round(iv * 1e6)) if iv > 0 else -1
         return M.MAV_RESULT_ACCEPTED, lambda: self.send(self.mav.message_interval_encode(msgid, us))
 
     def _cmd_reboot(self, p: tuple, frame: Any, m: Any) -> Any:
