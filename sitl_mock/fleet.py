@@ -142,7 +142,7 @@ class Fleet:
         on, oe, od = self.config.instance_offset_ned_m
         t0 = self.clock.now()
         self.vehicles: list[MockVehicle] = [
-            make_vehicle(personality, index=i, sysid=i + 1, home=base.offset(on * i, oe * i, od * i),
+            make_vehicle(personality, index=i, sysid=i + 1, home=base.offset(on * i, oe * i, od * i) if i else base,
                          config=self.config, clock=self.clock, seed=self.seed, signing_key=signing_key, t_s=t0)
             for i in range(count)
         ]

@@ -1,0 +1,181 @@
+"""Fleet API: virtual clock, memory links, distinct homes and frames, kill/restart, noise, wind, config."""
+
+import json
+import math
+import time
+
+import pymap3d
+import pytest
+
+from mockutil import M, MemClient, make_fleet, ready_vehicle
+
+from sitl_mock import ConfigError, Fleet, MockConfig, VirtualClock, WallClock, load_config
+from sitl_mock.geo import LocalFrame
+
+
+def test_virtual_clock_and_wall_clock():
+    c = VirtualClock(start_s=5.0)
+    assert c.now() == 5.0
+    c.advance(0.25)
+    assert c.now() == 5.25
+    with pytest.raises(ValueError):
+        c.advance(-1.0)
+    w = WallClock(speedup=1000.0)
+    t0 = w.now()
+    time.sleep(0.01)  # the wall clock itself is what is under test here
+    assert w.now() - t0 >= 9.0
+    with pytest.raises(ValueError):
+        WallClock(speedup=0)
+
+
+def test_step_advances_clock_and_nothing_moves_without_it():
+    fleet, clock = make_fleet(1)
+    link = fleet.memory_link(0)
+    assert link is fleet.memory_link(0)
+    assert link.read() == b""
+    fleet.step(0.5)
+    assert clock.now() == 0.5
+    first = link.read()
+    assert first and link.read() == b""
+    with pytest.raises(TypeError):
+        Fleet(1, clock=WallClock()).step(0.1)
+
+
+def test_three_vehicles_distinct_sysids_homes_and_local_frames():
+    fleet, clock = make_fleet(3, "ardupilot")
+    clients = [MemClient(fleet, i) for i in range(3)]
+    for c in clients:
+        c.send(c.mav.request_data_stream_encode(c.target, 1, M.MAV_DATA_STREAM_POSITION, 5, 1))
+    clients[0].step(0.1, 40)
+    for i, c in enumerate(clients):
+        c.pump()
+        hb = c.of_type("HEARTBEAT")[-1]
+        assert hb.get_srcSystem() == i + 1 and hb.get_srcComponent() == 1
+        assert {m.get_srcSystem() for _, m in c.log} == {i + 1}
+    lpn = [c.of_type("LOCAL_POSITION_NED")[-1] for c in clients]
+    gpi = [c.of_type("GLOBAL_POSITION_INT")[-1] for c in clients]
+    # every vehicle sits at the origin of its own local frame ...
+    assert all(abs(m.x) < 1e-6 and abs(m.y) < 1e-6 for m in lpn)
+    # ... but GLOBAL_POSITION_INT shows them 5 m apart eastwards (instance offset)
+    base = (gpi[0].lat * 1e-7, gpi[0].lon * 1e-7, gpi[0].alt * 1e-3)
+    for i, m in enumerate(gpi):
+        n, e, d = pymap3d.geodetic2ned(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3, *base)
+        assert n == pytest.approx(0.0, abs=0.02) and e == pytest.approx(5.0 * i, abs=0.02)
+    # a custom fleet home is vehicle 0's home
+    f2 = Fleet(2, clock=VirtualClock(), home=(47.0, 8.0, 400.0))
+    assert f2.vehicles[0].home.lat_deg == 47.0 and f2.vehicles[1].lon_deg > 8.0
+
+
+def test_kill_and_restart():
+    fleet, c = ready_vehicle("ardupilot")
+    v = fleet.vehicles[0]
+    c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert c.ack(M.MAV_CMD_COMPONENT_ARM_DISARM) == M.MAV_RESULT_ACCEPTED
+    fleet.kill(0)
+    c.log.clear()
+    c.step(0.1, 30)
+    assert not c.log  # silent
+    c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    c.step(0.1, 5)
+    assert not c.log and v.armed  # deaf too
+    fleet.restart(0)
+    hb = c.wait("HEARTBEAT")
+    assert hb.get_srcSystem() == 1
+    assert not v.armed and v.mode == "STABILIZE"
+    c.send(c.mav.request_data_stream_encode(1, 1, M.MAV_DATA_STREAM_POSITION, 5, 1))
+    gp = c.wait("GLOBAL_POSITION_INT")
+    assert gp.time_boot_ms < 1000  # new boot
+    assert v.counters["boots"] == 2
+
+
+def test_reboot_command_restarts_the_vehicle():
+    fleet, c = ready_vehicle("px4")
+    v = fleet.vehicles[0]
+    c.command_long(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1)
+    assert c.ack(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN) == M.MAV_RESULT_ACCEPTED
+    c.step(0.1, 5)
+    assert v.counters["boots"] == 2 and v.time_boot_ms < 400
+
+
+def test_seeded_noise_is_reproducible_and_sized():
+    def run(seed):
+        fleet = Fleet(1, "px4", clock=VirtualClock(), config=MockConfig(gps_noise_m=0.5, velocity_noise_m_s=0.1),
+                      seed=seed)
+        c = MemClient(fleet)
+        c.step(0.1, 100)
+        return [(m.x, m.y, m.vx) for m in c.of_type("LOCAL_POSITION_NED")]
+    a, b, other = run(3), run(3), run(4)
+    assert a == b and a != other
+    xs = [x for x, _, _ in a]
+    sd = (sum(x * x for x in xs) / len(xs)) ** 0.5
+    assert 0.3 < sd < 0.7
+
+
+def test_wind_leaves_a_tracking_error():
+    fleet, c = ready_vehicle("ardupilot", wind_ned_m_s=(0.0, 5.0, 0.0))
+    from mockutil import ap_set_mode
+    ap_set_mode(c, "GUIDED")
+    c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    c.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5)
+    c.step(0.1, 100)
+    v = fleet.vehicles[0]
+    assert v.pe > 1.0  # pushed downwind while the loop corrects
+
+
+def test_geo_matches_pymap3d():
+    f = LocalFrame(-35.363261, 149.165230, 584.0)
+    for n, e, d in [(0, 0, 0), (1000, -2000, -50), (-15000, 30000, 100), (3.3, 4.4, -5.5)]:
+        lat, lon, alt = f.to_geodetic(n, e, d)
+        lat2, lon2, alt2 = pymap3d.ned2geodetic(n, e, d, -35.363261, 149.165230, 584.0)
+        assert lat == pytest.approx(lat2, abs=1e-9) and lon == pytest.approx(lon2, abs=1e-9)
+        assert alt == pytest.approx(alt2, abs=1e-4)
+        back = f.to_ned(lat, lon, alt)
+        assert back == pytest.approx((n, e, d), abs=1e-4)
+
+
+def test_config_validation_and_files(tmp_path):
+    with pytest.raises(ConfigError, match="velocity_tau_s"):
+        MockConfig(velocity_tau_s=0)
+    with pytest.raises(ConfigError, match="telemetry_rates_hz.NOPE"):
+        MockConfig(telemetry_rates_hz={"NOPE": 1})
+    with pytest.raises(ConfigError, match="offboard_loss_action"):
+        MockConfig(offboard_loss_action=9)
+    p = tmp_path / "mock.yaml"
+    p.write_text("sitl_mock:\n  ekf_ready_delay_s: 43\n  telemetry_rates_hz: {GLOBAL_POSITION_INT: 20}\n")
+    cfg = load_config(p)
+    assert cfg.ekf_ready_delay_s == 43.0
+    fleet = Fleet(1, "ardupilot", clock=VirtualClock(), config=cfg)
+    assert fleet.vehicles[0].message_rates_hz()["GLOBAL_POSITION_INT"] == pytest.approx(20.0)
+    j = tmp_path / "mock.json"
+    j.write_text(json.dumps({"wind_ned_m_s": [1, 2]}))
+    with pytest.raises(ConfigError, match=r"mock.json: wind_ned_m_s"):
+        load_config(j)
+    j.write_text(json.dumps({"bogus": 1}))
+    with pytest.raises(ConfigError, match=r"mock.json: bogus: unknown setting"):
+        load_config(j)
+    j.write_text("{not json")
+    with pytest.raises(ConfigError, match="syntax error"):
+        load_config(j)
+    t = tmp_path / "mock.toml"
+    t.write_text("guided_timeout_s = 2.5\n")
+    assert load_config(t).guided_timeout_s == 2.5
+    with pytest.raises(ConfigError, match="unknown config format"):
+        load_config(tmp_path / "x.ini") if (tmp_path / "x.ini").write_text("") is not None else None
+
+
+def test_virtual_clock_is_fast():
+    """3 vehicles streaming GLOBAL_POSITION_INT at 20 Hz (what the bridge asks for), stepped at 20 Hz,
+    every frame encoded by the vehicles and decoded by the clients: >= 500x real time."""
+    fleet, clock = make_fleet(3, "ardupilot", telemetry_rates_hz={"GLOBAL_POSITION_INT": 20}, physics_dt_s=0.05)
+    clients = [MemClient(fleet, i) for i in range(3)]
+    best = 0.0
+    n_msgs = 0
+    for _ in range(3):  # best of three: the machine is shared
+        t0 = time.perf_counter()
+        for _ in range(400):  # 20 s simulated
+            fleet.step(0.05)
+            for c in clients:
+                n_msgs += len(c.mav.parse_buffer(c.link.read()) or [])
+        best = max(best, 20.0 / (time.perf_counter() - t0))
+    assert n_msgs >= 3 * 3 * 20 * 20 * 0.99
+    assert best >= 500, best
