@@ -164,3 +164,87 @@ def wait_for(cond: Callable[[], Any], timeout_s: float, what: str, poll_s: float
         if time.monotonic() > t_end:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         time.sleep(poll_s)
+
+
+def free_port_block(count: int, step: int = 10, tcp: bool = False) -> int:
+    """A base port such that ``base + step*i`` is free (UDP, and TCP if asked) for ``i < count``."""
+    import random
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randrange(20000, 60000 - step * count)
+        socks = []
+        try:
+            for i in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + step * i))
+                if tcp:
+                    t = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                    socks.append(t)
+                    t.bind(("127.0.0.1", base + step * i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port block")
+
+
+class UdpPeer:
+    """A raw UDP MAVLink client (no mavutil): send to a port, parse what comes back."""
+
+    def __init__(self, port: int | None = None, bind_port: int = 0, sysid: int = 255, compid: int = 190,
+                 signing_key: bytes | None = None) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", bind_port))
+        self.sock.settimeout(0.05)
+        self.addr = ("127.0.0.1", port) if port else None
+        self.mav = mavlink.MAVLink(None, sysid, compid)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = 1
+        self.received: list[Any] = []
+
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def send(self, msg: Any) -> None:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        self.sock.sendto(buf, self.addr)
+
+    def poll(self) -> list[Any]:
+        out = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (socket.timeout, BlockingIOError):
+                break
+            if self.addr is None:
+                self.addr = addr
+            out.extend(m for m in (self.mav.parse_buffer(data) or []) if m.get_type() != "BAD_DATA")
+            self.sock.settimeout(0.0)
+        self.sock.settimeout(0.05)
+        self.received.extend(out)
+        return out
+
+    def wait(self, mtype: str, cond: Callable[[Any], bool] = lambda m: True, timeout_s: float = 5.0,
+             heartbeat: bool = True) -> Any:
+        """Wait (wall clock) for a matching message; send a GCS heartbeat every 0.5 s meanwhile."""
+        t_end = time.monotonic() + timeout_s
+        next_hb = 0.0
+        while time.monotonic() < t_end:
+            if heartbeat and self.addr is not None and time.monotonic() >= next_hb:
+                self.send(self.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+                next_hb = time.monotonic() + 0.5
+            for m in self.poll():
+                if m.get_type() == mtype and cond(m):
+                    return m
+        raise AssertionError(f"no {mtype} within {timeout_s} s")
+
+    def close(self) -> None:
+        self.sock.close()

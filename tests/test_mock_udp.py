@@ -1,0 +1,265 @@
+"""UDP/TCP server and the ``sitl-mock`` CLI, driven by real sockets and pymavlink."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from pymavlink import mavutil
+
+from mockutil import M, UdpPeer, free_port_block, free_udp_port, wait_for
+
+from sitl_mock import Fleet, MockConfig, UdpFleetServer, VirtualClock, WallClock, signing_key_from_text
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _cli(*args, env=None):
+    e = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    if env:
+        e.update(env)
+    return subprocess.Popen([sys.executable, "-m", "sitl_mock", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=e, cwd=REPO)
+
+
+def _ready_lines(p, n, timeout_s=15.0):
+    lines = []
+    t_end = time.monotonic() + timeout_s
+    while len(lines) < n:
+        assert time.monotonic() < t_end, f"only {len(lines)} ready lines"
+        line = p.stdout.readline()
+        assert line, f"sitl-mock exited early: {p.stderr.read()}"
+        if " ready: " in line:
+            lines.append(line.strip())
+    return lines
+
+
+def _stop(p):
+    p.send_signal(signal.SIGTERM)
+    try:
+        return p.wait(10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
+@pytest.fixture
+def server():
+    servers = []
+
+    def make(count=1, personality="ardupilot", clock=None, **kw):
+        fleet = Fleet(count, personality, clock=clock or WallClock(), config=MockConfig(ekf_ready_delay_s=0.5))
+        srv = UdpFleetServer(fleet, base_port=0, **kw).start()
+        servers.append(srv)
+        return fleet, srv
+    yield make
+    for s in servers:
+        s.stop()
+
+
+def test_every_peer_that_talked_gets_telemetry(server):
+    fleet, srv = server(1)
+    a, b = UdpPeer(srv.udp_ports[0]), UdpPeer(srv.udp_ports[0])
+    try:
+        assert a.wait("HEARTBEAT").get_srcSystem() == 1
+        assert b.wait("HEARTBEAT").get_srcSystem() == 1
+        a.send(a.mav.request_data_stream_encode(1, 1, M.MAV_DATA_STREAM_POSITION, 10, 1))
+        a.wait("GLOBAL_POSITION_INT")
+        b.wait("GLOBAL_POSITION_INT")  # b never asked, but it is a peer: it sees the stream too
+        # a command ACK reaches the peers as well (broadcast like SITL's serial0 + MAVProxy outputs)
+        b.send(b.mav.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+        assert b.wait("COMMAND_ACK").result == M.MAV_RESULT_ACCEPTED
+        assert a.wait("AUTOPILOT_VERSION")
+    finally:
+        a.close()
+        b.close()
+
+
+def test_tcp_and_out_push(server):
+    out_sock = UdpPeer(bind_port=0)
+    fleet, srv = server(2, "px4", tcp_base_port=0, outs=[("127.0.0.1", out_sock.port)])
+    try:
+        # vehicle 0 pushes to port, vehicle 1 to port + 1 (PX4 SITL style); nobody talked first
+        hb = out_sock.wait("HEARTBEAT", heartbeat=False)
+        assert hb.get_srcSystem() == 1 and hb.autopilot == M.MAV_AUTOPILOT_PX4
+        t = mavutil.mavlink_connection(f"tcp:127.0.0.1:{srv.tcp_ports[1]}", source_system=255)
+        try:
+            hb = t.wait_heartbeat(timeout=5)
+            assert hb is not None and hb.get_srcSystem() == 2
+            t.mav.command_long_send(2, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)
+            ack = t.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+            assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+        finally:
+            t.close()
+        assert srv.connection_strings(1)[1] == f"tcp:127.0.0.1:{srv.tcp_ports[1]}"
+    finally:
+        out_sock.close()
+
+
+def test_server_with_virtual_clock_and_speedup(server):
+    clock = VirtualClock()
+    fleet, srv = server(1, clock=clock, speedup=20.0)
+    p = UdpPeer(srv.udp_ports[0])
+    try:
+        p.wait("HEARTBEAT")
+        t0w, t0s = time.monotonic(), clock.now()
+        wait_for(lambda: clock.now() - t0s >= 4.0, 5.0, "4 simulated seconds")
+        assert (clock.now() - t0s) / (time.monotonic() - t0w) > 10.0
+    finally:
+        p.close()
+
+
+def test_udp_flood_and_garbage_do_not_stall(server):
+    fleet, srv = server(1)
+    p = UdpPeer(srv.udp_ports[0])
+    try:
+        p.wait("HEARTBEAT")
+        junk = os.urandom(1400)
+        for _ in range(3000):
+            p.sock.sendto(junk, p.addr)
+        # a command sent inside the flood may be dropped with it (like a saturated radio); clients retry,
+        # and the vehicle answers within a couple of retries once the burst has been discarded
+        t0 = time.monotonic()
+        ack = None
+        for _ in range(10):
+            p.send(p.mav.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+            try:
+                ack = p.wait("COMMAND_ACK", timeout_s=0.5)
+                break
+            except AssertionError:
+                continue
+        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+        assert time.monotonic() - t0 < 2.0
+        v = fleet.vehicles[0]
+        assert v.counters["bad_data"] > 0 or v.counters["flood_dropped_bytes"] > 0
+        assert p.wait("HEARTBEAT")
+    finally:
+        p.close()
+
+
+def test_cli_three_vehicles_distinct_sysids_and_sigterm():
+    base = free_port_block(3)
+    p = _cli("--count", "3", "--base-port", str(base), "--speedup", "2")
+    try:
+        lines = _ready_lines(p, 3)
+        for i, line in enumerate(lines):
+            assert f"vehicle {i} sysid {i + 1}" in line and f"udpout:127.0.0.1:{base + 10 * i}" in line
+        for i in range(3):
+            peer = UdpPeer(base + 10 * i)
+            try:
+                hb = peer.wait("HEARTBEAT")
+                assert hb.get_srcSystem() == i + 1 and hb.get_srcComponent() == 1
+                assert hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
+            finally:
+                peer.close()
+    finally:
+        rc = _stop(p)
+    assert rc == 0
+    assert "Traceback" not in p.stderr.read()
+
+
+def _one_line_exit2(p):
+    out, err = p.communicate(timeout=15)
+    assert p.returncode == 2, (out, err)
+    lines = [ln for ln in err.strip().splitlines() if ln]
+    assert len(lines) == 1 and lines[0].startswith("sitl-mock:"), err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_cli_port_in_use_bad_option_bad_config(tmp_path):
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    try:
+        port = busy.getsockname()[1]
+        line = _one_line_exit2(_cli("--base-port", str(port)))
+        assert str(port) in line and "in use" in line
+    finally:
+        busy.close()
+    assert "--count" in _one_line_exit2(_cli("--count", "zero"))
+    assert "--personality" in _one_line_exit2(_cli("--personality", "inav"))
+    assert "unrecognized" in _one_line_exit2(_cli("--frobnicate"))
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("velocity_tau_s: -1\n")
+    line = _one_line_exit2(_cli("--config", str(cfg)))
+    assert "bad.yaml" in line and "velocity_tau_s" in line
+    line = _one_line_exit2(_cli("--signing-key-file", str(tmp_path / "missing.key")))
+    assert "missing.key" in line
+
+
+def test_cli_signing_key_from_env_rejects_unsigned():
+    base = free_port_block(1)
+    passphrase = "mock-signing-passphrase"
+    p = _cli("--base-port", str(base), env={"SITL_MOCK_SIGNING_KEY": passphrase})
+    try:
+        line = _ready_lines(p, 1)[0]
+        assert passphrase not in line
+        key = signing_key_from_text(passphrase)
+        signed = UdpPeer(base, signing_key=key)
+        plain = UdpPeer(base)
+        try:
+            hb = signed.wait("HEARTBEAT")
+            assert hb._signed
+            plain.send(plain.mav.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+            with pytest.raises(AssertionError):
+                plain.wait("COMMAND_ACK", timeout_s=1.0, heartbeat=False)
+            signed.send(signed.mav.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+            assert signed.wait("COMMAND_ACK").result == M.MAV_RESULT_ACCEPTED
+        finally:
+            signed.close()
+            plain.close()
+    finally:
+        assert _stop(p) == 0
+
+
+def test_pymavlink_script_flies_ardupilot_guided_velocity():
+    """A plain pymavlink client (mavutil) over UDP: GUIDED, arm, takeoff, velocity set-points, stop."""
+    base = free_port_block(1)
+    p = _cli("--base-port", str(base), "--speedup", "4")
+    try:
+        _ready_lines(p, 1)
+        mav = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base}", source_system=255)
+        try:
+            mav.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            assert mav.wait_heartbeat(timeout=5) is not None
+            assert mav.flightmode == "STABILIZE"
+            mav.mav.request_data_stream_send(1, 1, M.MAV_DATA_STREAM_ALL, 10, 1)
+
+            def ack(cmd):
+                m = mav.recv_match(type="COMMAND_ACK", condition=f"COMMAND_ACK.command=={cmd}", blocking=True,
+                                   timeout=5)
+                assert m is not None, cmd
+                return m.result
+            # wait for the estimator (GPS 3-D fix), as a script for real SITL must
+            wait_for(lambda: (m := mav.recv_match(type="GPS_RAW_INT", blocking=True, timeout=1)) and m.fix_type >= 3,
+                     15, "GPS fix")
+            mav.set_mode("GUIDED")
+            assert ack(M.MAV_CMD_DO_SET_MODE) == M.MAV_RESULT_ACCEPTED
+            mav.arducopter_arm()
+            assert ack(M.MAV_CMD_COMPONENT_ARM_DISARM) == M.MAV_RESULT_ACCEPTED
+            mav.mav.command_long_send(1, 1, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 5)
+            assert ack(M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
+            wait_for(lambda: (m := mav.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=1))
+                     and m.relative_alt > 4800, 20, "takeoff to 5 m")
+            start = mav.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=2)
+            t_end = time.monotonic() + 2.5  # 10 s simulated
+            while time.monotonic() < t_end:
+                mav.mav.set_position_target_local_ned_send(0, 1, 1, M.MAV_FRAME_LOCAL_NED, 0x0DC7,
+                                                           0, 0, 0, 3.0, 0, 0, 0, 0, 0, 0, 0)
+                mav.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.05)
+            gp = mav.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=2)
+            assert gp.vx == pytest.approx(300, abs=10)  # cm/s north
+            import pymap3d
+            n, e, _ = pymap3d.geodetic2ned(gp.lat * 1e-7, gp.lon * 1e-7, gp.alt * 1e-3,
+                                           start.lat * 1e-7, start.lon * 1e-7, start.alt * 1e-3)
+            assert 15 < n < 32 and abs(e) < 1.0
+            # stop sending: GUID_TIMEOUT then brake to a hover
+            wait_for(lambda: (m := mav.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=1))
+                     and abs(m.vx) < 20, 5, "stop after GUID_TIMEOUT")
+        finally:
+            mav.close()
+    finally:
+        assert _stop(p) == 0
