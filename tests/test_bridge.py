@@ -93,7 +93,9 @@ def test_in_memory_closed_loop_converges_and_matches_the_reference(personality, 
     # ended safe: holding, not flying away
     expected = "AUTO.LOITER" if personality == "px4" else "BRAKE"
     assert all(v.mode == expected for v in bridge.vehicles)
-    fleet.step(5.0)
+    # 7 m/s at ~1.6 m/s^2 (ArduCopter SITL: below 0.3 m/s ~6 s after the stop); PX4's
+    # loiter in the mock settles back onto its hold point, which takes longer
+    fleet.step(8.0 if personality == "ardupilot" else 15.0)
     assert max(np.hypot(*v.velocity_ned_m_s[:2]) for v in fleet.vehicles) < 0.3
     # records: CSV has every tick, tlog parses, summary written
     s = json.loads((tmp_path / "summary.json").read_text())
@@ -124,7 +126,7 @@ def test_lost_link_guard_holds_the_others_then_aborts(tmp_path):
     t_abort = next(t for t, e in summary.events if e.startswith("hold: lost link"))
     assert 2.9 <= t_abort - t_lost <= 3.2
     assert bridge.vehicles[0].mode == "BRAKE" and bridge.vehicles[1].mode == "BRAKE"
-    fleet.step(6.0)
+    fleet.step(8.0)
     assert np.hypot(*fleet.vehicles[0].velocity_ned_m_s[:2]) < 0.3
 
 
