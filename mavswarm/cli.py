@@ -103,6 +103,60 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_shim(args: argparse.Namespace) -> int:
+    import signal
+
+    from .shim import load_shim_model
+    from .shim_proxy import ProxyError, ShimProxy, format_summary, main_loop, parse_hostport
+
+    try:
+        listen = parse_hostport(args.listen, "--listen")
+        forward = parse_hostport(args.forward, "--forward")
+    except ProxyError as exc:
+        raise UsageError(str(exc)) from None
+    if args.distance_m is not None and not (args.distance_m > 0 and math.isfinite(args.distance_m)):
+        raise UsageError(f"--distance-m must be > 0, got {args.distance_m:g}")
+    if not args.stats_interval_s >= 0:
+        raise UsageError(f"--stats-interval-s must be >= 0, got {args.stats_interval_s:g}")
+    if args.duration_s is not None and not args.duration_s > 0:
+        raise UsageError(f"--duration-s must be > 0, got {args.duration_s:g}")
+    if args.model is None:
+        from .config import default_scenario_path
+
+        _, cfg = load_shim_model(default_scenario_path())
+    else:
+        _, cfg = load_shim_model(args.model)
+    log = None
+    if args.log_csv is not None:
+        try:
+            log = open(args.log_csv, "w", encoding="utf-8", buffering=1 << 16)
+        except OSError as exc:
+            raise UsageError(f"--log-csv: cannot write {args.log_csv}: {exc.strerror or exc}") from None
+        log.write("link,sysid,seq,msgid,arrival_s,requested_delay_s,sent_s\n")
+    try:
+        proxy = ShimProxy(listen, forward, cfg, fixed_distance_m=args.distance_m, garbage=args.garbage, log=log)
+    except ProxyError as exc:
+        if log is not None:
+            log.close()
+        raise UsageError(str(exc)) from None
+    signal.signal(signal.SIGTERM, lambda *_: proxy.stop())
+    la = proxy.listen_addr
+    print(f"mavswarm shim: listening on {la[0]}:{la[1]}, forwarding to {forward[0]}:{forward[1]},"
+          f" mode {cfg.mode}", file=sys.stderr, flush=True)
+    try:
+        summary = main_loop(proxy, args.stats_interval_s, sys.stderr, args.duration_s)
+    finally:
+        proxy.close()
+        if log is not None:
+            log.close()
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        print(format_summary(summary))
+    sys.stdout.flush()
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mavswarm",
@@ -126,6 +180,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also estimate each reliability from N simulated network draws")
     a.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo (default 0)")
     a.set_defaults(func=_cmd_analyze)
+
+    sh = sub.add_parser(
+        "shim",
+        help="MAVLink UDP proxy that delays packets by the wireless model",
+        description="Bidirectional MAVLink-aware UDP proxy applying the shim's delay model "
+        "between a ground station or companion (--listen) and a vehicle or SITL (--forward).",
+    )
+    sh.add_argument("--listen", required=True, metavar="HOST:PORT", help="address clients send to, e.g. 127.0.0.1:14550")
+    sh.add_argument("--forward", required=True, metavar="HOST:PORT", help="the vehicle / SITL, e.g. 127.0.0.1:14560")
+    sh.add_argument("--model", default=None, metavar="CONFIG",
+                    help="scenario YAML with an optional shim: section (default: the embedded paper scenario)")
+    sh.add_argument("--distance-m", type=float, default=None, metavar="D",
+                    help="fixed link distance (default: from GLOBAL_POSITION_INT, else shim.distance_m)")
+    sh.add_argument("--garbage", choices=("forward", "drop"), default="forward",
+                    help="bytes that are not MAVLink: forward with the datagram or strip (default forward)")
+    sh.add_argument("--stats-interval-s", type=float, default=5.0, metavar="S",
+                    help="print live statistics every S seconds on stderr (0: never; default 5)")
+    sh.add_argument("--duration-s", type=float, default=None, metavar="S", help="stop after S seconds")
+    sh.add_argument("--log-csv", default=None, metavar="PATH", help="write one CSV row per delivered packet")
+    sh.add_argument("--json", action="store_true", help="print the exit summary as JSON")
+    sh.set_defaults(func=_cmd_shim)
     return p
 
 

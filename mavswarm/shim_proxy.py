@@ -1,0 +1,477 @@
+"""Standalone MAVLink-aware UDP delay proxy (``mavswarm shim``).
+
+::
+
+    GCS / companion ──► 127.0.0.1:P (listen)  [proxy]  ──► 127.0.0.1:Q (forward: SITL / vehicle)
+                    ◄──                                ◄──
+
+Datagrams from the listen side (the "up" direction) go to the forward
+address; datagrams from the forward side ("down") go back to every client
+seen on the listen side. Each direction and MAVLink source system has its own
+:class:`~mavswarm.shim.DelayLine` (named ``up/<sysid>`` or ``down/<sysid>``),
+driven by the same :class:`~mavswarm.shim.ShimConfig` as the bridge.
+
+The distance of a link is taken from the GLOBAL_POSITION_INT messages seen on
+the two sides (the sender's latest position against the latest position seen
+on the other side); until both are known, the fixed ``distance_m`` is used.
+
+Framing is done here, cheaply: MAVLink v1 (0xFE) and v2 (0xFD, with the
+13-byte signature when incompat flag 0x01 is set) headers give the length,
+sequence, system id and message id; only GLOBAL_POSITION_INT (msgid 33) is
+decoded (with pymavlink, which checks its CRC). Other frames are forwarded
+byte for byte and their CRC is left to the endpoint. Bytes that do not frame
+(garbage, truncated frames) are counted and, per ``garbage`` policy, either
+forwarded with the datagram or stripped from it (a datagram with nothing
+left is dropped).
+
+Scheduling: one thread, a ``select`` with a timeout up to ``spin_s`` before
+the next due time, then a busy wait on ``time.perf_counter`` to the due time
+(asyncio timers miss by about a millisecond; this does not). The proxy
+records, per packet, how late it actually sent against the due time.
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import select
+import socket
+import sys
+import time
+from dataclasses import dataclass
+from typing import Callable, TextIO
+
+import numpy as np
+
+from .shim import DelayLine, ShimConfig, WallClock
+
+__all__ = ["split_frames", "FrameInfo", "ProxyError", "ShimProxy", "parse_hostport", "format_live", "format_summary"]
+
+MSG_GLOBAL_POSITION_INT = 33
+_V1, _V2 = 0xFE, 0xFD
+
+
+class ProxyError(Exception):
+    """A problem that stops the proxy with a clear message (e.g. port in use)."""
+
+
+def parse_hostport(text: str, what: str) -> tuple[str, int]:
+    """``"127.0.0.1:14550"`` → ``("127.0.0.1", 14550)``; :class:`ProxyError` otherwise."""
+    host, sep, port = str(text).rpartition(":")
+    if not sep or not host:
+        raise ProxyError(f"{what}: expected HOST:PORT, found {text!r}")
+    try:
+        p = int(port)
+    except ValueError:
+        raise ProxyError(f"{what}: expected a port number, found {port!r}") from None
+    if not 0 <= p <= 65535:
+        raise ProxyError(f"{what}: port must be in 0..65535, found {p}")
+    try:
+        socket.inet_aton(host)
+    except OSError:
+        try:
+            host = socket.gethostbyname(host)
+        except OSError:
+            raise ProxyError(f"{what}: cannot resolve host {host!r}") from None
+    return host, p
+
+
+@dataclass
+class FrameInfo:
+    """A MAVLink frame found in a datagram: ``[start, end)``, version, seq, sysid, compid, msgid."""
+
+    start: int
+    end: int
+    version: int
+    seq: int
+    sysid: int
+    compid: int
+    msgid: int
+
+
+def split_frames(data: bytes) -> tuple[list[FrameInfo], int]:
+    """Frame a datagram: the MAVLink v1/v2 frames in it and the number of garbage bytes.
+
+    Only headers and lengths are checked (no CRC). A truncated frame at the end
+    counts as garbage.
+    """
+    frames: list[FrameInfo] = []
+    n = len(data)
+    i = 0
+    garbage = 0
+    while i < n:
+        b = data[i]
+        if b == _V2:
+            if i + 10 > n:
+                garbage += n - i
+                break
+            ln = data[i + 1]
+            end = i + 12 + ln + (13 if data[i + 2] & 0x01 else 0)
+            if end > n:
+                garbage += 1
+                i += 1
+                continue
+            frames.append(FrameInfo(i, end, 2, data[i + 4], data[i + 5], data[i + 6],
+                                    data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)))
+            i = end
+        elif b == _V1:
+            if i + 6 > n:
+                garbage += n - i
+                break
+            end = i + 8 + data[i + 1]
+            if end > n:
+                garbage += 1
+                i += 1
+                continue
+            frames.append(FrameInfo(i, end, 1, data[i + 2], data[i + 3], data[i + 4], data[i + 5]))
+            i = end
+        else:
+            garbage += 1
+            i += 1
+    return frames, garbage
+
+
+class _GpiDecoder:
+    """Decode GLOBAL_POSITION_INT frames (CRC-checked) to (lat_deg, lon_deg, alt_m)."""
+
+    def __init__(self) -> None:
+        from pymavlink.dialects.v20 import common
+
+        self._mav = common.MAVLink(None)
+        self._err = common.MAVError
+
+    def decode(self, frame: bytes) -> tuple[float, float, float] | None:
+        try:
+            msg = self._mav.decode(bytearray(frame))
+        except (self._err, Exception):  # noqa: BLE001 - any malformed frame is just counted
+            return None
+        if msg.get_msgId() != MSG_GLOBAL_POSITION_INT:
+            return None
+        return msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3
+
+
+def _distance_m(a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
+    import pymap3d
+
+    e, n, u = pymap3d.geodetic2enu(b[0], b[1], b[2], a[0], a[1], a[2])
+    return math.sqrt(e * e + n * n + u * u)
+
+
+class ShimProxy:
+    """Bidirectional MAVLink UDP proxy applying a :class:`~mavswarm.shim.ShimConfig`.
+
+    Parameters
+    ----------
+    listen : (host, port)
+        Where ground stations / companions send to (port 0: pick a free one; see :attr:`listen_addr`).
+    forward : (host, port)
+        The vehicle / SITL.
+    config : ShimConfig
+        The delay model, policy, deadline and fixed distance.
+    fixed_distance_m : float, optional
+        Always use this distance (ignore positions). Default: positions when
+        known, else ``config.distance_m``.
+    garbage : {"forward", "drop"}
+        What to do with bytes that do not frame as MAVLink.
+    spin_s : float
+        Busy-wait window before a due time.
+    log : text stream, optional
+        Per delivered packet CSV: ``link,sysid,seq,msgid,arrival_s,requested_delay_s,sent_s``
+        (``perf_counter`` seconds; sysid/seq/msgid of the datagram's first frame, -1 if none).
+    clock : object with ``now()``
+        Must be the wall clock in real use (the scheduler waits in real time).
+
+    Raises
+    ------
+    ProxyError
+        If a socket cannot be bound (port in use, bad address).
+    """
+
+    def __init__(
+        self,
+        listen: tuple[str, int],
+        forward: tuple[str, int],
+        config: ShimConfig,
+        fixed_distance_m: float | None = None,
+        garbage: str = "forward",
+        spin_s: float = 0.0005,
+        log: TextIO | None = None,
+        clock=None,
+        max_clients: int = 8,
+    ):
+        if garbage not in ("forward", "drop"):
+            raise ProxyError(f"garbage policy must be forward or drop, found {garbage!r}")
+        if fixed_distance_m is not None and not (fixed_distance_m > 0 and math.isfinite(fixed_distance_m)):
+            raise ProxyError(f"fixed distance must be > 0, found {fixed_distance_m}")
+        self.config = config
+        self.forward_addr = forward
+        self.fixed_distance_m = fixed_distance_m
+        self.garbage = garbage
+        self.spin_s = float(spin_s)
+        self.log = log
+        self.clock = clock or WallClock()
+        self.max_clients = max_clients
+        self.a = self._bind(listen, "listen")
+        try:
+            self.b = self._bind((forward[0] if forward[0] != "0.0.0.0" else "127.0.0.1", 0), "forward-side")
+        except ProxyError:
+            self.a.close()
+            raise
+        self.listen_addr = self.a.getsockname()
+        self.clients: dict[tuple[str, int], float] = {}
+        self.lines: dict[str, DelayLine] = {}
+        self._dest: dict[str, str] = {}
+        self._ready: list[DelayLine] = []
+        self.positions: dict[str, dict[int, tuple[float, float, float]]] = {"up": {}, "down": {}}
+        self._last_pos: dict[str, tuple[float, float, float] | None] = {"up": None, "down": None}
+        self._gpi = _GpiDecoder()
+        self.counters = {
+            "datagrams_in": 0, "datagrams_out": 0, "frames": 0, "garbage_bytes": 0,
+            "garbage_datagrams": 0, "garbage_datagrams_dropped": 0, "gpi_decoded": 0,
+            "gpi_bad": 0, "send_errors": 0, "no_client_drops": 0,
+        }
+        self._late_ns = np.zeros(1 << 16, dtype=np.int64)  # ring of (sent - due) in ns
+        self._late_n = 0
+        self._stop = False
+        self.started_s = self.clock.now()
+
+    # -- setup -----------------------------------------------------------------
+    @staticmethod
+    def _bind(addr: tuple[str, int], what: str) -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+            s.bind(addr)
+        except OSError as exc:
+            s.close()
+            if exc.errno == errno.EADDRINUSE:
+                raise ProxyError(f"{what} address {addr[0]}:{addr[1]} is already in use") from None
+            raise ProxyError(f"cannot bind {what} address {addr[0]}:{addr[1]}: {exc.strerror or exc}") from None
+        s.setblocking(False)
+        return s
+
+    def close(self) -> None:
+        """Close the sockets."""
+        for s in (self.a, self.b):
+            try:
+                s.close()
+            except OSError:
+                pass
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (safe from a signal handler)."""
+        self._stop = True
+
+    def _line(self, direction: str, sysid: int) -> DelayLine:
+        name = f"{direction}/{sysid}"
+        line = self.lines.get(name)
+        if line is None:
+            line = self.config.delay_line(self.clock, link=name)
+            self.lines[name] = line
+            self._dest[name] = direction
+        return line
+
+    # -- receive ---------------------------------------------------------------
+    def _distance(self, direction: str, sysid: int) -> float:
+        if self.fixed_distance_m is not None:
+            return self.fixed_distance_m
+        own = self.positions[direction].get(sysid)
+        other = self._last_pos["down" if direction == "up" else "up"]
+        if own is None or other is None:
+            return self.config.distance_m
+        return max(_distance_m(own, other), 1e-3)
+
+    def _handle(self, data: bytes, direction: str, now: float) -> None:
+        c = self.counters
+        c["datagrams_in"] += 1
+        frames, garbage = split_frames(data)
+        c["frames"] += len(frames)
+        if garbage:
+            c["garbage_bytes"] += garbage
+            c["garbage_datagrams"] += 1
+            if self.garbage == "drop":
+                if not frames:
+                    c["garbage_datagrams_dropped"] += 1
+                    return
+                data = b"".join(data[f.start:f.end] for f in frames)
+        for f in frames:
+            if f.msgid == MSG_GLOBAL_POSITION_INT:
+                pos = self._gpi.decode(data[f.start:f.end])
+                if pos is None:
+                    c["gpi_bad"] += 1
+                else:
+                    c["gpi_decoded"] += 1
+                    self.positions[direction][f.sysid] = pos
+                    self._last_pos[direction] = pos
+        if frames:
+            f0 = frames[0]
+            sysid, meta = f0.sysid, (f0.sysid, f0.seq, f0.msgid, now)
+        else:
+            sysid, meta = -1, (-1, -1, -1, now)
+        line = self._line(direction, sysid)
+        line.push((data, meta), now, self._distance(direction, sysid))
+
+    def _drain(self, sock: socket.socket, direction: str) -> None:
+        clock = self.clock
+        for _ in range(512):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable reported on the socket
+                continue
+            if direction == "up":
+                if addr not in self.clients and len(self.clients) >= self.max_clients:
+                    oldest = min(self.clients, key=self.clients.get)
+                    del self.clients[oldest]
+                self.clients[addr] = clock.now()
+            self._handle(data, direction, clock.now())
+
+    # -- send ------------------------------------------------------------------
+    def _send(self, direction: str, data: bytes) -> None:
+        try:
+            if direction == "up":
+                self.b.sendto(data, self.forward_addr)
+            else:
+                if not self.clients:
+                    self.counters["no_client_drops"] += 1
+                    return
+                for addr in self.clients:
+                    self.a.sendto(data, addr)
+            self.counters["datagrams_out"] += 1
+        except OSError:
+            self.counters["send_errors"] += 1
+
+    def _next_due(self) -> float | None:
+        best = None
+        for line in self.lines.values():
+            d = line.next_due_s()
+            if d is not None and (best is None or d < best):
+                best = d
+        return best
+
+    def _deliver(self, now: float) -> None:
+        perf = time.perf_counter
+        for name, line in self.lines.items():
+            d = line.next_due_s()
+            if d is None or d > now:
+                continue
+            direction = self._dest[name]
+            for due, requested, (data, meta) in line.pop_due_timed(now):
+                self._send(direction, data)
+                sent = perf()
+                self._late_ns[self._late_n & 0xFFFF] = int((sent - due) * 1e9)
+                self._late_n += 1
+                if self.log is not None:
+                    self.log.write(f"{name},{meta[0]},{meta[1]},{meta[2]},{meta[3]:.9f},{requested:.9f},{sent:.9f}\n")
+
+    def run(self, until: Callable[[], bool] | None = None, on_tick: Callable[[], None] | None = None,
+            tick_s: float = 1.0) -> None:
+        """Serve until :meth:`stop`, ``until()`` is true, or KeyboardInterrupt (which propagates).
+
+        ``on_tick`` is called about every ``tick_s`` (live statistics).
+        """
+        clock = self.clock
+        socks = [self.a, self.b]
+        next_tick = clock.now() + tick_s
+        spin = self.spin_s
+        while not self._stop and not (until is not None and until()):
+            now = clock.now()
+            due = self._next_due()
+            timeout = 0.1
+            if due is not None:
+                timeout = min(timeout, max(due - now - spin, 0.0))
+            if on_tick is not None:
+                timeout = min(timeout, max(next_tick - now, 0.0))
+            readable, _, _ = select.select(socks, [], [], timeout)
+            for s in readable:
+                self._drain(s, "up" if s is self.a else "down")
+            due = self._next_due()
+            if due is not None:
+                now = clock.now()
+                if due - now <= spin:
+                    while now < due:  # short busy wait for sub-millisecond fidelity
+                        now = clock.now()
+                    self._deliver(now)
+            if on_tick is not None and clock.now() >= next_tick:
+                next_tick += tick_s
+                on_tick()
+
+    # -- statistics ------------------------------------------------------------
+    def lateness_s(self) -> np.ndarray:
+        """Recent (up to 65536) send-time minus due-time, seconds, measured in the proxy."""
+        n = min(self._late_n, self._late_ns.size)
+        return self._late_ns[:n] / 1e9
+
+    def summary(self) -> dict:
+        """Counters, per-link :class:`~mavswarm.shim.LinkStats` summaries, scheduling lateness."""
+        late = self.lateness_s()
+        return {
+            "listen": f"{self.listen_addr[0]}:{self.listen_addr[1]}",
+            "forward": f"{self.forward_addr[0]}:{self.forward_addr[1]}",
+            "uptime_s": self.clock.now() - self.started_s,
+            "config": self.config.describe(),
+            "counters": dict(self.counters),
+            "scheduler_lateness_s": {
+                "n": int(late.size),
+                "p50": float(np.percentile(late, 50)) if late.size else math.nan,
+                "p99": float(np.percentile(late, 99)) if late.size else math.nan,
+            },
+            "links": {name: line.stats.summary() for name, line in sorted(self.lines.items())},
+        }
+
+
+def format_live(proxy: ShimProxy) -> str:
+    """One status line per link, for the terminal."""
+    c = proxy.counters
+    parts = [f"[shim {proxy.clock.now() - proxy.started_s:7.1f} s] in {c['datagrams_in']} out {c['datagrams_out']}"
+             f" garbage {c['garbage_bytes']} B"]
+    for name, line in sorted(proxy.lines.items()):
+        s = line.stats
+        p, se = s.reliability()
+        parts.append(
+            f"  {name}: n {s.count} dlv {s.delivered} drop {sum(s.dropped.values())}"
+            f" mean {s.mean_delay_s * 1e3:.2f} ms d {s.mean_distance_m:.1f} m P[tau<=tmax] {p:.3f}±{se:.3f}"
+        )
+    return "\n".join(parts)
+
+
+def format_summary(summary: dict) -> str:
+    """Human-readable exit summary (per link: observed reliability beside Lemma 1)."""
+    c = summary["counters"]
+    late = summary["scheduler_lateness_s"]
+    lines = [
+        f"shim summary: {summary['listen']} <-> {summary['forward']}, {summary['uptime_s']:.1f} s,"
+        f" mode {summary['config']['mode']}, tau_max {summary['config']['tau_max_s'] * 1e3:.2f} ms",
+        f"  datagrams in {c['datagrams_in']} out {c['datagrams_out']}, frames {c['frames']},"
+        f" garbage {c['garbage_bytes']} B in {c['garbage_datagrams']} datagrams"
+        f" ({c['garbage_datagrams_dropped']} dropped), positions decoded {c['gpi_decoded']} (bad {c['gpi_bad']}),"
+        f" send errors {c['send_errors']}",
+        f"  scheduler lateness p50 {late['p50'] * 1e6:.0f} us, p99 {late['p99'] * 1e6:.0f} us (n {late['n']})",
+    ]
+    for name, s in summary["links"].items():
+        row = (f"  {name}: n {s['count']} delivered {s['delivered']} dropped {s['dropped_total']}"
+               f" mean {s['mean_delay_s'] * 1e3:.3f} ms max {s['max_delay_s'] * 1e3:.3f} ms"
+               f" observed P[tau<=tau_max] {s['observed_reliability']:.4f} ± {s['observed_reliability_stderr']:.4f}")
+        l1 = s.get("lemma1")
+        if l1:
+            row += f"  Lemma 1 at {l1['distance_m']:.2f} m: approx {l1['approx']:.4f} exact {l1['exact']:.4f}"
+        lines.append(row)
+    return "\n".join(lines)
+
+
+def main_loop(proxy: ShimProxy, stats_interval_s: float, out: TextIO = sys.stderr,
+              duration_s: float | None = None) -> dict:
+    """Run ``proxy`` with live statistics until stopped; return its summary. Ctrl-C ends it cleanly."""
+    t_end = None if duration_s is None else proxy.clock.now() + duration_s
+    until = None if t_end is None else (lambda: proxy.clock.now() >= t_end)
+    tick = None
+    if stats_interval_s > 0:
+        def tick() -> None:
+            print(format_live(proxy), file=out, flush=True)
+    try:
+        proxy.run(until=until, on_tick=tick, tick_s=stats_interval_s if stats_interval_s > 0 else 1.0)
+    except KeyboardInterrupt:
+        pass
+    return proxy.summary()
