@@ -926,6 +926,8 @@ def parse_shim_section(node: Node, scenario: Scenario, base_dir: str | Path | No
         uni = tau_max
     link = scenario.wireless.link
     if mode == "trace":
+        if not trace_path.is_file():
+            raise node.error(f"no such file {trace_path}", "trace_csv")
         trace = load_delay_trace(trace_path, str(trace_path))
         model: DelayModel = TraceDelayModel(trace)
     else:
