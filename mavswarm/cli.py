@@ -132,7 +132,7 @@ def _cmd_shim(args: argparse.Namespace) -> int:
             log = open(args.log_csv, "w", encoding="utf-8", buffering=1 << 16)
         except OSError as exc:
             raise UsageError(f"--log-csv: cannot write {args.log_csv}: {exc.strerror or exc}") from None
-        log.write("link,sysid,seq,msgid,arrival_s,requested_delay_s,sent_s\n")
+        log.write("link,sysid,seq,msgid,arrival_s,requested_delay_s,sent_s,distance_m\n")
     try:
         proxy = ShimProxy(listen, forward, cfg, fixed_distance_m=args.distance_m, garbage=args.garbage, log=log)
     except ProxyError as exc:

@@ -176,7 +176,7 @@ class ShimProxy:
     spin_s : float
         Busy-wait window before a due time.
     log : text stream, optional
-        Per delivered packet CSV: ``link,sysid,seq,msgid,arrival_s,requested_delay_s,sent_s``
+        Per delivered packet CSV: ``link,sysid,seq,msgid,arrival_s,requested_delay_s,sent_s,distance_m``
         (``perf_counter`` seconds; sysid/seq/msgid of the datagram's first frame, -1 if none).
     clock : object with ``now()``
         Must be the wall clock in real use (the scheduler waits in real time).
@@ -304,13 +304,14 @@ class ShimProxy:
                     c["gpi_decoded"] += 1
                     self.positions[direction][f.sysid] = pos
                     self._last_pos[direction] = pos
+        sysid = frames[0].sysid if frames else -1
+        dist = self._distance(direction, sysid)
         if frames:
             f0 = frames[0]
-            sysid, meta = f0.sysid, (f0.sysid, f0.seq, f0.msgid, now)
+            meta = (f0.sysid, f0.seq, f0.msgid, now, dist)
         else:
-            sysid, meta = -1, (-1, -1, -1, now)
-        line = self._line(direction, sysid)
-        line.push((data, meta), now, self._distance(direction, sysid))
+            meta = (-1, -1, -1, now, dist)
+        self._line(direction, sysid).push((data, meta), now, dist)
 
     def _drain(self, sock: socket.socket, direction: str) -> None:
         clock = self.clock
@@ -364,7 +365,8 @@ class ShimProxy:
                 self._late_ns[self._late_n & 0xFFFF] = int((sent - due) * 1e9)
                 self._late_n += 1
                 if self.log is not None:
-                    self.log.write(f"{name},{meta[0]},{meta[1]},{meta[2]},{meta[3]:.9f},{requested:.9f},{sent:.9f}\n")
+                    self.log.write(f"{name},{meta[0]},{meta[1]},{meta[2]},{meta[3]:.9f},{requested:.9f},"
+                                   f"{sent:.9f},{meta[4]:.3f}\n")
 
     def run(self, until: Callable[[], bool] | None = None, on_tick: Callable[[], None] | None = None,
             tick_s: float = 1.0) -> None:
