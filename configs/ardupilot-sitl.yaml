@@ -1,0 +1,23 @@
+# The paper's scenario on three ArduCopter SITL instances (see docs/bridge.md).
+#   instance i: TCP 5760 + 10*i (SERIAL0), SYSID_THISMAV = i + 1
+extends: paper-triangle.yaml
+vehicles:
+  dialect: ardupilot
+  heartbeat_timeout_s: 15
+  # Copter refuses GUIDED and arming until the EKF uses GPS: ~43 s after boot
+  # on this project's machine (30-60 s is normal).
+  ready_timeout_s: 120
+  leader: {connection: "tcp:127.0.0.1:5760", system_id: 1}
+  followers:
+    - {id: 2, connection: "tcp:127.0.0.1:5770", system_id: 2}
+    - {id: 3, connection: "tcp:127.0.0.1:5780", system_id: 3}
+bridge:
+  rate_hz: 20                       # well inside GUID_TIMEOUT (3 s)
+  velocity_time_constant_s: 0.6
+  accel_max_m_s2: 1.6               # measured: 0 -> 5 m/s reaches 4.9 m/s after ~4 s
+  min_separation_m: 1.0
+  lost_link_timeout_s: 1.0
+  lost_link_abort_s: 5.0
+  geofence_radius_m: 1000
+  runup_s: 25
+  on_exit: hold                     # BRAKE

@@ -1,0 +1,21 @@
+# The paper's scenario on three PX4 SITL instances (SIH quadrotor; see docs/bridge.md).
+#   instance i pushes its offboard/API link to UDP 14540 + i; MAV_SYS_ID = i + 1
+extends: paper-triangle.yaml
+vehicles:
+  dialect: px4
+  heartbeat_timeout_s: 15
+  ready_timeout_s: 60
+  leader: {connection: "udpin:127.0.0.1:14540", system_id: 1}
+  followers:
+    - {id: 2, connection: "udpin:127.0.0.1:14541", system_id: 2}
+    - {id: 3, connection: "udpin:127.0.0.1:14542", system_id: 3}
+bridge:
+  rate_hz: 20                       # OFFBOARD needs > 2 Hz; the bridge streams before the switch
+  velocity_time_constant_s: 0.6
+  accel_max_m_s2: 1.6
+  min_separation_m: 1.0
+  lost_link_timeout_s: 0.5          # PX4's own offboard-loss failsafe fires after COM_OF_LOSS_T = 1 s
+  lost_link_abort_s: 3.0
+  geofence_radius_m: 1000
+  runup_s: 25
+  on_exit: hold                     # AUTO.LOITER
