@@ -32,6 +32,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
@@ -416,7 +417,7 @@ class Bridge:
                 self._event("stop requested")
                 return
             self._poll_all()
-            t_read = self.clock.now()
+            t_read = time.perf_counter()  # instrumentation only: processing latency in wall time
             # ---- lost-link guard
             stale = [i for i, v in enumerate(self.vehicles) if v.seconds_since_position() > cfg.lost_link_timeout_s]
             for i in list(lost_since):
@@ -457,7 +458,8 @@ class Bridge:
             for i in range(n + 1):
                 self.links.publish(i, now, vel[i], pos[i])
             phase = "runup" if now < self.t_engage_s else "formation"
-            # leader: its target velocity
+            # leader: its target velocity (the current leg's after t = 0)
+            self.vbar = np.array(self.sc.formation.leader_velocity_at(now - self.t_engage_s), float)
             self._send(self.vehicles[0], self.vbar.copy())
             cmds = np.zeros((n, 2))
             us = np.zeros((n, 2))
@@ -504,7 +506,7 @@ class Bridge:
                     cmd = v_i + step if T > 0 else v_i + u * period
                 cmds[i] = cmd
                 self._send(self.vehicles[me], cmd)
-            self.tick_latency_s.append(self.clock.now() - t_read)
+            self.tick_latency_s.append(time.perf_counter() - t_read)
             self.summary.ticks += 1
             if phase == "formation":
                 if math.isnan(self.summary.worst_spacing_error_m):

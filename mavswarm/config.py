@@ -33,6 +33,7 @@ from .reliability import LinkParams, dbm_to_w
 __all__ = [
     "ConfigError",
     "Follower",
+    "LeaderLeg",
     "Formation",
     "StabilityConfig",
     "WirelessConfig",
@@ -279,10 +280,34 @@ class Follower:
 
 
 @dataclass(frozen=True)
+class LeaderLeg:
+    """The leader flies ``velocity_m_s`` for ``duration_s`` (from the formation's t = 0)."""
+
+    velocity_m_s: tuple[float, float]
+    duration_s: float
+
+
+@dataclass(frozen=True)
 class Formation:
     leader_velocity_m_s: tuple[float, float]
     altitude_m: float
     followers: tuple[Follower, ...]
+    leader_legs: tuple[LeaderLeg, ...] = ()
+
+    def leader_velocity_at(self, t_s: float) -> tuple[float, float]:
+        """The leader's target velocity ``t_s`` after the formation engaged.
+
+        ``leader_velocity_m_s`` before t = 0 (run-up) and when no legs are given;
+        after the last leg the leader keeps its velocity.
+        """
+        if t_s < 0 or not self.leader_legs:
+            return self.leader_velocity_m_s
+        acc = 0.0
+        for leg in self.leader_legs:
+            acc += leg.duration_s
+            if t_s < acc:
+                return leg.velocity_m_s
+        return self.leader_legs[-1].velocity_m_s
 
     @property
     def follower_ids(self) -> tuple[int, ...]:
@@ -486,7 +511,12 @@ def _build(root: Node) -> Scenario:
         if not nb:
             raise nb_node.error("expected at least one neighbour")
         followers.append(Follower(fid, (offset[0], offset[1]), gx, gy, tuple(nb)))
-    formation = Formation((leader_v[0], leader_v[1]), altitude, tuple(followers))
+    legs = []
+    for ln in fm.child("leader_legs", []).items():
+        vel = ln.child("velocity_m_s").as_vec(2)
+        legs.append(LeaderLeg((vel[0], vel[1]), ln.get_float("duration_s", gt=0.0)))
+        ln.done()
+    formation = Formation((leader_v[0], leader_v[1]), altitude, tuple(followers), tuple(legs))
 
     # Follower-to-follower targets, if given, must agree with the leader offsets.
     pt = fm.child("pair_targets_m", None)

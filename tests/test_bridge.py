@@ -257,3 +257,33 @@ def test_sigterm_mid_run_leaves_vehicles_holding_and_logs_complete(tmp_path):
     finally:
         mock.terminate()
         mock.wait(timeout=10)
+
+
+def test_leader_legs_are_followed(tmp_path):
+    """The leader flies a list of legs; the followers keep the formation through the turn."""
+    from mavswarm.config import LeaderLeg
+
+    sc = mock_scenario()
+    legs = (LeaderLeg((5.0, 5.0), 10.0), LeaderLeg((2.0, 6.0), 25.0))
+    sc = dataclasses.replace(sc, formation=dataclasses.replace(sc.formation, leader_legs=legs))
+    fleet, clock, bridge, _ = in_memory("ardupilot", sc, tmp_path)
+    bridge.setup()
+    summary = bridge.run(35.0)
+    assert summary.outcome == "converged", summary.events
+    t, P, V, E = read_formation(tmp_path / "ticks.csv")
+    np.testing.assert_allclose(V[-1], [[2.0, 6.0]] * 3, atol=0.1)
+    # the turn disturbed the formation measurably, and the law pulled it back
+    k_turn = int(13 * 20)
+    assert np.abs(E[k_turn, :, :2]).max() > 0.1
+    assert np.abs(E[-1]).max() < 0.1
+    # the reference simulator, its leader flying the leader's logged velocity (the real one
+    # turns at its acceleration limit), gives the same spacing errors
+    offs = np.array([f.offset_m for f in sc.formation.followers])
+    lead_v = lambda tt: np.array([np.interp(tt, t, V[:, 0, ax]) for ax in (0, 1)])  # noqa: E731
+    ft = simulate_formation([(f.gains_x, f.gains_y) for f in sc.formation.followers], offs, lead_v,
+                            P[0, 1:], V[0, 1:], t[-1], 1e-3, leader_pos0_m=P[0, 0],
+                            accel_max_m_s2=sc.bridge.accel_max_m_s2)
+    idx = np.clip(np.round(t / 1e-3).astype(int), 0, len(ft.t_s) - 1)
+    ref = ft.spacing_error_m[idx]
+    rel = np.sqrt(((E[..., :2] - ref) ** 2).sum(axis=(1, 2)).mean()) / np.linalg.norm(E[0, :, :2])
+    assert rel < 0.10, rel
