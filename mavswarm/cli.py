@@ -107,7 +107,7 @@ def _cmd_shim(args: argparse.Namespace) -> int:
     import signal
 
     from .shim import load_shim_model
-    from .shim_proxy import ProxyError, ShimProxy, format_summary, main_loop, parse_hostport
+    from .shim_proxy import ProxyError, ShimProxy, format_summary, main_loop, parse_hostport, set_realtime
 
     try:
         listen = parse_hostport(args.listen, "--listen")
@@ -140,6 +140,10 @@ def _cmd_shim(args: argparse.Namespace) -> int:
             log.close()
         raise UsageError(str(exc)) from None
     signal.signal(signal.SIGTERM, lambda *_: proxy.stop())
+    if args.realtime:
+        warning = set_realtime()
+        if warning:
+            print(f"mavswarm shim: {warning}", file=sys.stderr)
     la = proxy.listen_addr
     print(f"mavswarm shim: listening on {la[0]}:{la[1]}, forwarding to {forward[0]}:{forward[1]},"
           f" mode {cfg.mode}", file=sys.stderr, flush=True)
@@ -199,6 +203,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="print live statistics every S seconds on stderr (0: never; default 5)")
     sh.add_argument("--duration-s", type=float, default=None, metavar="S", help="stop after S seconds")
     sh.add_argument("--log-csv", default=None, metavar="PATH", help="write one CSV row per delivered packet")
+    sh.add_argument("--realtime", action="store_true",
+                    help="run under SCHED_FIFO for sub-millisecond delay fidelity on a loaded machine (Linux, root)")
     sh.add_argument("--json", action="store_true", help="print the exit summary as JSON")
     sh.set_defaults(func=_cmd_shim)
     return p

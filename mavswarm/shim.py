@@ -507,6 +507,13 @@ def make_delay_model(
 HIST_EDGES_S = np.concatenate([[0.0], np.logspace(-6, 1, 71)])
 
 
+def _hist_bin(delay_s: float) -> int:
+    if delay_s < 1e-6:
+        return 0
+    k = int(math.floor((math.log10(delay_s) + 6.0) * 10.0 + 1e-9)) + 1
+    return min(k, HIST_EDGES_S.size - 1)
+
+
 class LinkStats:
     """Per-link statistics in constant memory.
 
@@ -549,7 +556,7 @@ class LinkStats:
             self._n_finite += 1
             if delay_s > self.max_delay_s:
                 self.max_delay_s = delay_s
-            k = int(np.searchsorted(HIST_EDGES_S, delay_s, side="right")) - 1
+            k = _hist_bin(delay_s)
         else:
             k = HIST_EDGES_S.size - 1
         self.hist_counts[k] += 1

@@ -36,6 +36,7 @@ import errno
 import math
 import select
 import socket
+import struct
 import sys
 import time
 from dataclasses import dataclass
@@ -45,10 +46,13 @@ import numpy as np
 
 from .shim import DelayLine, ShimConfig, WallClock
 
-__all__ = ["split_frames", "FrameInfo", "ProxyError", "ShimProxy", "parse_hostport", "format_live", "format_summary"]
+__all__ = ["split_frames", "FrameInfo", "ProxyError", "ShimProxy", "parse_hostport", "format_live", "format_summary",
+           "main_loop", "set_realtime"]
 
 MSG_GLOBAL_POSITION_INT = 33
 _V1, _V2 = 0xFE, 0xFD
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+_TIMESPEC = struct.Struct("@qq")
 
 
 class ProxyError(Exception):
@@ -131,6 +135,16 @@ def split_frames(data: bytes) -> tuple[list[FrameInfo], int]:
     return frames, garbage
 
 
+def _split_fast(data: bytes) -> tuple[list[FrameInfo], int]:
+    """:func:`split_frames`, with a fast path for the usual datagram: exactly one frame."""
+    n = len(data)
+    if n >= 12 and data[0] == _V2 and n == 12 + data[1] + (13 if data[2] & 0x01 else 0):
+        return [FrameInfo(0, n, 2, data[4], data[5], data[6], data[7] | (data[8] << 8) | (data[9] << 16))], 0
+    if n >= 8 and data[0] == _V1 and n == 8 + data[1]:
+        return [FrameInfo(0, n, 1, data[2], data[3], data[4], data[5])], 0
+    return split_frames(data)
+
+
 class _GpiDecoder:
     """Decode GLOBAL_POSITION_INT frames (CRC-checked) to (lat_deg, lon_deg, alt_m)."""
 
@@ -194,7 +208,7 @@ class ShimProxy:
         config: ShimConfig,
         fixed_distance_m: float | None = None,
         garbage: str = "forward",
-        spin_s: float = 0.0005,
+        spin_s: float = 0.001,
         log: TextIO | None = None,
         clock=None,
         max_clients: int = 8,
@@ -218,6 +232,17 @@ class ShimProxy:
             self.a.close()
             raise
         self.listen_addr = self.a.getsockname()
+        # time-stamp arrivals in the kernel (so time spent in the socket buffer counts as delay)
+        self._kernel_stamps = False
+        self._rt_offset_ns = 0
+        if isinstance(self.clock, WallClock) and _SO_TIMESTAMPNS is not None:
+            try:
+                for s in (self.a, self.b):
+                    s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._kernel_stamps = True
+            except OSError:
+                pass
+        self._sync_realtime()
         self.clients: dict[tuple[str, int], float] = {}
         self.lines: dict[str, DelayLine] = {}
         self._dest: dict[str, str] = {}
@@ -285,7 +310,7 @@ class ShimProxy:
     def _handle(self, data: bytes, direction: str, now: float) -> None:
         c = self.counters
         c["datagrams_in"] += 1
-        frames, garbage = split_frames(data)
+        frames, garbage = _split_fast(data)
         c["frames"] += len(frames)
         if garbage:
             c["garbage_bytes"] += garbage
@@ -313,21 +338,38 @@ class ShimProxy:
             meta = (-1, -1, -1, now, dist)
         self._line(direction, sysid).push((data, meta), now, dist)
 
-    def _drain(self, sock: socket.socket, direction: str) -> None:
-        clock = self.clock
+    def _sync_realtime(self) -> None:
+        # kernel receive stamps are CLOCK_REALTIME; the scheduler runs on perf_counter
+        self._rt_offset_ns = time.time_ns() - time.perf_counter_ns()
+
+    def _drain(self, sock: socket.socket, up: bool) -> None:
+        direction = "up" if up else "down"
+        kts = self._kernel_stamps
+        now_f = self.clock.now
         for _ in range(512):
             try:
-                data, addr = sock.recvfrom(65535)
+                if kts:
+                    data, anc, _flags, addr = sock.recvmsg(65535, 64)
+                else:
+                    data, addr = sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:  # e.g. ICMP port unreachable reported on the socket
                 continue
-            if direction == "up":
+            now = now_f()
+            if kts:
+                for level, kind, cdata in anc:
+                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= 16:
+                        sec, nsec = _TIMESPEC.unpack_from(cdata)
+                        t = (sec * 1_000_000_000 + nsec - self._rt_offset_ns) * 1e-9
+                        if now - 1.0 < t <= now:  # ignore a stamp across a wall-clock step
+                            now = t
+            if up:
                 if addr not in self.clients and len(self.clients) >= self.max_clients:
                     oldest = min(self.clients, key=self.clients.get)
                     del self.clients[oldest]
-                self.clients[addr] = clock.now()
-            self._handle(data, direction, clock.now())
+                self.clients[addr] = now
+            self._handle(data, direction, now)
 
     # -- send ------------------------------------------------------------------
     def _send(self, direction: str, data: bytes) -> None:
@@ -376,26 +418,38 @@ class ShimProxy:
         """
         clock = self.clock
         socks = [self.a, self.b]
+        sel = select.select
         next_tick = clock.now() + tick_s
+        next_sync = 0.0
         spin = self.spin_s
         while not self._stop and not (until is not None and until()):
             now = clock.now()
+            if now >= next_sync:
+                self._sync_realtime()
+                next_sync = now + 1.0
             due = self._next_due()
             timeout = 0.1
             if due is not None:
                 timeout = min(timeout, max(due - now - spin, 0.0))
             if on_tick is not None:
                 timeout = min(timeout, max(next_tick - now, 0.0))
-            readable, _, _ = select.select(socks, [], [], timeout)
+            readable = sel(socks, [], [], timeout)[0]
             for s in readable:
-                self._drain(s, "up" if s is self.a else "down")
-            due = self._next_due()
-            if due is not None:
+                self._drain(s, s is self.a)
+            # within ``spin`` of a due time: busy-wait for it, still reading the sockets
+            while True:
+                due = self._next_due()
+                if due is None:
+                    break
                 now = clock.now()
-                if due - now <= spin:
-                    while now < due:  # short busy wait for sub-millisecond fidelity
-                        now = clock.now()
+                if due - now > spin:
+                    break
+                if now >= due:
                     self._deliver(now)
+                    continue
+                readable = sel(socks, [], [], 0.0)[0]
+                for s in readable:
+                    self._drain(s, s is self.a)
             if on_tick is not None and clock.now() >= next_tick:
                 next_tick += tick_s
                 on_tick()
@@ -463,9 +517,33 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def set_realtime(priority: int = 10) -> str | None:
+    """Try to run this process under SCHED_FIFO (Linux, needs CAP_SYS_NICE); returns a warning or ``None``.
+
+    The busy wait is bounded (``spin_s`` per due packet), so a real-time proxy
+    leaves the CPU to others between packets; the kernel's RT throttling
+    (95 % by default) bounds it anyway.
+    """
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        return f"cannot switch to real-time scheduling ({exc}); continuing with normal priority"
+    return None
+
+
 def main_loop(proxy: ShimProxy, stats_interval_s: float, out: TextIO = sys.stderr,
               duration_s: float | None = None) -> dict:
-    """Run ``proxy`` with live statistics until stopped; return its summary. Ctrl-C ends it cleanly."""
+    """Run ``proxy`` with live statistics until stopped; return its summary. Ctrl-C ends it cleanly.
+
+    The objects created so far are frozen out of the garbage collector, so its
+    pauses stay short while serving.
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
     t_end = None if duration_s is None else proxy.clock.now() + duration_s
     until = None if t_end is None else (lambda: proxy.clock.now() >= t_end)
     tick = None
