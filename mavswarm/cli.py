@@ -139,7 +139,8 @@ def _cmd_shim(args: argparse.Namespace) -> int:
         if log is not None:
             log.close()
         raise UsageError(str(exc)) from None
-    signal.signal(signal.SIGTERM, lambda *_: proxy.stop())
+    for sig in (signal.SIGTERM, signal.SIGINT):  # Ctrl-C / SIGTERM: stop serving, print the summary
+        signal.signal(sig, lambda *_: proxy.stop())
     if args.realtime:
         warning = set_realtime()
         if warning:
