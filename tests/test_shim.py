@@ -379,3 +379,30 @@ def test_closed_loop_converges_with_the_wireless_model_and_reports_reliability(p
     p, se = s["observed_reliability"], s["observed_reliability_stderr"]
     exact = float(reliability_exact(s["mean_distance_m"], 5e-2, TAU, link))
     assert abs(p - exact) < 5 * se + 0.02  # distance varies early on: Lemma 1 at the mean is indicative
+
+
+@pytest.mark.parametrize("modname", ["mavswarm.shim", "mavswarm.shim_proxy"])
+def test_shim_api_is_documented(modname):
+    import importlib
+    import inspect
+
+    mod = importlib.import_module(modname)
+    assert mod.__doc__ and len(mod.__doc__) > 200
+    for name in mod.__all__:
+        obj = getattr(mod, name)
+        if inspect.isfunction(obj) or inspect.isclass(obj):
+            assert obj.__doc__, f"{modname}.{name} has no docstring"
+            if inspect.isclass(obj):
+                for meth, fn in vars(obj).items():
+                    if inspect.isfunction(fn) and not meth.startswith("_"):
+                        assert fn.__doc__, f"{modname}.{name}.{meth} has no docstring"
+
+
+def test_shim_logic_never_sleeps():
+    import inspect
+
+    import mavswarm.shim as shim
+    import mavswarm.shim_proxy as proxy
+
+    for mod in (shim, proxy):
+        assert "time.sleep" not in inspect.getsource(mod)
