@@ -3,7 +3,9 @@
 1. Fidelity in real time: 3 links (MAVLink systems 1, 2, 3) at 50 Hz each go
    through the proxy in ``uniform`` mode (delays in (0, 30 ms)). Each packet
    is time-stamped when the bench sends it and when the bench receives it
-   (``time.perf_counter``, CLOCK_MONOTONIC, shared with the proxy process);
+   (``time.perf_counter``, CLOCK_MONOTONIC, shared with the proxy process; on
+   receipt the kernel's SO_TIMESTAMPNS stamp, so the bench's own wake-up
+   latency is not charged to the proxy);
    the requested delay comes from the proxy's ``--log-csv``. Reported:
    ``|applied - requested|`` p50/p99/max (the target is p99 <= 0.25 ms; the
    kernel's netem is the usual reference, and this kernel has no netem), the
@@ -26,6 +28,7 @@ import json
 import os
 import select
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -36,6 +39,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 REPO = Path(__file__).resolve().parents[1]
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux
 
 
 def _free_port() -> int:
@@ -81,6 +85,8 @@ def _run_links(target: tuple[str, int], rx: socket.socket, n_packets: int, rate_
     tx: dict[tuple[int, int], float] = {}
     rx_t: dict[tuple[int, int], float] = {}
     period = 1.0 / rate_hz
+    rx.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    rt_offset_ns = time.time_ns() - time.perf_counter_ns()
     start = time.perf_counter() + 0.05
     # link l sends at start + k*period + l*period/n_links
     schedule = [(start + (k // n_links) * period + (k % n_links) * period / n_links, k % n_links)
@@ -96,10 +102,16 @@ def _run_links(target: tuple[str, int], rx: socket.socket, n_packets: int, rate_
         if r:
             while True:
                 try:
-                    data = rx.recv(65535)
+                    data, anc, _f, _a = rx.recvmsg(65535, 64)
                 except BlockingIOError:
                     break
                 t = time.perf_counter()
+                for level, kind, cdata in anc:  # kernel receive stamp: the bench's own wake-up is not counted
+                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+                        sec, nsec = struct.unpack_from("@qq", cdata)
+                        t_k = (sec * 1_000_000_000 + nsec - rt_offset_ns) * 1e-9
+                        if t - 1.0 < t_k <= t:
+                            t = t_k
                 rx_t[(data[5], data[4] | (data[6] << 8))] = t  # (sysid, seq | wrap-count in compid)
         if i < n_packets and time.perf_counter() >= schedule[i][0]:
             l = schedule[i][1]

@@ -402,8 +402,8 @@ class ShimProxy:
                 continue
             direction = self._dest[name]
             for due, requested, (data, meta) in line.pop_due_timed(now):
+                sent = perf()  # when the send starts: the scheduler's lateness, not the loopback's
                 self._send(direction, data)
-                sent = perf()
                 self._late_ns[self._late_n & 0xFFFF] = int((sent - due) * 1e9)
                 self._late_n += 1
                 if self.log is not None:
@@ -456,7 +456,7 @@ class ShimProxy:
 
     # -- statistics ------------------------------------------------------------
     def lateness_s(self) -> np.ndarray:
-        """Recent (up to 65536) send-time minus due-time, seconds, measured in the proxy."""
+        """Recent (up to 65536) send-start time minus due time, seconds, measured in the proxy."""
         n = min(self._late_n, self._late_ns.size)
         return self._late_ns[:n] / 1e9
 
