@@ -646,7 +646,8 @@ class MockVehicle:
         return voltage_mv, current_ca, int(round(remaining * 100))
 
     def _msg_sys_status(self) -> Any:
-        health = _SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK
+        # like ArduPilot's GCS_Common: fence not present/enabled, but "not failed" sets its health bit
+        health = _SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK | M.MAV_SYS_STATUS_GEOFENCE
         if not self.ready:
             health &= ~_NOT_READY_BAD
         v, c, r = self._battery()

@@ -1,0 +1,138 @@
+"""Interop with real clients from PyPI: MAVProxy (ArduPilot personality) and MAVSDK 4.x (PX4 personality).
+
+These are hard requirements, not optional checks: if MAVProxy or mavsdk is
+missing the tests fail (install the ``test`` extra).
+"""
+
+import os
+import queue
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from mockutil import free_udp_port, wait_for
+
+from sitl_mock import Fleet, MockConfig, UdpFleetServer, WallClock
+
+pytestmark = [pytest.mark.interop, pytest.mark.slow]
+
+
+class _Lines:
+    """Collect a subprocess's output lines in a thread; wait for a pattern with a timeout."""
+
+    def __init__(self, stream):
+        self.q = queue.Queue()
+        self.all = []
+        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
+
+    def _pump(self, stream):
+        for line in stream:
+            self.q.put(line)
+
+    def wait(self, pattern, timeout_s=15.0, anywhere=False):
+        """Wait for a line containing ``pattern`` after the previous match (or anywhere so far)."""
+        if anywhere and any(pattern in line for line in self.all):
+            return next(line for line in self.all if pattern in line)
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            try:
+                line = self.q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self.all.append(line)
+            if os.environ.get("MOCK_DEBUG"):
+                print(f"{time.monotonic():.2f} {line.rstrip()}")
+            if pattern in line:
+                return line
+        raise AssertionError(f"MAVProxy never printed {pattern!r}; output:\n{''.join(self.all[-40:])}")
+
+
+def test_mavproxy_connects_changes_mode_arms_and_takes_off(tmp_path):
+    fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=4.0), config=MockConfig(ekf_ready_delay_s=2.0))
+    srv = UdpFleetServer(fleet, base_port=0).start()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{srv.udp_ports[0]}",
+         "--state-basedir", str(tmp_path), "--default-modules=mode,arm,param,wp,cmdlong,misc,rally,fence"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+        cwd=str(tmp_path))
+    out = _Lines(proc.stdout)
+    v = fleet.vehicles[0]
+
+    def cmd(line):
+        proc.stdin.write(line + "\n")
+        proc.stdin.flush()
+    try:
+        out.wait("Detected vehicle 1:1", 20)
+        out.wait("online system 1")
+        out.wait("EKF3 IMU0 is using GPS", anywhere=True)  # our STATUSTEXT at estimator readiness, shown as "AP: ..."
+        cmd("mode guided")
+        out.wait("DO_SET_MODE: ACCEPTED")
+        out.wait("Received", 15, anywhere=True)  # "Received 13 parameters": MAVProxy downloaded the parameter list
+        cmd("arm throttle")
+        out.wait("ARMED")
+        cmd("takeoff 5")
+        out.wait("NAV_TAKEOFF: ACCEPTED")
+        wait_for(lambda: v.pd <= -4.8, 15, "vehicle to climb to 5 m")
+        assert v.mode == "GUIDED" and v.armed
+        # MAVProxy asked for telemetry (REQUEST_DATA_STREAM), which Copter only streams on request
+        # Copter streams nothing until asked; MAVProxy asks (REQUEST_DATA_STREAM, all streams) every 15 s
+        # or at once when its stream rate setting changes
+        cmd("set streamrate 5")
+        wait_for(lambda: v.message_rates_hz().get("GLOBAL_POSITION_INT", 0) == 5.0, 5, "streams requested")
+        assert v.message_rates_hz()["ATTITUDE"] == 5.0
+        assert v.counters["commands"] >= 3 and v.counters["handler_errors"] == 0
+        cmd("mode land")
+        out.wait("DO_SET_MODE: ACCEPTED")
+        wait_for(lambda: v.mode == "LAND", 5, "LAND")
+    finally:
+        proc.terminate()  # MAVProxy's own "exit" takes many seconds to tear its threads down
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+        srv.stop()
+
+
+def test_mavsdk_px4_arm_takeoff_offboard_velocity():
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.action import Action, ActionError
+    from mavsdk.plugins.offboard import Offboard, VelocityNedYaw
+    from mavsdk.plugins.telemetry import FlightMode, Telemetry
+
+    port = free_udp_port()
+    fleet = Fleet(1, "px4", clock=WallClock(speedup=2.0), config=MockConfig(ekf_ready_delay_s=2.0))
+    # PX4 SITL pushes to the GCS port (14540 + i); MAVSDK listens with udpin
+    srv = UdpFleetServer(fleet, base_port=0, outs=[("127.0.0.1", port)]).start()
+    m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    v = fleet.vehicles[0]
+    try:
+        assert int(m.add_any_connection(f"udpin://127.0.0.1:{port}")) == 0
+        system = m.first_autopilot(10.0)
+        assert system is not None
+        tel, act, off = Telemetry(system), Action(system), Offboard(system)
+        wait_for(lambda: (h := tel.health()).is_global_position_ok and h.is_home_position_ok and h.is_armable,
+                 10, "MAVSDK health ok")
+        assert tel.flight_mode() == FlightMode.HOLD
+        act.arm()
+        wait_for(lambda: tel.armed(), 5, "armed in telemetry")
+        act.takeoff()
+        wait_for(lambda: tel.position().relative_altitude_m > 2.0, 15, "takeoff")
+        wait_for(lambda: tel.flight_mode() == FlightMode.HOLD, 10, "HOLD after takeoff")
+        off.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
+        off.start()  # MAVSDK keeps streaming the set-point at 20 Hz
+        wait_for(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 5, "OFFBOARD")
+        wait_for(lambda: tel.velocity_ned().north_m_s > 1.9, 10, "north velocity 2 m/s")
+        assert v.mode == "OFFBOARD" and v.vn == pytest.approx(2.0, abs=0.1)
+        off.stop()  # back to Hold
+        wait_for(lambda: v.mode == "AUTO.LOITER", 5, "hold after offboard stop")
+        wait_for(lambda: abs(tel.velocity_ned().north_m_s) < 0.3, 10, "stopped")
+        act.land()
+        wait_for(lambda: not tel.armed(), 30, "landed and disarmed")
+        assert v.counters["handler_errors"] == 0 and v.counters["bad_data"] == 0
+    finally:
+        m.destroy()
+        srv.stop()
