@@ -265,9 +265,11 @@ class MockVehicle:
 
     # -------------------------------------------------------------- personality hooks
     def initial_mode(self) -> str:  # pragma: no cover - overridden
+        """Flight mode after boot."""
         raise NotImplementedError
 
     def default_rates_hz(self) -> dict[str, float]:  # pragma: no cover - overridden
+        """Telemetry streamed without any request, by message name -> Hz."""
         raise NotImplementedError
 
     def _define_params(self) -> None:  # pragma: no cover - overridden
@@ -637,6 +639,7 @@ class MockVehicle:
                                          custom_mode, self.system_status(), 3)
 
     def heartbeat_modes(self) -> tuple[int, int]:  # pragma: no cover - overridden
+        """Return ``(base_mode, custom_mode)`` for HEARTBEAT (armed flag added by the caller)."""
         raise NotImplementedError
 
     def _battery(self) -> tuple[int, int, int]:
@@ -1026,6 +1029,7 @@ class MockVehicle:
             self.yaw_rate_rad_s = yaw_r
 
     def on_setpoint(self, *args: Any) -> None:  # pragma: no cover - overridden
+        """Act on a decoded SET_POSITION_TARGET_* (already converted to local NED)."""
         raise NotImplementedError
 
     _handlers: dict[str, Callable[["MockVehicle", Any], None]] = {}
@@ -1091,9 +1095,11 @@ class ArduPilotVehicle(MockVehicle):
     _ARMABLE = ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER")
 
     def initial_mode(self) -> str:
+        """Flight mode after boot."""
         return "STABILIZE"
 
     def default_rates_hz(self) -> dict[str, float]:
+        """Telemetry streamed without any request, by message name -> Hz."""
         return {}
 
     def _define_params(self) -> None:
@@ -1130,6 +1136,7 @@ class ArduPilotVehicle(MockVehicle):
                  "x": int(round(h.lat_deg * 1e7)), "y": int(round(h.lon_deg * 1e7)), "z": h.alt_m}]
 
     def heartbeat_modes(self) -> tuple[int, int]:
+        """Return ``(base_mode, custom_mode)`` for HEARTBEAT (armed flag added by the caller)."""
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
         if self.mode in ("GUIDED", "LOITER", "RTL", "BRAKE"):
             base |= M.MAV_MODE_FLAG_GUIDED_ENABLED
@@ -1284,6 +1291,7 @@ class ArduPilotVehicle(MockVehicle):
     # ---- set-points and timeouts
     def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
                     yaw_t: float | None, yaw_r: float | None) -> None:
+        """Act on a decoded SET_POSITION_TARGET_* (already converted to local NED)."""
         if self.mode != "GUIDED" or not self.armed or self.landed:
             self.counters["setpoint_ignored"] += 1
             return
@@ -1371,9 +1379,11 @@ class PX4Vehicle(MockVehicle):
     _NEEDS_POSITION = ("POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "AUTO.RTL", "OFFBOARD")
 
     def initial_mode(self) -> str:
+        """Flight mode after boot."""
         return "AUTO.LOITER"
 
     def default_rates_hz(self) -> dict[str, float]:
+        """Telemetry streamed without any request, by message name -> Hz."""
         return {"SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "GPS_RAW_INT": 1.0, "GLOBAL_POSITION_INT": 5.0,
                 "LOCAL_POSITION_NED": 5.0, "ATTITUDE": 10.0, "VFR_HUD": 4.0, "BATTERY_STATUS": 0.5,
                 "HOME_POSITION": 0.5, "SYSTEM_TIME": 1.0}
@@ -1418,6 +1428,7 @@ class PX4Vehicle(MockVehicle):
         return float(_i32_from_f32(raw))
 
     def heartbeat_modes(self) -> tuple[int, int]:
+        """Return ``(base_mode, custom_mode)`` for HEARTBEAT (armed flag added by the caller)."""
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if self.mode in ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED"):
             base |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -1450,6 +1461,7 @@ class PX4Vehicle(MockVehicle):
 
     def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
                     yaw_t: float | None, yaw_r: float | None) -> None:
+        """Act on a decoded SET_POSITION_TARGET_* (already converted to local NED)."""
         self._last_setpoint_s = self.t_s
         self._setpoint_times.append(self.t_s)
         self._offboard_sp = (use_pos, use_vel, use_acc, pos, vel, acc, yaw_t, yaw_r)
