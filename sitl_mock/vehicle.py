@@ -1165,6 +1165,8 @@ class ArduPilotVehicle(MockVehicle):
         """Try to switch flight mode; return (ok, reason)."""
         if name not in self.MODES:
             return False, "Unknown mode"
+        if name == self.mode:  # Copter::set_mode returns early: the current target is kept
+            return True, ""
         if name in self._NEEDS_POSITION and not self.ready:
             return False, f"Mode change to {name} failed: requires position"
         self.mode = name
@@ -1488,6 +1490,8 @@ class PX4Vehicle(MockVehicle):
         """Try to switch flight mode; return (ok, reason)."""
         if name not in self.MODES:
             return False, "Mode not supported"
+        if name == self.mode and name != "AUTO.TAKEOFF":  # no state change: keep the current target
+            return True, ""
         if name in self._NEEDS_POSITION and not self.ready:
             return False, "Switching to mode failed: no valid global position"
         if name == "OFFBOARD" and not self.offboard_stream_live():

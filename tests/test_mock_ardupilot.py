@@ -281,3 +281,14 @@ def test_auto_disarm_when_not_taking_off():
     assert c.ack(M.MAV_CMD_COMPONENT_ARM_DISARM) == M.MAV_RESULT_ACCEPTED
     t = c.run_until(lambda: not v.armed, 15.0, 0.1)
     assert t == pytest.approx(10.0, abs=0.2)  # DISARM_DELAY
+
+
+def test_setting_the_current_mode_again_keeps_the_target():
+    fleet, c = ap_airborne(5.0)
+    v = fleet.vehicles[0]
+    for _ in range(20):
+        c.velocity(2.0, 0.0, 0.0)
+        c.step(0.1)
+    assert ap_set_mode(c, "GUIDED") == M.MAV_RESULT_ACCEPTED  # MAVProxy re-sends modes freely
+    c.step(0.1, 5)
+    assert v._ctl[0] == "vel" and v.vn > 1.8
