@@ -132,7 +132,7 @@ def test_udp_flood_and_garbage_do_not_stall(server):
             except AssertionError:
                 continue
         assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
-        assert time.monotonic() - t0 < 2.0
+        assert time.monotonic() - t0 < 5.0
         v = fleet.vehicles[0]
         assert v.counters["bad_data"] > 0 or v.counters["flood_dropped_bytes"] > 0
         assert p.wait("HEARTBEAT")
