@@ -161,6 +161,32 @@ def test_cli_three_vehicles_distinct_sysids_and_sigterm():
     assert "Traceback" not in p.stderr.read()
 
 
+def test_cli_tcp_and_out_like_sitl():
+    base = free_port_block(2, tcp=True)
+    # PX4 SITL style: vehicle i pushes to port + i
+    out_port = free_port_block(2, step=1)
+    listener, second = UdpPeer(bind_port=out_port), UdpPeer(bind_port=out_port + 1)
+    p = _cli("--count", "2", "--personality", "px4", "--base-port", str(base), "--tcp", "--tcp-base-port", str(base),
+             "--out", f"127.0.0.1:{listener.port}", "--home", "47.397742,8.545594,488")
+    try:
+        lines = _ready_lines(p, 2)
+        assert f"tcp:127.0.0.1:{base + 10}" in lines[1] and f"udpin:127.0.0.1:{listener.port + 1}" in lines[1]
+        hb = listener.wait("HEARTBEAT", heartbeat=False)
+        assert hb.get_srcSystem() == 1 and hb.autopilot == M.MAV_AUTOPILOT_PX4
+        assert second.wait("HEARTBEAT", heartbeat=False).get_srcSystem() == 2
+        t = mavutil.mavlink_connection(f"tcp:127.0.0.1:{base + 10}", source_system=255)
+        try:
+            assert t.wait_heartbeat(timeout=5).get_srcSystem() == 2
+            gp = t.recv_match(type="HOME_POSITION", blocking=True, timeout=5)
+            assert gp is not None and abs(gp.latitude * 1e-7 - 47.397742) < 1e-4
+        finally:
+            t.close()
+    finally:
+        listener.close()
+        second.close()
+        assert _stop(p) == 0
+
+
 def _one_line_exit2(p):
     out, err = p.communicate(timeout=15)
     assert p.returncode == 2, (out, err)
@@ -182,6 +208,9 @@ def test_cli_port_in_use_bad_option_bad_config(tmp_path):
     assert "--count" in _one_line_exit2(_cli("--count", "zero"))
     assert "--personality" in _one_line_exit2(_cli("--personality", "inav"))
     assert "unrecognized" in _one_line_exit2(_cli("--frobnicate"))
+    assert "--home" in _one_line_exit2(_cli("--home", "91,8"))
+    assert "--out" in _one_line_exit2(_cli("--out", "nohostport"))
+    assert "--speedup" in _one_line_exit2(_cli("--speedup", "-3"))
     cfg = tmp_path / "bad.yaml"
     cfg.write_text("velocity_tau_s: -1\n")
     line = _one_line_exit2(_cli("--config", str(cfg)))
