@@ -465,6 +465,13 @@ class MockVehicle:
                 cn *= k
                 ce *= k
             cd = _clamp(cd, -cfg.climb_speed_m_s, cfg.descent_speed_m_s)
+            if not self.landed and cfg.wind_tracking_error > 0.0:
+                # the velocity loop leaves a steady error of a fraction of the wind (ground velocity)
+                w = cfg.wind_ned_m_s
+                k = cfg.wind_tracking_error
+                cn += w[0] * k
+                ce += w[1] * k
+                cd += w[2] * k
             alpha = 1.0 - math.exp(-dt / cfg.velocity_tau_s)
             dvn = (cn - self.vn) * alpha
             dve = (ce - self.ve) * alpha
@@ -484,14 +491,9 @@ class MockVehicle:
             if self.landed and cd >= -0.1:
                 self.vn = self.ve = self.vd = 0.0
                 self.an = self.ae = self.ad = 0.0
-        wn = we = wd = 0.0
-        if not self.landed and cfg.wind_tracking_error > 0.0:
-            w = cfg.wind_ned_m_s
-            k = cfg.wind_tracking_error
-            wn, we, wd = w[0] * k, w[1] * k, w[2] * k
-        self.pn += (self.vn + wn) * dt
-        self.pe += (self.ve + we) * dt
-        self.pd += (self.vd + wd) * dt
+        self.pn += self.vn * dt
+        self.pe += self.ve * dt
+        self.pd += self.vd * dt
         climbing = self.armed and cd < -0.1
         if self.pd >= 0.0:
             self.pd = 0.0

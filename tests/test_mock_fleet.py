@@ -119,7 +119,12 @@ def test_wind_leaves_a_tracking_error():
     c.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5)
     c.step(0.1, 100)
     v = fleet.vehicles[0]
-    assert v.pe > 1.0  # pushed downwind while the loop corrects
+    # 10 % of the wind is left as a velocity error: holding position, the P loop settles 0.5/0.5 = 1 m downwind
+    assert v.pe == pytest.approx(1.0, abs=0.1) and abs(v.ve) < 0.05
+    for _ in range(30):
+        c.velocity(2.0, 0.0, 0.0)
+        c.step(0.1)
+    assert v.vn == pytest.approx(2.0, abs=0.02) and v.ve == pytest.approx(0.5, abs=0.02)
 
 
 def test_geo_matches_pymap3d():
