@@ -265,9 +265,11 @@ class MockVehicle:
 
     # -------------------------------------------------------------- personality hooks
     def initial_mode(self) -> str:  # pragma: no cover - overridden
+        """Flight mode after boot."""
         raise NotImplementedError
 
     def default_rates_hz(self) -> dict[str, float]:  # pragma: no cover - overridden
+        """Telemetry streamed without any request, by message name -> Hz."""
         raise NotImplementedError
 
     def _define_params(self) -> None:  # pragma: no cover - overridden
@@ -463,6 +465,13 @@ class MockVehicle:
                 cn *= k
                 ce *= k
             cd = _clamp(cd, -cfg.climb_speed_m_s, cfg.descent_speed_m_s)
+            if not self.landed and cfg.wind_tracking_error > 0.0:
+                # the velocity loop leaves a steady error of a fraction of the wind (ground velocity)
+                w = cfg.wind_ned_m_s
+                k = cfg.wind_tracking_error
+                cn += w[0] * k
+                ce += w[1] * k
+                cd += w[2] * k
             alpha = 1.0 - math.exp(-dt / cfg.velocity_tau_s)
             dvn = (cn - self.vn) * alpha
             dve = (ce - self.ve) * alpha
@@ -482,14 +491,9 @@ class MockVehicle:
             if self.landed and cd >= -0.1:
                 self.vn = self.ve = self.vd = 0.0
                 self.an = self.ae = self.ad = 0.0
-        wn = we = wd = 0.0
-        if not self.landed and cfg.wind_tracking_error > 0.0:
-            w = cfg.wind_ned_m_s
-            k = cfg.wind_tracking_error
-            wn, we, wd = w[0] * k, w[1] * k, w[2] * k
-        self.pn += (self.vn + wn) * dt
-        self.pe += (self.ve + we) * dt
-        self.pd += (self.vd + wd) * dt
+        self.pn += self.vn * dt
+        self.pe += self.ve * dt
+        self.pd += self.vd * dt
         climbing = self.armed and cd < -0.1
         if self.pd >= 0.0:
             self.pd = 0.0
@@ -637,6 +641,7 @@ class MockVehicle:
                                          custom_mode, self.system_status(), 3)
 
     def heartbeat_modes(self) -> tuple[int, int]:  # pragma: no cover - overridden
+        """Return ``(base_mode, custom_mode)`` for HEARTBEAT (armed flag added by the caller)."""
         raise NotImplementedError
 
     def _battery(self) -> tuple[int, int, int]:
@@ -646,7 +651,8 @@ class MockVehicle:
         return voltage_mv, current_ca, int(round(remaining * 100))
 
     def _msg_sys_status(self) -> Any:
-        health = _SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK
+        # like ArduPilot's GCS_Common: fence not present/enabled, but "not failed" sets its health bit
+        health = _SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK | M.MAV_SYS_STATUS_GEOFENCE
         if not self.ready:
             health &= ~_NOT_READY_BAD
         v, c, r = self._battery()
@@ -1025,6 +1031,7 @@ class MockVehicle:
             self.yaw_rate_rad_s = yaw_r
 
     def on_setpoint(self, *args: Any) -> None:  # pragma: no cover - overridden
+        """Act on a decoded SET_POSITION_TARGET_* (already converted to local NED)."""
         raise NotImplementedError
 
     _handlers: dict[str, Callable[["MockVehicle", Any], None]] = {}
@@ -1090,9 +1097,11 @@ class ArduPilotVehicle(MockVehicle):
     _ARMABLE = ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER")
 
     def initial_mode(self) -> str:
+        """Flight mode after boot."""
         return "STABILIZE"
 
     def default_rates_hz(self) -> dict[str, float]:
+        """Telemetry streamed without any request, by message name -> Hz."""
         return {}
 
     def _define_params(self) -> None:
@@ -1129,6 +1138,7 @@ class ArduPilotVehicle(MockVehicle):
                  "x": int(round(h.lat_deg * 1e7)), "y": int(round(h.lon_deg * 1e7)), "z": h.alt_m}]
 
     def heartbeat_modes(self) -> tuple[int, int]:
+        """Return ``(base_mode, custom_mode)`` for HEARTBEAT (armed flag added by the caller)."""
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
         if self.mode in ("GUIDED", "LOITER", "RTL", "BRAKE"):
             base |= M.MAV_MODE_FLAG_GUIDED_ENABLED
@@ -1157,6 +1167,8 @@ class ArduPilotVehicle(MockVehicle):
         """Try to switch flight mode; return (ok, reason)."""
         if name not in self.MODES:
             return False, "Unknown mode"
+        if name == self.mode:  # Copter::set_mode returns early: the current target is kept
+            return True, ""
         if name in self._NEEDS_POSITION and not self.ready:
             return False, f"Mode change to {name} failed: requires position"
         self.mode = name
@@ -1283,6 +1295,7 @@ class ArduPilotVehicle(MockVehicle):
     # ---- set-points and timeouts
     def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
                     yaw_t: float | None, yaw_r: float | None) -> None:
+        """Act on a decoded SET_POSITION_TARGET_* (already converted to local NED)."""
         if self.mode != "GUIDED" or not self.armed or self.landed:
             self.counters["setpoint_ignored"] += 1
             return
@@ -1370,9 +1383,11 @@ class PX4Vehicle(MockVehicle):
     _NEEDS_POSITION = ("POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "AUTO.RTL", "OFFBOARD")
 
     def initial_mode(self) -> str:
+        """Flight mode after boot."""
         return "AUTO.LOITER"
 
     def default_rates_hz(self) -> dict[str, float]:
+        """Telemetry streamed without any request, by message name -> Hz."""
         return {"SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "GPS_RAW_INT": 1.0, "GLOBAL_POSITION_INT": 5.0,
                 "LOCAL_POSITION_NED": 5.0, "ATTITUDE": 10.0, "VFR_HUD": 4.0, "BATTERY_STATUS": 0.5,
                 "HOME_POSITION": 0.5, "SYSTEM_TIME": 1.0}
@@ -1417,6 +1432,7 @@ class PX4Vehicle(MockVehicle):
         return float(_i32_from_f32(raw))
 
     def heartbeat_modes(self) -> tuple[int, int]:
+        """Return ``(base_mode, custom_mode)`` for HEARTBEAT (armed flag added by the caller)."""
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if self.mode in ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED"):
             base |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -1449,6 +1465,7 @@ class PX4Vehicle(MockVehicle):
 
     def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
                     yaw_t: float | None, yaw_r: float | None) -> None:
+        """Act on a decoded SET_POSITION_TARGET_* (already converted to local NED)."""
         self._last_setpoint_s = self.t_s
         self._setpoint_times.append(self.t_s)
         self._offboard_sp = (use_pos, use_vel, use_acc, pos, vel, acc, yaw_t, yaw_r)
@@ -1475,6 +1492,8 @@ class PX4Vehicle(MockVehicle):
         """Try to switch flight mode; return (ok, reason)."""
         if name not in self.MODES:
             return False, "Mode not supported"
+        if name == self.mode and name != "AUTO.TAKEOFF":  # no state change: keep the current target
+            return True, ""
         if name in self._NEEDS_POSITION and not self.ready:
             return False, "Switching to mode failed: no valid global position"
         if name == "OFFBOARD" and not self.offboard_stream_live():
