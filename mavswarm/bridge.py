@@ -47,6 +47,8 @@ from .vehicle import CommandDenied, CommandTimeout, LinkLost, NotReady, Vehicle,
 __all__ = [
     "NeighbourLinks",
     "PassThroughLinks",
+    "DelayedLinks",
+    "make_links",
     "RunSummary",
     "Bridge",
     "FormationAborted",
@@ -63,8 +65,8 @@ class NeighbourLinks(Protocol):
     Vehicle indices: 0 the leader, 1..n the followers in formation order.
     """
 
-    def publish(self, src: int, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
-        """Vehicle ``src`` broadcasts its state at time ``t_s``."""
+    def publish(self, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
+        """Every vehicle broadcasts its state at ``t_s`` (arrays of shape (n + 1, 2))."""
 
     def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
         """(velocity of ``src`` as ``dst`` currently knows it, its age in s), or None."""
@@ -77,17 +79,66 @@ class PassThroughLinks:
     """Zero-delay links: every follower sees every vehicle's latest published state."""
 
     def __init__(self) -> None:
-        self._last: dict[int, tuple[float, np.ndarray]] = {}
+        self._t = math.nan
+        self._vel: np.ndarray | None = None
 
-    def publish(self, src: int, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
-        self._last[src] = (t_s, np.array(vel_m_s, float))
+    def publish(self, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
+        self._t = t_s
+        self._vel = np.array(vel_m_s, float)
 
     def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
-        got = self._last.get(src)
-        return None if got is None else (got[1], t_s - got[0])
+        return None if self._vel is None else (self._vel[src], t_s - self._t)
 
     def stats(self) -> dict:
         return {"mode": "pass-through"}
+
+
+class DelayedLinks:
+    """One delay line per directed link src -> dst that a follower listens to.
+
+    Each published state is pushed into the lines with the live distance
+    between the two vehicles (the wireless model draws the delay from it);
+    a follower acts on the freshest state delivered so far.
+
+    Parameters
+    ----------
+    make_line : callable
+        ``make_line(name) -> DelayLine`` (e.g. ``ShimConfig.delay_line``
+        bound to a clock), called once per link with names like ``"1->2"``
+        (vehicle ids: the leader is 1).
+    neighbours : list of list of int
+        Per follower (0-based), the follower indices it listens to.
+    ids : sequence of int
+        Vehicle ids, leader first (for link names).
+    """
+
+    def __init__(self, make_line: Callable[[str], Any], neighbours: Sequence[Sequence[int]], ids: Sequence[int]):
+        self.ids = list(ids)
+        self.lines: dict[tuple[int, int], Any] = {}
+        for i, nb in enumerate(neighbours):
+            dst = i + 1
+            for src in [0] + [j + 1 for j in nb]:
+                self.lines[(src, dst)] = make_line(f"{self.ids[src]}->{self.ids[dst]}")
+
+    def publish(self, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
+        for (src, dst), line in self.lines.items():
+            d = float(np.hypot(*(pos_m[src] - pos_m[dst])))
+            line.push((t_s, np.array(vel_m_s[src], float)), t_s, d)
+
+    def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
+        got = self.lines[(src, dst)].latest(t_s)
+        return None if got is None else (got[1], t_s - got[0])
+
+    def stats(self) -> dict:
+        return {f"{self.ids[s]}->{self.ids[d]}": line.stats.summary() for (s, d), line in self.lines.items()}
+
+
+def make_links(scenario: Scenario, clock: Clock | None = None) -> NeighbourLinks:
+    """The neighbour links a scenario asks for: its ``shim:`` section, else pass-through."""
+    if scenario.shim is None:
+        return PassThroughLinks()
+    ids = [1] + [f.id for f in scenario.formation.followers]
+    return DelayedLinks(lambda name: scenario.shim.delay_line(clock, name), scenario.formation.neighbour_indices(), ids)
 
 
 @dataclass
@@ -455,8 +506,7 @@ class Bridge:
             if far > cfg.geofence_radius_m:
                 raise FormationAborted(f"geofence: {far:.0f} m from the origin > {cfg.geofence_radius_m:g} m")
             # ---- neighbour states through the links
-            for i in range(n + 1):
-                self.links.publish(i, now, vel[i], pos[i])
+            self.links.publish(now, vel, pos)
             phase = "runup" if now < self.t_engage_s else "formation"
             # leader: its target velocity (the current leg's after t = 0)
             self.vbar = np.array(self.sc.formation.leader_velocity_at(now - self.t_engage_s), float)

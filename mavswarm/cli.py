@@ -109,7 +109,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from .bridge import Bridge, FormationAborted
+    from .bridge import Bridge, FormationAborted, make_links
     from .clock import WallClock
     from .vehicle import TlogWriter, Vehicle, VehicleError, open_transport
 
@@ -140,7 +140,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         for ep in eps:
             vehicles.append(Vehicle(ep.role, open_transport(ep.connection), clock, ep.system_id,
                                     sc.vehicles.dialect, tlog))
-        bridge = Bridge(sc, vehicles, clock, log_dir=log_dir, stop_requested=lambda: stop["signal"] != 0,
+        bridge = Bridge(sc, vehicles, clock, links=make_links(sc, clock), log_dir=log_dir,
+                        stop_requested=lambda: stop["signal"] != 0,
                         on_second=lambda line: print(line, flush=True))
         print(f"mavswarm fly: logs in {log_dir}", flush=True)
         try:

@@ -17,6 +17,7 @@ same file.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from dataclasses import dataclass, field
@@ -415,6 +416,7 @@ class Scenario:
     bridge: BridgeConfig = field(default_factory=BridgeConfig)
     raw_sections: dict = field(default_factory=dict, compare=False)
     source: str = field(default="<memory>", compare=False)
+    shim: Any = field(default=None, compare=False)  # mavswarm.shim.ShimConfig when a shim: section is given
 
     def axis_matrices(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """M1, M2 (eq. 9) per axis."""
@@ -591,6 +593,11 @@ def _build(root: Node) -> Scenario:
 
     scenario = Scenario(name, description, formation, stability, wireless, rel, simulation,
                         vehicles, bridge, raw, root.source)
+    if "shim" in raw:
+        from .shim import parse_shim_section  # the shim module owns its section
+
+        shim = parse_shim_section(Node(raw["shim"], root.source, "shim"), scenario)
+        scenario = dataclasses.replace(scenario, shim=shim)
     for axis, (m1, m2) in scenario.axis_matrices().items():
         ev = np.linalg.eigvals(m1 + m2)
         worst = ev[np.argmax(ev.real)]
