@@ -202,6 +202,9 @@ class Bridge:
         Polled every tick; True ends the run safely (Ctrl-C, SIGTERM).
     on_second : callable, optional
         Called once per simulated second with a one-line status.
+    on_tick : callable, optional
+        ``on_tick(t_s, pos, err)`` every formation tick: time since engagement,
+        positions (n + 1, 2) and errors (n, 4: δx, δy, zx, zy).
     """
 
     def __init__(
@@ -213,6 +216,7 @@ class Bridge:
         log_dir: str | Path | None = None,
         stop_requested: Callable[[], bool] | None = None,
         on_second: Callable[[str], None] | None = None,
+        on_tick: Callable[[float, np.ndarray, np.ndarray], None] | None = None,
     ):
         self.sc = scenario
         self.cfg: BridgeConfig = scenario.bridge
@@ -224,6 +228,7 @@ class Bridge:
         self.links = links if links is not None else PassThroughLinks()
         self.stop_requested = stop_requested or (lambda: False)
         self.on_second = on_second
+        self.on_tick = on_tick
         self.n = n
         fs = scenario.formation.followers
         self.offsets = np.array([f.offset_m for f in fs], float)  # (n, 2): leader minus follower
@@ -570,6 +575,8 @@ class Bridge:
                 self.summary.final_spacing_error_m = err_s
                 self.summary.final_velocity_error_m_s = err_v
                 self.summary.formation_duration_s = now - self.t_engage_s
+            if self.on_tick is not None and phase == "formation":
+                self.on_tick(now - self.t_engage_s, pos.copy(), np.concatenate([e_spacing, e_vel], axis=1))
             if self._csv is not None:
                 row: list[Any] = [f"{now:.4f}", phase]
                 for i, v in enumerate(self.vehicles):

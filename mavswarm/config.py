@@ -479,7 +479,7 @@ def _pair_key(node: Node, key: str) -> tuple[int, int]:
     return j, i
 
 
-def _build(root: Node) -> Scenario:
+def _build(root: Node, allow_unstable: bool = False) -> Scenario:
     name = root.get_str("name", "scenario")
     description = root.get_str("description", "")
 
@@ -588,7 +588,7 @@ def _build(root: Node) -> Scenario:
     vehicles = _vehicles(root.child("vehicles", None), formation)
     bridge = _bridge(root.child("bridge", {}))
     # Sections validated by the modules that own them (e.g. the delay shim).
-    raw = {k: root.child(k).value for k in ("shim",) if root.has(k)}
+    raw = {k: root.child(k).value for k in ("shim", "plan") if root.has(k)}
     root.done()
 
     scenario = Scenario(name, description, formation, stability, wireless, rel, simulation,
@@ -599,6 +599,8 @@ def _build(root: Node) -> Scenario:
         shim = parse_shim_section(Node(raw["shim"], root.source, "shim"), scenario)
         scenario = dataclasses.replace(scenario, shim=shim)
     for axis, (m1, m2) in scenario.axis_matrices().items():
+        if allow_unstable:
+            break
         ev = np.linalg.eigvals(m1 + m2)
         worst = ev[np.argmax(ev.real)]
         if not worst.real < 0:
@@ -724,8 +726,14 @@ def _resolve_extends(data: dict, source: str, base_dir: Path | None, depth: int 
     return _deep_merge(base, rest)
 
 
-def load_scenario_text(text: str, source: str = "<string>", base_dir: Path | None = None) -> Scenario:
-    """Validate a scenario given as YAML text (``base_dir`` resolves ``extends``)."""
+def load_scenario_text(
+    text: str, source: str = "<string>", base_dir: Path | None = None, allow_unstable: bool = False
+) -> Scenario:
+    """Validate a scenario given as YAML text (``base_dir`` resolves ``extends``).
+
+    ``allow_unstable`` accepts gains whose M1 + M2 is not Hurwitz (for
+    ``mavswarm plan``, which reports that as a NO-GO instead of an error).
+    """
     data = parse_yaml(text, source)
     if data is None:
         raise ConfigError(source, "", "the file is empty; expected a scenario mapping")
@@ -734,14 +742,14 @@ def load_scenario_text(text: str, source: str = "<string>", base_dir: Path | Non
     data = _resolve_extends(data, source, base_dir)
     root = Node(data, source)
     try:
-        return _build(root)
+        return _build(root, allow_unstable)
     except ConfigError:
         raise
     except ValueError as exc:  # e.g. LinkParams invariants
         raise ConfigError(source, "", str(exc)) from None
 
 
-def load_scenario(path: str | Path | None = None) -> Scenario:
+def load_scenario(path: str | Path | None = None, allow_unstable: bool = False) -> Scenario:
     """Load and validate a scenario file (default: the embedded paper scenario).
 
     Raises
@@ -760,7 +768,7 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         raise ConfigError(source, "", "is a directory, expected a YAML file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(source, "", f"cannot read: {exc.__class__.__name__}: {exc}") from None
-    return load_scenario_text(text, source, Path(p).parent)
+    return load_scenario_text(text, source, Path(p).parent, allow_unstable)
 
 
 def default_scenario_path() -> Path:

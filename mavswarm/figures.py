@@ -1,0 +1,122 @@
+"""Figures that reproduce the paper and show a plan (needs the ``plot`` extra: matplotlib).
+
+* :func:`fig2` — spacing and velocity errors over time, x and y, both
+  followers (the paper's Fig. 2), from a dry run with delays uniform in
+  (0, requirement).
+* :func:`fig3` — reliability versus follower spacing for each density:
+  Lemma 1, the exact form and Monte Carlo points (the paper's Fig. 3).
+* :func:`trajectories` — a top-down plot of the formation's tracks.
+
+Importing this module raises ImportError when matplotlib is missing; callers
+report which figures they skipped.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from . import reliability as rel  # noqa: E402
+
+__all__ = ["fig2", "fig3", "trajectories", "plan_figures"]
+
+
+def fig2(t_s: np.ndarray, err: np.ndarray, follower_ids: list[int], path: Path, title: str = "") -> Path:
+    """Spacing errors (top) and velocity errors (bottom) on x and y for every follower."""
+    fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    for i, fid in enumerate(follower_ids):
+        for ax_i, (axis, style) in enumerate((("x", "-"), ("y", "--"))):
+            axes[0].plot(t_s, err[:, i, ax_i], style, label=f"δ1{fid} {axis}")
+            axes[1].plot(t_s, err[:, i, 2 + ax_i], style, label=f"z{fid} {axis}")
+    axes[0].set_ylabel("spacing error (m)")
+    axes[1].set_ylabel("velocity error (m/s)")
+    axes[1].set_xlabel("time since the formation engaged (s)")
+    for a in axes:
+        a.grid(True, alpha=0.3)
+        a.legend(ncol=4, fontsize=8)
+        a.axhline(0, color="k", lw=0.5)
+    fig.suptitle(title or "Fig. 2: errors under delays uniform in (0, requirement)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def fig3(link: rel.LinkParams, densities: list[float], requirement_s: float, path: Path,
+         mc_points: dict[float, list[tuple[float, float, float]]] | None = None, spacing_max_m: float = 20.0,
+         target: float | None = None) -> Path:
+    """Reliability versus spacing per density; ``mc_points[λ] = [(d, p, stderr), ...]``."""
+    d = np.linspace(0.25, spacing_max_m, 300)
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for lam in densities:
+        (line,) = ax.plot(d, rel.reliability_exact(d, lam, requirement_s, link), label=f"exact, λ={lam:g}")
+        ax.plot(d, rel.reliability_approx(d, lam, requirement_s, link), "--", color=line.get_color(),
+                label=f"Lemma 1, λ={lam:g}")
+        for dd, p, se in (mc_points or {}).get(lam, []):
+            ax.errorbar(dd, p, yerr=3 * se, fmt="o", color=line.get_color(), ms=4)
+    if target is not None:
+        ax.axhline(target, color="k", lw=0.8, ls=":", label=f"target {target:g}")
+    ax.set_xlabel("follower spacing (m)")
+    ax.set_ylabel(f"P[τ ≤ {requirement_s * 1e3:.1f} ms]")
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Fig. 3: reliability vs spacing (lines: analysis; dots: Monte Carlo ± 3σ)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def trajectories(pos: np.ndarray, names: list[str], path: Path) -> Path:
+    """Top-down tracks (east right, north up) with the formation drawn every few seconds."""
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for i, nm in enumerate(names):
+        ax.plot(pos[:, i, 1], pos[:, i, 0], label=nm)
+    for k in np.linspace(0, len(pos) - 1, 6).astype(int):
+        tri = np.vstack([pos[k, :, :], pos[k, :1, :]])
+        ax.plot(tri[:, 1], tri[:, 0], "k-", lw=0.6, alpha=0.6)
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Formation tracks (common NED frame)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plan_figures(rep: Any, out: Path) -> list[str]:
+    """Every figure of a :class:`~mavswarm.plan.PlanReport`; returns the file names written."""
+    sc = rep.scenario
+    ids = [f.id for f in sc.formation.followers]
+    names = ["leader"] + [f"follower{i}" for i in ids]
+    written = []
+    if rep.fig2_run is not None and rep.fig2_run.trajectory is not None:
+        tr = rep.fig2_run.trajectory
+        fig2(tr["t_s"], tr["err"], ids, out / "fig2_errors.png")
+        written.append("fig2_errors.png")
+    if rep.analysis is not None:
+        mc: dict[float, list] = {}
+        for lam in sc.wireless.interferer_densities_per_m2:
+            pts = []
+            for dd in (2.0, 4.0, 6.0, 8.0, 10.0, 14.0):
+                r = rel.monte_carlo_reliability(dd, lam, sc.stability.delay_requirement_s, sc.wireless.link,
+                                                n=20_000, seed=int(lam * 1e6) + int(dd))
+                pts.append((dd, r.p, r.stderr))
+            mc[lam] = pts
+        fig3(sc.wireless.link, list(sc.wireless.interferer_densities_per_m2), sc.stability.delay_requirement_s,
+             out / "fig3_reliability.png", mc, target=sc.reliability.target)
+        written.append("fig3_reliability.png")
+    if rep.dry is not None and rep.dry.trajectory is not None:
+        trajectories(rep.dry.trajectory["pos"], names, out / "trajectories.png")
+        written.append("trajectories.png")
+    return written

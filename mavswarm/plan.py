@@ -1,0 +1,556 @@
+"""Field-plan dry runs: is this plan safe, and how much margin does it have?
+
+:func:`run_plan` composes the analysis (:mod:`mavswarm.analysis`), dry runs of
+the whole plan on in-process sitl_mock vehicles with the delay shim on the
+virtual clock (:func:`dry_run`, the same :class:`~mavswarm.bridge.Bridge`
+code that flies real vehicles) and a Monte Carlo over many dry runs spread
+over the machine's cores, into a :class:`PlanReport` with a GO / NO-GO
+verdict and the reasons behind it. :func:`write_report` writes it as
+Markdown, JSON and PNG figures (figures need the ``plot`` extra).
+
+A plan file is a scenario (usually ``extends: paper-triangle.yaml``) with an
+optional ``plan:`` section::
+
+    plan:
+      bound: time_varying        # which stability bound the delay requirement must meet:
+                                 # time_varying (certified, default) | constant | corollary1
+      dry_run_s: 30              # formation seconds of each dry run (after a 20 s run-up)
+      personality: ardupilot     # of the mock vehicles: ardupilot | px4
+      density_per_m2: null       # interferer density of the dry runs (default: the largest planned)
+      monte_carlo_runs: 100
+      initial_spacing_error_m: 0.5      # Monte Carlo: uniform in [-a, a] per axis and follower
+      initial_velocity_error_m_s: 0.5
+      min_convergence_rate: 0.95
+      seed: 0
+      workers: null              # processes (default: the machine's cores)
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from . import reliability as rel
+from .analysis import AnalysisReport, analyze_scenario
+from .config import ConfigError, InitialCondition, Node, Scenario, load_scenario
+from .stability import is_hurwitz
+
+__all__ = ["PlanSettings", "parse_plan_section", "dry_run", "DryRunResult", "PlanReport", "run_plan",
+           "write_report", "load_plan"]
+
+BOUNDS = ("time_varying", "constant", "corollary1")
+
+
+@dataclass(frozen=True)
+class PlanSettings:
+    """The ``plan:`` section (defaults in the module docstring)."""
+
+    bound: str = "time_varying"
+    dry_run_s: float = 30.0
+    runup_s: float = 20.0
+    personality: str = "ardupilot"
+    density_per_m2: float | None = None
+    monte_carlo_runs: int = 100
+    initial_spacing_error_m: float = 0.5
+    initial_velocity_error_m_s: float = 0.5
+    min_convergence_rate: float = 0.95
+    seed: int = 0
+    workers: int | None = None
+
+
+def parse_plan_section(node: Node) -> PlanSettings:
+    """Validate a ``plan:`` section; errors name the file and key path."""
+    if node.value is None:
+        return PlanSettings()
+    d = PlanSettings()
+    dens = node.child("density_per_m2", None)
+    workers = node.child("workers", None)
+    out = PlanSettings(
+        bound=node.get_str("bound", d.bound, choices=BOUNDS),
+        dry_run_s=node.get_float("dry_run_s", d.dry_run_s, gt=0.0, le=3600.0),
+        runup_s=node.get_float("runup_s", d.runup_s, ge=0.0, le=600.0),
+        personality=node.get_str("personality", d.personality, choices=("ardupilot", "px4")),
+        density_per_m2=None if dens.value is None else dens.as_float(ge=0.0, le=100.0),
+        monte_carlo_runs=node.get_int("monte_carlo_runs", d.monte_carlo_runs, ge=0, le=1_000_000),
+        initial_spacing_error_m=node.get_float("initial_spacing_error_m", d.initial_spacing_error_m, ge=0.0, le=100.0),
+        initial_velocity_error_m_s=node.get_float("initial_velocity_error_m_s", d.initial_velocity_error_m_s,
+                                                  ge=0.0, le=20.0),
+        min_convergence_rate=node.get_float("min_convergence_rate", d.min_convergence_rate, ge=0.0, le=1.0),
+        seed=node.get_int("seed", d.seed, ge=0),
+        workers=None if workers.value is None else workers.as_int(ge=1, le=256),
+    )
+    node.done()
+    return out
+
+
+def load_plan(path: str | Path) -> tuple[Scenario, PlanSettings]:
+    """Load a plan file: the scenario (unstable gains allowed: they are a NO-GO, not an error) and its settings."""
+    sc = load_scenario(path, allow_unstable=True)
+    node = Node(sc.raw_sections.get("plan"), sc.source, "plan")
+    return sc, parse_plan_section(node)
+
+
+# --------------------------------------------------------------------------- #
+# Dry runs
+# --------------------------------------------------------------------------- #
+
+
+@dataclass
+class DryRunResult:
+    """One dry run: the bridge's summary and what the links saw."""
+
+    seed: int
+    density_per_m2: float
+    summary: dict
+    wall_s: float
+    sim_s: float
+    trajectory: dict | None = None  # t_s, pos (K, n+1, 2), errors (K, n, 4) when recorded
+
+    @property
+    def converged(self) -> bool:
+        return bool(self.summary["converged"])
+
+    def within_tau(self) -> tuple[int, int]:
+        """(messages within tau_max, messages) over every link."""
+        ok = n = 0
+        for st in self.summary["links"].values():
+            if isinstance(st, dict) and "count" in st:
+                n += st["count"]
+                p = st.get("observed_reliability")
+                if p is not None and not (isinstance(p, float) and math.isnan(p)):
+                    ok += round(p * st["count"])
+        return ok, n
+
+
+def _shim_for(scenario: Scenario, mode: str | None, density: float, seed: int):
+    from .config import parse_yaml  # noqa: F401 - keeps the import graph obvious
+    from .shim import parse_shim_section
+
+    section: dict[str, Any] = {"seed": int(seed), "density_per_m2": float(density)}
+    if mode is not None:
+        section["mode"] = mode
+    elif scenario.shim is not None:
+        sh = scenario.shim
+        section.update(mode=sh.mode, policy=sh.policy, preserve_order=sh.preserve_order)
+        if sh.mode == "constant":
+            section["constant_delay_s"] = sh.constant_delay_s
+        if sh.mode == "uniform":
+            section["uniform_max_s"] = sh.uniform_max_s
+        if sh.mode == "trace":
+            section["trace_csv"] = str(sh.trace_csv)
+        if sh.sinr_floor_db is not None:
+            section["sinr_floor_db"] = sh.sinr_floor_db
+        if sh.redraw == "coherence_time":
+            section.update(redraw="coherence_time", coherence_time_s=sh.coherence_time_s)
+    else:
+        section.update(mode="model", preserve_order=False)
+    if section.get("mode") != "model":
+        section.pop("density_per_m2", None)
+    return parse_shim_section(Node(section, scenario.source, "shim"), scenario, base_dir=Path("/"))
+
+
+def dry_run(
+    scenario: Scenario,
+    seed: int = 0,
+    density_per_m2: float | None = None,
+    duration_s: float = 30.0,
+    runup_s: float = 20.0,
+    personality: str = "ardupilot",
+    shim_mode: str | None = None,
+    record: bool = False,
+) -> DryRunResult:
+    """Fly the scenario on three (or more) in-process sitl_mock vehicles on the virtual clock.
+
+    The same :class:`~mavswarm.bridge.Bridge` that flies real vehicles, the
+    same MAVLink encode/decode (through in-memory byte links), the delay shim
+    between every pair that exchanges states (its ``shim:`` section, or the
+    wireless model at ``density_per_m2``).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    seed : int
+        Seeds the shim's generators (and the mock's noise).
+    density_per_m2 : float, optional
+        Interferer density of the wireless model (default: the scenario's largest).
+    duration_s, runup_s : float
+        Formation time and run-up time (simulated seconds).
+    personality : {"ardupilot", "px4"}
+    shim_mode : str, optional
+        Force a shim mode (e.g. ``"uniform"`` for the paper's Fig. 2).
+    record : bool
+        Keep the trajectory (positions and errors per tick) in the result.
+    """
+    from sitl_mock import Fleet
+    from sitl_mock import VirtualClock as MockClock
+
+    from .bridge import Bridge, DelayedLinks
+    from .clock import VirtualClock
+    from .vehicle import MemoryTransport, Vehicle
+
+    t0 = time.perf_counter()
+    dens = max(scenario.wireless.interferer_densities_per_m2) if density_per_m2 is None else density_per_m2
+    sc = dataclasses.replace(scenario, bridge=dataclasses.replace(scenario.bridge, runup_s=runup_s))
+    shim = _shim_for(sc, shim_mode, dens, seed)
+    n = len(sc.formation.followers)
+    fleet = Fleet(count=n + 1, personality=personality, clock=MockClock(), seed=seed)
+    clock = VirtualClock()
+    clock.on_advance(fleet.step)
+    names = ["leader"] + [f"follower{f.id}" for f in sc.formation.followers]
+    vehicles = [Vehicle(names[i], MemoryTransport(fleet.memory_link(i), f"mem{i}"), clock, i + 1)
+                for i in range(n + 1)]
+    ids = [1] + [f.id for f in sc.formation.followers]
+    links = DelayedLinks(lambda name: shim.delay_line(clock, name), sc.formation.neighbour_indices(), ids)
+    trajectory: dict[str, list] | None = {"t_s": [], "pos": [], "err": []} if record else None
+    bridge = Bridge(sc, vehicles, clock, links=links, on_tick=None if trajectory is None else
+                    (lambda t, pos, err: (trajectory["t_s"].append(t), trajectory["pos"].append(pos),
+                                          trajectory["err"].append(err))))
+    try:
+        bridge.setup()
+        summary = bridge.run(duration_s)
+    except Exception as exc:  # noqa: BLE001 - a dry run that cannot even start is a finding, not a crash
+        bridge.summary.outcome = f"aborted: {exc}"
+        summary = bridge.summary
+    traj = None
+    if trajectory is not None and trajectory["t_s"]:
+        traj = {k: np.array(v) for k, v in trajectory.items()}
+        traj["t_engage_s"] = bridge.t_engage_s
+    return DryRunResult(seed, dens, summary.to_dict(), time.perf_counter() - t0, clock.now(), traj)
+
+
+def _mc_job(args: tuple) -> DryRunResult:
+    scenario, seed, density, duration_s, runup_s, personality = args
+    return dry_run(scenario, seed, density, duration_s, runup_s, personality)
+
+
+def _random_initial_conditions(scenario: Scenario, rng: np.random.Generator, a_m: float, b_m_s: float) -> Scenario:
+    ics = tuple(
+        InitialCondition(f.id, tuple(rng.uniform(-a_m, a_m, 2)), tuple(rng.uniform(-b_m_s, b_m_s, 2)))
+        for f in scenario.formation.followers
+    )
+    return dataclasses.replace(scenario, simulation=dataclasses.replace(scenario.simulation, initial_conditions=ics))
+
+
+# --------------------------------------------------------------------------- #
+# The plan
+# --------------------------------------------------------------------------- #
+
+
+@dataclass
+class PlanReport:
+    """Everything :func:`run_plan` found; :meth:`to_dict` is the JSON report."""
+
+    scenario: Scenario
+    settings: PlanSettings
+    stable_without_delay: bool
+    analysis: AnalysisReport | None
+    requirement_s: float
+    bound_s: float
+    link_rows: list[dict] = field(default_factory=list)
+    dry: DryRunResult | None = None
+    fig2_run: DryRunResult | None = None
+    monte_carlo: list[DryRunResult] = field(default_factory=list)
+    reasons: list[str] = field(default_factory=list)
+    checks: list[tuple[str, bool, str]] = field(default_factory=list)  # (name, passed, detail)
+
+    @property
+    def go(self) -> bool:
+        return all(ok for _, ok, _ in self.checks)
+
+    def mc_stats(self) -> dict:
+        runs = self.monte_carlo
+        if not runs:
+            return {"runs": 0}
+        conv = [r for r in runs if r.converged]
+        settle = np.array([r.summary["settling_time_s"] for r in conv if r.summary["settling_time_s"] is not None])
+        worst = np.array([r.summary["worst_spacing_error_m"] for r in runs
+                          if r.summary["worst_spacing_error_m"] is not None])
+        sep = np.array([r.summary["min_separation_m"] for r in runs if r.summary["min_separation_m"] is not None])
+        ok = tot = 0
+        for r in runs:
+            a, b = r.within_tau()
+            ok += a
+            tot += b
+        outcomes: dict[str, int] = {}
+        for r in runs:
+            key = _outcome_class(r.summary["outcome"])
+            outcomes[key] = outcomes.get(key, 0) + 1
+        return {
+            "runs": len(runs),
+            "convergence_rate": len(conv) / len(runs),
+            "outcomes": outcomes,
+            "settling_time_s_median": float(np.median(settle)) if settle.size else None,
+            "settling_time_s_p95": float(np.percentile(settle, 95)) if settle.size else None,
+            "worst_spacing_error_m_max": float(worst.max()) if worst.size else None,
+            "min_separation_m_min": float(sep.min()) if sep.size else None,
+            "fraction_within_tau_max": ok / tot if tot else None,
+            "messages": tot,
+            "wall_s_total": float(sum(r.wall_s for r in runs)),
+        }
+
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {
+            "scenario": self.scenario.name,
+            "source": self.scenario.source,
+            "verdict": "GO" if self.go else "NO-GO",
+            "reasons": self.reasons,
+            "checks": [{"check": n, "passed": ok, "detail": det} for n, ok, det in self.checks],
+            "delay_requirement_s": self.requirement_s,
+            "bound_used": self.settings.bound,
+            "bound_s": None if math.isinf(self.bound_s) else self.bound_s,
+            "stable_without_delay": self.stable_without_delay,
+            "analysis": self.analysis.to_dict() if self.analysis else None,
+            "links": self.link_rows,
+            "settings": dataclasses.asdict(self.settings),
+        }
+        if self.dry is not None:
+            d["dry_run"] = {"summary": self.dry.summary, "wall_s": self.dry.wall_s, "sim_s": self.dry.sim_s,
+                            "density_per_m2": self.dry.density_per_m2}
+        d["monte_carlo"] = self.mc_stats()
+        return d
+
+
+def _planned_links(scenario: Scenario) -> list[tuple[str, float, bool]]:
+    """(name, target distance, follower-to-follower?) for every directed link a follower listens to."""
+    fs = scenario.formation.followers
+    by_id = {f.id: f for f in fs}
+    out = []
+    for f in fs:
+        out.append((f"1->{f.id}", math.hypot(*f.offset_m), False))
+        for j in f.neighbours:
+            dx, dy = scenario.formation.pair_target_m(j, f.id)
+            out.append((f"{j}->{f.id}", math.hypot(dx, dy), True))
+    del by_id
+    return out
+
+
+def run_plan(
+    scenario: Scenario,
+    settings: PlanSettings,
+    progress: Callable[[str], None] | None = None,
+    figures: bool = True,
+) -> PlanReport:
+    """Analyse the plan, dry-run it, run the Monte Carlo and decide GO / NO-GO."""
+    say = progress or (lambda _s: None)
+    req = scenario.stability.delay_requirement_s
+    axes = scenario.axis_matrices()
+    stable = all(is_hurwitz(m1 + m2) for m1, m2 in axes.values())
+    rep = PlanReport(scenario, settings, stable, None, req, 0.0)
+    if not stable:
+        ev = max((np.linalg.eigvals(m1 + m2) for m1, m2 in axes.values()), key=lambda e: e.real.max())
+        worst = ev[np.argmax(ev.real)]
+        rep.checks.append(("stable without delay", False,
+                           f"M1 + M2 has eigenvalue {worst.real:.4g}{worst.imag:+.4g}j: unstable even without delay"))
+        rep.reasons.append("the gains make the formation unstable even without delay")
+        return rep
+    say("analysis: stability bounds and link reliability")
+    rep.analysis = analyze_scenario(scenario, monte_carlo_n=20_000 if figures else 0, seed=settings.seed)
+    s = rep.analysis.stability
+    rep.bound_s = {"time_varying": s.time_varying_bound_s, "constant": s.constant_delay_margin_s,
+                   "corollary1": s.corollary1_s}[settings.bound]
+    ok = req < rep.bound_s or (settings.bound == "corollary1" and req <= rep.bound_s)
+    label = {"time_varying": "certified bound for time-varying delays", "constant": "constant-delay margin",
+             "corollary1": "Corollary 1"}[settings.bound]
+    rep.checks.append(("delay requirement within the stability bound", ok,
+                       f"requirement {req * 1e3:.2f} ms vs {label} "
+                       f"{'inf' if math.isinf(rep.bound_s) else f'{rep.bound_s * 1e3:.2f} ms'}"))
+    if not ok:
+        rep.reasons.append(f"the delay requirement {req * 1e3:.2f} ms exceeds the {label}")
+
+    # reliability of every link at the planned spacing, every planned density
+    link = scenario.wireless.link
+    target = scenario.reliability.target
+    dens = scenario.wireless.interferer_densities_per_m2
+    worst_ff = math.inf
+    for name, d, ff in _planned_links(scenario):
+        for lam in dens:
+            ap = float(rel.reliability_approx(d, lam, req, link))
+            ex = float(rel.reliability_exact(d, lam, req, link))
+            rep.link_rows.append({"link": name, "follower_link": ff, "spacing_m": d, "density_per_m2": lam,
+                                  "approx": ap, "exact": ex, "meets_target": ex >= target})
+            if ff:
+                worst_ff = min(worst_ff, ex)
+    ff_rows = [r for r in rep.link_rows if r["follower_link"]]
+    okr = all(r["meets_target"] for r in ff_rows)
+    bad = [r for r in ff_rows if not r["meets_target"]]
+    detail = (f"worst follower link {worst_ff:.4f} (exact) vs target {target:g}" if not bad else
+              "; ".join(f"{r['link']} at {r['spacing_m']:.2f} m, λ={r['density_per_m2']:g}: {r['exact']:.4f}"
+                        for r in bad[:4]))
+    rep.checks.append(("follower-link reliability meets the target", okr, detail))
+    if not okr:
+        smax = min(rep.analysis.max_spacing_exact_m)
+        rep.reasons.append(f"follower links below the {target:g} reliability target: at the largest density the "
+                           f"spacing must be below {smax:.2f} m")
+
+    # the dry run
+    say(f"dry run: {settings.dry_run_s:g} s formation on mock {settings.personality} vehicles with the delay shim")
+    rep.dry = dry_run(scenario, settings.seed, settings.density_per_m2, settings.dry_run_s, settings.runup_s,
+                      settings.personality, record=True)
+    sm = rep.dry.summary
+    rep.checks.append(("dry run converges", rep.dry.converged,
+                       f"{sm['outcome']}; settling {_f(sm['settling_time_s'])} s, worst spacing error "
+                       f"{_f(sm['worst_spacing_error_m'])} m, min separation {_f(sm['min_separation_m'])} m "
+                       f"({rep.dry.sim_s:.0f} s simulated in {rep.dry.wall_s:.2f} s)"))
+    if not rep.dry.converged:
+        rep.reasons.append(f"the dry run did not converge: {sm['outcome']}")
+    if figures:
+        say("dry run with delays uniform in (0, requirement), for Fig. 2")
+        rep.fig2_run = dry_run(scenario, settings.seed, None, settings.dry_run_s, settings.runup_s,
+                               settings.personality, shim_mode="uniform", record=True)
+
+    # the Monte Carlo
+    nmc = settings.monte_carlo_runs
+    if nmc > 0:
+        rng = np.random.default_rng(settings.seed)
+        jobs = []
+        dens_mc = [settings.density_per_m2] if settings.density_per_m2 is not None else list(dens)
+        for k in range(nmc):
+            sck = _random_initial_conditions(scenario, rng, settings.initial_spacing_error_m,
+                                             settings.initial_velocity_error_m_s)
+            jobs.append((sck, settings.seed + 1 + k, float(dens_mc[k % len(dens_mc)]), settings.dry_run_s,
+                         settings.runup_s, settings.personality))
+        workers = settings.workers or os.cpu_count() or 1
+        say(f"monte carlo: {nmc} dry runs on {workers} processes")
+        t0 = time.perf_counter()
+        done = 0
+        if workers == 1:
+            for j in jobs:
+                rep.monte_carlo.append(_mc_job(j))
+                done += 1
+                if done % max(1, nmc // 10) == 0:
+                    say(f"monte carlo: {done}/{nmc} ({time.perf_counter() - t0:.1f} s)")
+        else:
+            with cf.ProcessPoolExecutor(max_workers=workers) as ex:
+                for r in ex.map(_mc_job, jobs, chunksize=max(1, nmc // (workers * 8))):
+                    rep.monte_carlo.append(r)
+                    done += 1
+                    if done % max(1, nmc // 10) == 0:
+                        say(f"monte carlo: {done}/{nmc} ({time.perf_counter() - t0:.1f} s)")
+        st = rep.mc_stats()
+        okm = st["convergence_rate"] >= settings.min_convergence_rate
+        rep.checks.append(("Monte Carlo convergence rate", okm,
+                           f"{st['convergence_rate']:.1%} of {nmc} runs converged (need "
+                           f"{settings.min_convergence_rate:.0%}); outcomes {st['outcomes']}"))
+        if not okm:
+            rep.reasons.append(f"only {st['convergence_rate']:.1%} of the Monte Carlo dry runs converged")
+    if rep.go:
+        rep.reasons.append("every check passed")
+    return rep
+
+
+def _outcome_class(outcome: str) -> str:
+    """'aborted: minimum separation 0.8 m < 1 m' -> 'aborted (minimum separation)'."""
+    if not outcome.startswith("aborted"):
+        return outcome
+    why = outcome.split(":", 1)[1].strip() if ":" in outcome else ""
+    for k in ("minimum separation", "lost link", "geofence", "interrupted", "takeoff", "not ready"):
+        if k in why:
+            return f"aborted ({k})"
+    return "aborted (" + " ".join(why.split()[:3]) + ")"
+
+
+def _f(x: Any) -> str:
+    return "n/a" if x is None else f"{x:.2f}"
+
+
+# --------------------------------------------------------------------------- #
+# Output
+# --------------------------------------------------------------------------- #
+
+
+def _markdown(rep: PlanReport, figures: list[str], skipped: list[str]) -> str:
+    d = rep.to_dict()
+    lines = [f"# Field plan: {rep.scenario.name}", "", f"**Verdict: {d['verdict']}** — " + "; ".join(rep.reasons), "",
+             "| check | result | detail |", "|---|---|---|"]
+    for n, ok, det in rep.checks:
+        lines.append(f"| {n} | {'pass' if ok else '**FAIL**'} | {det} |")
+    if rep.analysis is not None:
+        s = rep.analysis.stability
+        lines += ["", "## Stability", "",
+                  f"* delay requirement: {rep.requirement_s * 1e3:.2f} ms; checked against: **{rep.settings.bound}**",
+                  f"* Corollary 1 as printed: {s.corollary1_s * 1e3:.2f} ms",
+                  "* constant-delay margin: " + ("stable for every constant delay" if s.delay_independent
+                                                else f"{s.constant_delay_margin_s * 1e3:.2f} ms"),
+                  f"* certified bound for any time-varying delay in [0, h]: h < {s.time_varying_bound_s * 1e3:.2f} ms"]
+    if rep.link_rows:
+        lines += ["", "## Link reliability at the planned spacings", "",
+                  "| link | spacing | density /m² | Lemma 1 | exact | meets target |", "|---|---|---|---|---|---|"]
+        for r in rep.link_rows:
+            lines.append(f"| {r['link']}{'' if r['follower_link'] else ' (leader)'} | {r['spacing_m']:.2f} m | "
+                         f"{r['density_per_m2']:g} | {r['approx']:.4f} | {r['exact']:.4f} | "
+                         f"{'yes' if r['meets_target'] else 'no'} |")
+        a = rep.analysis
+        lines += ["", f"Largest follower spacing for reliability ≥ {a.target:g}: " + ", ".join(
+            f"λ={lam:g}: {e:.2f} m (Lemma 1 {x:.2f} m)" for lam, x, e in
+            zip(a.densities_per_m2, a.max_spacing_approx_m, a.max_spacing_exact_m))]
+    if rep.dry is not None:
+        sm = rep.dry.summary
+        lines += ["", "## Dry run", "", f"{rep.dry.sim_s:.0f} s simulated in {rep.dry.wall_s:.2f} s wall, "
+                  f"wireless model at λ = {rep.dry.density_per_m2:g}: {sm['outcome']}, settling "
+                  f"{_f(sm['settling_time_s'])} s, worst spacing error {_f(sm['worst_spacing_error_m'])} m, "
+                  f"minimum separation {_f(sm['min_separation_m'])} m.", "",
+                  "| link | messages | within τ_max | Lemma 1 exact at mean distance |", "|---|---|---|---|"]
+        for name, st in sm["links"].items():
+            if isinstance(st, dict) and "count" in st:
+                lem = st.get("lemma1") or {}
+                lines.append(f"| {name} | {st['count']} | {st['observed_reliability']:.4f} ± "
+                             f"{st['observed_reliability_stderr']:.4f} | "
+                             f"{lem.get('exact', float('nan')):.4f} at {lem.get('distance_m', float('nan')):.2f} m |")
+    st = rep.mc_stats()
+    if st["runs"]:
+        lines += ["", "## Monte Carlo", "", "| quantity | value |", "|---|---|"]
+        for k, v in st.items():
+            lines.append(f"| {k} | {v if not isinstance(v, float) else f'{v:.4g}'} |")
+    if figures:
+        lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
+    if skipped:
+        lines += ["", "Figures skipped: " + "; ".join(skipped)]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(rep: PlanReport, out_dir: str | Path, figures: bool = True) -> dict:
+    """Write report.md, report.json and the figures into ``out_dir``; return what was written and skipped."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written, skipped = [], []
+    if figures:
+        try:
+            from . import figures as figs
+
+            written = figs.plan_figures(rep, out)
+        except ImportError as exc:
+            skipped.append(f"matplotlib is not installed ({exc.name}); pip install 'mavswarm[plot]'")
+    else:
+        skipped.append("--no-figures")
+    d = rep.to_dict()
+    d["figures"] = written
+    d["figures_skipped"] = skipped
+    (out / "report.json").write_text(json.dumps(d, indent=2, default=_json_default))
+    (out / "report.md").write_text(_markdown(rep, written, skipped))
+    return {"dir": str(out), "figures": written, "skipped": skipped}
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    if isinstance(o, float) and (math.isnan(o) or math.isinf(o)):
+        return None
+    raise TypeError(type(o).__name__)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit("use: mavswarm plan PLAN.yaml")
