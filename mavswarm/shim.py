@@ -92,6 +92,7 @@ class Clock(Protocol):
     """Anything with ``now() -> float`` seconds (monotonic)."""
 
     def now(self) -> float:  # pragma: no cover - protocol
+        """Current time, s."""
         ...
 
 

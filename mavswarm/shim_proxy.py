@@ -227,7 +227,9 @@ class ShimProxy:
         self.max_clients = max_clients
         self.a = self._bind(listen, "listen")
         try:
-            self.b = self._bind((forward[0] if forward[0] != "0.0.0.0" else "127.0.0.1", 0), "forward-side")
+            # loopback vehicle: stay on loopback; a remote one (the user said so): any local address
+            local = "127.0.0.1" if forward[0].startswith("127.") else "0.0.0.0"
+            self.b = self._bind((local, 0), "forward-side")
         except ProxyError:
             self.a.close()
             raise
@@ -461,7 +463,13 @@ class ShimProxy:
         return self._late_ns[:n] / 1e9
 
     def summary(self) -> dict:
-        """Counters, per-link :class:`~mavswarm.shim.LinkStats` summaries, scheduling lateness."""
+        """Counters, per-link :class:`~mavswarm.shim.LinkStats` summaries, scheduling lateness.
+
+        Undefined figures (e.g. a mean over nothing) are ``None``, so the dict is strict JSON.
+        """
+        return _jsonable(self._summary())
+
+    def _summary(self) -> dict:
         late = self.lateness_s()
         return {
             "listen": f"{self.listen_addr[0]}:{self.listen_addr[1]}",
@@ -476,6 +484,24 @@ class ShimProxy:
             },
             "links": {name: line.stats.summary() for name, line in sorted(self.lines.items())},
         }
+
+
+def _jsonable(x):
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def _ms(x) -> str:
+    return "n/a" if x is None else f"{x * 1e3:.3f} ms"
+
+
+def _p(x) -> str:
+    return "n/a" if x is None else f"{x:.4f}"
 
 
 def format_live(proxy: ShimProxy) -> str:
@@ -504,12 +530,12 @@ def format_summary(summary: dict) -> str:
         f" garbage {c['garbage_bytes']} B in {c['garbage_datagrams']} datagrams"
         f" ({c['garbage_datagrams_dropped']} dropped), positions decoded {c['gpi_decoded']} (bad {c['gpi_bad']}),"
         f" send errors {c['send_errors']}",
-        f"  scheduler lateness p50 {late['p50'] * 1e6:.0f} us, p99 {late['p99'] * 1e6:.0f} us (n {late['n']})",
+        f"  scheduler lateness p50 {_ms(late['p50'])}, p99 {_ms(late['p99'])} (n {late['n']})",
     ]
     for name, s in summary["links"].items():
         row = (f"  {name}: n {s['count']} delivered {s['delivered']} dropped {s['dropped_total']}"
-               f" mean {s['mean_delay_s'] * 1e3:.3f} ms max {s['max_delay_s'] * 1e3:.3f} ms"
-               f" observed P[tau<=tau_max] {s['observed_reliability']:.4f} ± {s['observed_reliability_stderr']:.4f}")
+               f" mean {_ms(s['mean_delay_s'])} max {_ms(s['max_delay_s'])}"
+               f" observed P[tau<=tau_max] {_p(s['observed_reliability'])} ± {_p(s['observed_reliability_stderr'])}")
         l1 = s.get("lemma1")
         if l1:
             row += f"  Lemma 1 at {l1['distance_m']:.2f} m: approx {l1['approx']:.4f} exact {l1['exact']:.4f}"

@@ -389,3 +389,13 @@ def test_split_frames_never_raises_and_accounts_for_every_byte(data):
     frames, garbage = split_frames(data)
     assert garbage + sum(f.end - f.start for f in frames) == len(data)
     assert all(0 <= f.start < f.end <= len(data) for f in frames)
+
+
+def test_duration_and_text_summary(tmp_path):
+    m = tmp_path / "m.yaml"
+    m.write_text("shim:\n  mode: constant\n  constant_delay_s: 0.001\n")
+    r = _run_cli("--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", "--model", str(m),
+                 "--duration-s", "0.3", "--stats-interval-s", "0.1")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("shim summary:") and "scheduler lateness" in r.stdout
+    assert "[shim" in r.stderr  # live statistics
