@@ -161,7 +161,10 @@ class _GpiDecoder:
             return None
         if msg.get_msgId() != MSG_GLOBAL_POSITION_INT:
             return None
-        return msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3
+        lat, lon, alt = msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and -1e5 < alt < 1e6):
+            return None  # CRC-valid but absurd (e.g. INT32_MAX "unknown"): not a position
+        return lat, lon, alt
 
 
 def _distance_m(a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
@@ -307,7 +310,11 @@ class ShimProxy:
         other = self._last_pos["down" if direction == "up" else "up"]
         if own is None or other is None:
             return self.config.distance_m
-        return max(_distance_m(own, other), 1e-3)
+        try:
+            d = _distance_m(own, other)
+        except (ValueError, ArithmeticError):
+            return self.config.distance_m
+        return max(d, 1e-3) if math.isfinite(d) else self.config.distance_m
 
     def _handle(self, data: bytes, direction: str, now: float) -> None:
         c = self.counters

@@ -278,8 +278,9 @@ def test_garbage_survives_and_is_counted(session, policy):
     px, gcs, veh = session("shim:\n  mode: constant\n  constant_delay_s: 0.005\n", "--garbage", policy)
     wait_for(lambda: len(gcs.acks) >= 5, 20, "first ACKs")
     good = gcs.mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs.mav)
+    absurd = gcs.mav.global_position_int_encode(0, 2**31 - 1, 2**31 - 1, 2**31 - 1, 0, 0, 0, 0, 0).pack(gcs.mav)
     junk = [b"\x00" * 7, b"hello world", b"\xfd\xff\x00", b"\xfe", bytes(range(256)), b"\xfd" * 300,
-            b"xx" + good + b"yy", good[:-3]]
+            b"xx" + good + b"yy", good[:-3], absurd, absurd[:-2] + b"\x00\x00"]
     for j in junk:
         gcs.send_raw(j)
     n_acks = len(gcs.acks)
@@ -290,6 +291,7 @@ def test_garbage_survives_and_is_counted(session, policy):
     c = summary["counters"]
     # 0xFD/0xFE runs frame as (bogus) MAVLink by length alone; the rest is counted as garbage
     assert c["garbage_bytes"] > 300 and c["garbage_datagrams"] >= 6
+    assert c["gpi_bad"] == 2  # a CRC-valid absurd position and a bad CRC: counted, not used
     raw = veh.raw
     if policy == "forward":
         assert b"hello world" in raw and b"xx" + good + b"yy" in raw
