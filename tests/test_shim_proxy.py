@@ -401,3 +401,42 @@ def test_duration_and_text_summary(tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("shim summary:") and "scheduler lateness" in r.stdout
     assert "[shim" in r.stderr  # live statistics
+
+
+@pytest.mark.interop
+def test_mavproxy_session_through_the_proxy(session, tmp_path):
+    """MAVProxy as the GCS: it sees the vehicle and its arm command gets acknowledged, 50 ms each way."""
+    pytest.importorskip("MAVProxy")
+    px, gcs, veh = session("shim:\n  mode: constant\n  constant_delay_s: 0.05\n")
+    gcs.close()  # MAVProxy replaces the pymavlink GCS
+    state = tmp_path / "mavproxy"
+    state.mkdir()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{px.listen_port}",
+         "--state-basedir", str(state), "--default-modules=arm,cmdlong,mode"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, cwd=str(state))
+    lines: list[str] = []
+    threading.Thread(target=lambda: [lines.append(x) for x in proc.stdout], daemon=True).start()
+    try:
+        wait_for(lambda: any("Detected vehicle 1:1" in x for x in lines), 30, "MAVProxy to detect the vehicle")
+        proc.stdin.write("arm throttle\n")
+        proc.stdin.flush()
+        wait_for(lambda: any(m.get_type() == "COMMAND_LONG" and m.command == 400 for _, m in veh.recv), 10,
+                 "the arm command at the vehicle")
+        wait_for(lambda: any("ACCEPTED" in x for x in lines), 10, "MAVProxy to show the COMMAND_ACK")
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    veh.close()
+    px.stop()
+    pk = px.packets()
+    up = [p for p in pk if p["link"].startswith("up/")]
+    down = [p for p in pk if p["link"].startswith("down/")]
+    assert up and down
+    assert all(abs(float(p["requested_delay_s"]) - 0.05) < 1e-9 for p in pk)
+    applied = np.array([float(p["sent_s"]) - float(p["arrival_s"]) for p in pk])
+    assert applied.min() >= 0.05 and np.percentile(applied, 99) < 0.055
