@@ -76,6 +76,7 @@ __all__ = [
     "parse_shim_section",
     "load_shim_model",
     "make_rng",
+    "format_link_summary",
 ]
 
 MODES = ("model", "constant", "uniform", "trace")
@@ -640,6 +641,41 @@ class LinkStats:
             "lemma1": self.lemma1(),
             "histogram": self.histogram(),
         }
+
+
+_COARSE_EDGES_S = (1e-4, 1e-3, 1e-2, 1e-1, 1.0)
+_COARSE_LABELS = ("<0.1ms", "0.1-1ms", "1-10ms", "10-100ms", "0.1-1s", ">=1s")
+
+
+def format_link_summary(name: str, s: dict) -> str:
+    """Two text lines for one link's :meth:`LinkStats.summary` (``None`` or ``nan`` shown as n/a).
+
+    Counts, mean/max delay, observed reliability beside Lemma 1 (approx and
+    exact at the mean distance) and a coarse delay histogram (decades).
+    """
+
+    def ok(x):
+        return x is not None and not (isinstance(x, float) and math.isnan(x))
+
+    def ms(x):
+        return f"{x * 1e3:.3f} ms" if ok(x) else "n/a"
+
+    def pr(x):
+        return f"{x:.4f}" if ok(x) else "n/a"
+
+    tau = s.get("tau_max_s")
+    row = (f"  {name}: n {s['count']} delivered {s['delivered']} dropped {s['dropped_total']}"
+           f" mean {ms(s['mean_delay_s'])} max {ms(s['max_delay_s'])}"
+           f" | P[tau <= {ms(tau)}] observed {pr(s['observed_reliability'])} ± {pr(s['observed_reliability_stderr'])}")
+    l1 = s.get("lemma1")
+    if l1:
+        row += f", Lemma 1 at {l1['distance_m']:.2f} m: approx {l1['approx']:.4f} exact {l1['exact']:.4f}"
+    counts = [0] * len(_COARSE_LABELS)
+    for b in s.get("histogram", {}).get("bins", []):
+        k = sum(1 for e in _COARSE_EDGES_S if b["lo_s"] >= e * (1 - 1e-9))
+        counts[k] += b["count"]
+    hist = "  ".join(f"{lab} {c}" for lab, c in zip(_COARSE_LABELS, counts))
+    return row + f"\n      delays: {hist}"
 
 
 # --------------------------------------------------------------------------- #

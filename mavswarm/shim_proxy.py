@@ -44,7 +44,7 @@ from typing import Callable, TextIO
 
 import numpy as np
 
-from .shim import DelayLine, ShimConfig, WallClock
+from .shim import DelayLine, ShimConfig, WallClock, format_link_summary
 
 __all__ = ["split_frames", "FrameInfo", "ProxyError", "ShimProxy", "parse_hostport", "format_live", "format_summary",
            "main_loop", "set_realtime"]
@@ -540,13 +540,7 @@ def format_summary(summary: dict) -> str:
         f"  scheduler lateness p50 {_ms(late['p50'])}, p99 {_ms(late['p99'])} (n {late['n']})",
     ]
     for name, s in summary["links"].items():
-        row = (f"  {name}: n {s['count']} delivered {s['delivered']} dropped {s['dropped_total']}"
-               f" mean {_ms(s['mean_delay_s'])} max {_ms(s['max_delay_s'])}"
-               f" observed P[tau<=tau_max] {_p(s['observed_reliability'])} ± {_p(s['observed_reliability_stderr'])}")
-        l1 = s.get("lemma1")
-        if l1:
-            row += f"  Lemma 1 at {l1['distance_m']:.2f} m: approx {l1['approx']:.4f} exact {l1['exact']:.4f}"
-        lines.append(row)
+        lines.append(format_link_summary(name, s))
     return "\n".join(lines)
 
 

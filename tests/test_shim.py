@@ -406,3 +406,17 @@ def test_shim_logic_never_sleeps():
 
     for mod in (shim, proxy):
         assert "time.sleep" not in inspect.getsource(mod)
+
+
+def test_format_link_summary_shows_reliability_beside_lemma1_and_a_histogram(link):
+    from mavswarm.shim import format_link_summary
+
+    line = DelayLine(make_delay_model("model", params=link, density_per_m2=LAM), rng=0, preserve_order=False,
+                     tau_max_s=TAU)
+    _draw(line, 1000, 4.0)
+    text = format_link_summary("2->3", line.stats.summary())
+    assert "2->3: n 1000" in text and "Lemma 1 at 4.00 m" in text and "observed 0." in text
+    counts = [int(x) for x in text.split("delays:")[1].split()[1::2]]
+    assert sum(counts) == 1000
+    empty = DelayLine(make_delay_model("constant", constant_delay_s=0.0)).stats.summary()
+    assert "n/a" in format_link_summary("x", empty)
