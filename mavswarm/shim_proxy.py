@@ -507,10 +507,6 @@ def _ms(x) -> str:
     return "n/a" if x is None else f"{x * 1e3:.3f} ms"
 
 
-def _p(x) -> str:
-    return "n/a" if x is None else f"{x:.4f}"
-
-
 def format_live(proxy: ShimProxy) -> str:
     """One status line per link, for the terminal."""
     c = proxy.counters
