@@ -77,6 +77,7 @@ __all__ = [
     "load_shim_model",
     "make_rng",
     "format_link_summary",
+    "formation_delay_lines",
 ]
 
 MODES = ("model", "constant", "uniform", "trace")
@@ -980,6 +981,20 @@ def parse_shim_section(node: Node, scenario: Scenario, base_dir: str | Path | No
                                  constant_delay_s=const, uniform_max_s=uni)
     return ShimConfig(mode, tau_max, dens, redraw, ct, policy, floor, preserve, seed, const, uni,
                       trace_path, dist, link, model)
+
+
+def formation_delay_lines(cfg: ShimConfig, scenario: Scenario, clock: Clock | None = None,
+                          leader_id: int = 1) -> dict[tuple[int, int], DelayLine]:
+    """The delay lines the paper's control law needs: ``(1, i)`` and ``(j, i)`` for each follower i.
+
+    Keys are ``(src_id, dst_id)``; each line is named ``"src->dst"`` (its random
+    stream and its trace rows follow that name).
+    """
+    lines: dict[tuple[int, int], DelayLine] = {}
+    for f in scenario.formation.followers:
+        for src in (leader_id, *f.neighbours):
+            lines[(src, f.id)] = cfg.delay_line(clock, link=f"{src}->{f.id}")
+    return lines
 
 
 def load_shim_model(path: str | Path) -> tuple[Scenario, ShimConfig]:

@@ -15,6 +15,7 @@ from mavswarm.reliability import delay_cdf, reliability_approx, reliability_exac
 from mavswarm.shim import (
     DelayLine,
     VirtualClock,
+    formation_delay_lines,
     load_delay_trace,
     load_shim_model,
     make_delay_model,
@@ -320,10 +321,8 @@ def _closed_loop(paper, cfg_section: dict, duration_s: float = 25.0, dt_s: float
         ic = next(c for c in paper.simulation.initial_conditions if c.follower_id == f.id)
         pos[i + 1] = -offsets[i] - np.array(ic.spacing_error_m)  # delta = x1 - xi - xbar
         vel[i + 1] = vl + np.array(ic.velocity_error_m_s)
-    links = {}
-    for i, f in enumerate(fs):
-        for src in [1] + list(f.neighbours):
-            links[(src, f.id)] = cfg.delay_line(clock, link=f"{src}->{f.id}")
+    links = formation_delay_lines(cfg, paper, clock)
+    assert set(links) == {(1, 2), (1, 3), (3, 2), (2, 3)}
     idx = {vid: k for k, vid in enumerate(ids)}
     steps = int(duration_s / dt_s)
     err = np.zeros((steps, n, 2))
