@@ -76,6 +76,8 @@ __all__ = [
     "parse_shim_section",
     "load_shim_model",
     "make_rng",
+    "format_link_summary",
+    "formation_delay_lines",
 ]
 
 MODES = ("model", "constant", "uniform", "trace")
@@ -92,6 +94,7 @@ class Clock(Protocol):
     """Anything with ``now() -> float`` seconds (monotonic)."""
 
     def now(self) -> float:  # pragma: no cover - protocol
+        """Current time, s."""
         ...
 
 
@@ -641,6 +644,41 @@ class LinkStats:
         }
 
 
+_COARSE_EDGES_S = (1e-4, 1e-3, 1e-2, 1e-1, 1.0)
+_COARSE_LABELS = ("<0.1ms", "0.1-1ms", "1-10ms", "10-100ms", "0.1-1s", ">=1s")
+
+
+def format_link_summary(name: str, s: dict) -> str:
+    """Two text lines for one link's :meth:`LinkStats.summary` (``None`` or ``nan`` shown as n/a).
+
+    Counts, mean/max delay, observed reliability beside Lemma 1 (approx and
+    exact at the mean distance) and a coarse delay histogram (decades).
+    """
+
+    def ok(x):
+        return x is not None and not (isinstance(x, float) and math.isnan(x))
+
+    def ms(x):
+        return f"{x * 1e3:.3f} ms" if ok(x) else "n/a"
+
+    def pr(x):
+        return f"{x:.4f}" if ok(x) else "n/a"
+
+    tau = s.get("tau_max_s")
+    row = (f"  {name}: n {s['count']} delivered {s['delivered']} dropped {s['dropped_total']}"
+           f" mean {ms(s['mean_delay_s'])} max {ms(s['max_delay_s'])}"
+           f" | P[tau <= {ms(tau)}] observed {pr(s['observed_reliability'])} ± {pr(s['observed_reliability_stderr'])}")
+    l1 = s.get("lemma1")
+    if l1:
+        row += f", Lemma 1 at {l1['distance_m']:.2f} m: approx {l1['approx']:.4f} exact {l1['exact']:.4f}"
+    counts = [0] * len(_COARSE_LABELS)
+    for b in s.get("histogram", {}).get("bins", []):
+        k = sum(1 for e in _COARSE_EDGES_S if b["lo_s"] >= e * (1 - 1e-9))
+        counts[k] += b["count"]
+    hist = "  ".join(f"{lab} {c}" for lab, c in zip(_COARSE_LABELS, counts))
+    return row + f"\n      delays: {hist}"
+
+
 # --------------------------------------------------------------------------- #
 # The delay line
 # --------------------------------------------------------------------------- #
@@ -943,6 +981,20 @@ def parse_shim_section(node: Node, scenario: Scenario, base_dir: str | Path | No
                                  constant_delay_s=const, uniform_max_s=uni)
     return ShimConfig(mode, tau_max, dens, redraw, ct, policy, floor, preserve, seed, const, uni,
                       trace_path, dist, link, model)
+
+
+def formation_delay_lines(cfg: ShimConfig, scenario: Scenario, clock: Clock | None = None,
+                          leader_id: int = 1) -> dict[tuple[int, int], DelayLine]:
+    """The delay lines the paper's control law needs: ``(1, i)`` and ``(j, i)`` for each follower i.
+
+    Keys are ``(src_id, dst_id)``; each line is named ``"src->dst"`` (its random
+    stream and its trace rows follow that name).
+    """
+    lines: dict[tuple[int, int], DelayLine] = {}
+    for f in scenario.formation.followers:
+        for src in (leader_id, *f.neighbours):
+            lines[(src, f.id)] = cfg.delay_line(clock, link=f"{src}->{f.id}")
+    return lines
 
 
 def load_shim_model(path: str | Path) -> tuple[Scenario, ShimConfig]:

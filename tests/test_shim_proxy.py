@@ -278,8 +278,9 @@ def test_garbage_survives_and_is_counted(session, policy):
     px, gcs, veh = session("shim:\n  mode: constant\n  constant_delay_s: 0.005\n", "--garbage", policy)
     wait_for(lambda: len(gcs.acks) >= 5, 20, "first ACKs")
     good = gcs.mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs.mav)
+    absurd = gcs.mav.global_position_int_encode(0, 2**31 - 1, 2**31 - 1, 2**31 - 1, 0, 0, 0, 0, 0).pack(gcs.mav)
     junk = [b"\x00" * 7, b"hello world", b"\xfd\xff\x00", b"\xfe", bytes(range(256)), b"\xfd" * 300,
-            b"xx" + good + b"yy", good[:-3]]
+            b"xx" + good + b"yy", good[:-3], absurd, absurd[:-2] + b"\x00\x00"]
     for j in junk:
         gcs.send_raw(j)
     n_acks = len(gcs.acks)
@@ -290,6 +291,7 @@ def test_garbage_survives_and_is_counted(session, policy):
     c = summary["counters"]
     # 0xFD/0xFE runs frame as (bogus) MAVLink by length alone; the rest is counted as garbage
     assert c["garbage_bytes"] > 300 and c["garbage_datagrams"] >= 6
+    assert c["gpi_bad"] == 2  # a CRC-valid absurd position and a bad CRC: counted, not used
     raw = veh.raw
     if policy == "forward":
         assert b"hello world" in raw and b"xx" + good + b"yy" in raw
@@ -389,3 +391,52 @@ def test_split_frames_never_raises_and_accounts_for_every_byte(data):
     frames, garbage = split_frames(data)
     assert garbage + sum(f.end - f.start for f in frames) == len(data)
     assert all(0 <= f.start < f.end <= len(data) for f in frames)
+
+
+def test_duration_and_text_summary(tmp_path):
+    m = tmp_path / "m.yaml"
+    m.write_text("shim:\n  mode: constant\n  constant_delay_s: 0.001\n")
+    r = _run_cli("--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9", "--model", str(m),
+                 "--duration-s", "0.3", "--stats-interval-s", "0.1")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("shim summary:") and "scheduler lateness" in r.stdout
+    assert "[shim" in r.stderr  # live statistics
+
+
+@pytest.mark.interop
+def test_mavproxy_session_through_the_proxy(session, tmp_path):
+    """MAVProxy as the GCS: it sees the vehicle and its arm command gets acknowledged, 50 ms each way."""
+    pytest.importorskip("MAVProxy")
+    px, gcs, veh = session("shim:\n  mode: constant\n  constant_delay_s: 0.05\n")
+    gcs.close()  # MAVProxy replaces the pymavlink GCS
+    state = tmp_path / "mavproxy"
+    state.mkdir()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{px.listen_port}",
+         "--state-basedir", str(state), "--default-modules=arm,cmdlong,mode"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, cwd=str(state))
+    lines: list[str] = []
+    threading.Thread(target=lambda: [lines.append(x) for x in proc.stdout], daemon=True).start()
+    try:
+        wait_for(lambda: any("Detected vehicle 1:1" in x for x in lines), 30, "MAVProxy to detect the vehicle")
+        proc.stdin.write("arm throttle\n")
+        proc.stdin.flush()
+        wait_for(lambda: any(m.get_type() == "COMMAND_LONG" and m.command == 400 for _, m in veh.recv), 10,
+                 "the arm command at the vehicle")
+        wait_for(lambda: any("ACCEPTED" in x for x in lines), 10, "MAVProxy to show the COMMAND_ACK")
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    veh.close()
+    px.stop()
+    pk = px.packets()
+    up = [p for p in pk if p["link"].startswith("up/")]
+    down = [p for p in pk if p["link"].startswith("down/")]
+    assert up and down
+    assert all(abs(float(p["requested_delay_s"]) - 0.05) < 1e-9 for p in pk)
+    applied = np.array([float(p["sent_s"]) - float(p["arrival_s"]) for p in pk])
+    assert applied.min() >= 0.05 and np.percentile(applied, 99) < 0.055
