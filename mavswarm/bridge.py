@@ -102,23 +102,16 @@ class DelayedLinks:
 
     Parameters
     ----------
-    make_line : callable
-        ``make_line(name) -> DelayLine`` (e.g. ``ShimConfig.delay_line``
-        bound to a clock), called once per link with names like ``"1->2"``
-        (vehicle ids: the leader is 1).
-    neighbours : list of list of int
-        Per follower (0-based), the follower indices it listens to.
-    ids : sequence of int
-        Vehicle ids, leader first (for link names).
+    lines : dict
+        ``{(src, dst): DelayLine}`` with vehicle *indices* (0 the leader,
+        1..n the followers in formation order).
+    names : sequence of int or str
+        Per index, the name used in statistics (the vehicle id).
     """
 
-    def __init__(self, make_line: Callable[[str], Any], neighbours: Sequence[Sequence[int]], ids: Sequence[int]):
-        self.ids = list(ids)
-        self.lines: dict[tuple[int, int], Any] = {}
-        for i, nb in enumerate(neighbours):
-            dst = i + 1
-            for src in [0] + [j + 1 for j in nb]:
-                self.lines[(src, dst)] = make_line(f"{self.ids[src]}->{self.ids[dst]}")
+    def __init__(self, lines: dict[tuple[int, int], Any], names: Sequence[Any]):
+        self.lines = dict(lines)
+        self.ids = list(names)
 
     def publish(self, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
         for (src, dst), line in self.lines.items():
@@ -137,8 +130,12 @@ def make_links(scenario: Scenario, clock: Clock | None = None) -> NeighbourLinks
     """The neighbour links a scenario asks for: its ``shim:`` section, else pass-through."""
     if scenario.shim is None:
         return PassThroughLinks()
+    from .shim import formation_delay_lines
+
     ids = [1] + [f.id for f in scenario.formation.followers]
-    return DelayedLinks(lambda name: scenario.shim.delay_line(clock, name), scenario.formation.neighbour_indices(), ids)
+    index = {vid: k for k, vid in enumerate(ids)}
+    lines = formation_delay_lines(scenario.shim, scenario, clock)
+    return DelayedLinks({(index[s], index[d]): line for (s, d), line in lines.items()}, ids)
 
 
 @dataclass
@@ -262,7 +259,7 @@ class Bridge:
         ready_timeout = vcfg.ready_timeout_s if vcfg else 90.0
         for v in self.vehicles:
             v.wait_heartbeat(hb_timeout)
-            v.request_streams(max(2.0 * self.cfg.rate_hz, 10.0))
+            v.request_streams(self.cfg.telemetry_rate_hz or max(2.0 * self.cfg.rate_hz, 10.0))
         self._event(f"heartbeats from {', '.join(f'{v.name}=sys{v.target_system}({v.dialect})' for v in self.vehicles)}")
         self._wait_all(lambda v: v.readiness() == "", ready_timeout, "ready (GPS 3D fix, EKF position)",
                        lambda v: v.readiness() or "ready")

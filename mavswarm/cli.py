@@ -224,6 +224,55 @@ def _cmd_shim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_plan(args: argparse.Namespace) -> int:
+    import dataclasses
+    import time
+    from pathlib import Path
+
+    from .plan import load_plan, run_plan, write_report
+
+    if args.runs is not None and args.runs < 0:
+        raise UsageError(f"--runs must be >= 0, got {args.runs}")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    sc, settings = load_plan(args.plan)
+    if args.runs is not None:
+        settings = dataclasses.replace(settings, monte_carlo_runs=args.runs)
+    if args.workers is not None:
+        settings = dataclasses.replace(settings, workers=args.workers)
+    out = Path(args.out) if args.out else Path("runs") / time.strftime(f"plan-{sc.name}-%Y%m%d-%H%M%S")
+    t0 = time.perf_counter()
+    rep = run_plan(sc, settings, progress=lambda m: print(f"[{time.perf_counter() - t0:6.1f} s] {m}",
+                                                          file=sys.stderr, flush=True),
+                   figures=not args.no_figures)
+    written = write_report(rep, out, figures=not args.no_figures)
+    d = rep.to_dict()
+    if args.json:
+        print((out / "report.json").read_text())
+    else:
+        print(f"{d['verdict']}: {'; '.join(rep.reasons)}")
+        for name, ok, detail in rep.checks:
+            print(f"  [{'pass' if ok else 'FAIL'}] {name}: {detail}")
+        mc = rep.mc_stats()
+        if mc["runs"]:
+            print(f"  Monte Carlo: {mc['runs']} runs, {mc['convergence_rate']:.1%} converged, settling median "
+                  f"{mc['settling_time_s_median']} s, min separation {mc['min_separation_m_min']} m, "
+                  f"{mc['fraction_within_tau_max']:.4f} of {mc['messages']} messages within tau_max")
+        print(f"  report: {out / 'report.md'}" + (f"; figures skipped: {'; '.join(written['skipped'])}"
+                                                 if written["skipped"] else ""))
+    return EXIT_OK if rep.go else EXIT_FAILED
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    if not args.speedup > 0:
+        raise UsageError(f"--speedup must be > 0, got {args.speedup:g}")
+    if not args.duration > 0:
+        raise UsageError(f"--duration must be > 0, got {args.duration:g}")
+    return run_demo(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mavswarm",
@@ -261,6 +310,35 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--speedup", type=float, default=1.0, metavar="N",
                    help="simulated seconds per wall second (only against sitl-mock --speedup N)")
     f.set_defaults(func=_cmd_fly)
+    pl = sub.add_parser(
+        "plan",
+        help="field-plan dry run: stability, link reliability, dry runs, Monte Carlo, GO/NO-GO",
+        description="Is this plan safe, and how much margin does it have? Exit status: 0 GO, 1 NO-GO, "
+        "2 bad input.",
+    )
+    pl.add_argument("plan", help="plan YAML: a scenario with an optional plan: section")
+    pl.add_argument("--out", default=None, metavar="DIR", help="report folder (default: runs/plan-NAME-TIME)")
+    pl.add_argument("--runs", type=int, default=None, metavar="N", help="Monte Carlo dry runs (default: the plan's)")
+    pl.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: all cores)")
+    pl.add_argument("--no-figures", action="store_true", help="numbers only")
+    pl.add_argument("--json", action="store_true", help="print the JSON report")
+    pl.set_defaults(func=_cmd_plan)
+
+    dm = sub.add_parser(
+        "demo",
+        help="three mock vehicles, the delay shim and the bridge over UDP on 127.0.0.1, on the paper's scenario",
+        description="Starts sitl-mock (3 vehicles), flies the embedded paper scenario through the delay shim "
+        "over real UDP on 127.0.0.1 at a speed-up, prints a line per simulated second and a summary, "
+        "writes logs and figures. Exit status 0 when the formation converged.",
+    )
+    dm.add_argument("--speedup", type=float, default=10.0, metavar="N", help="simulated seconds per wall second")
+    dm.add_argument("--duration", type=float, default=30.0, metavar="S", help="formation seconds (default 30)")
+    dm.add_argument("--personality", choices=("ardupilot", "px4"), default="ardupilot")
+    dm.add_argument("--density", type=float, default=5e-2, metavar="L", help="interferers per m^2 (default 0.05)")
+    dm.add_argument("--log-dir", default="runs", metavar="DIR", help="where logs and figures go (default runs/)")
+    dm.add_argument("--no-figures", action="store_true", help="skip the figures")
+    dm.set_defaults(func=_cmd_demo)
+
     sh = sub.add_parser(
         "shim",
         help="MAVLink UDP proxy that delays packets by the wireless model",

@@ -28,7 +28,11 @@ class Clock(Protocol):
 
 
 class WallClock:
-    """Monotonic wall-clock time, optionally sped up.
+    """The machine's monotonic clock (``time.perf_counter``), optionally sped up.
+
+    On Linux ``perf_counter`` is CLOCK_MONOTONIC, shared by every process, so
+    time stamps taken in different processes (or by the kernel, for received
+    packets) can be compared when ``speedup`` is 1.
 
     Parameters
     ----------
@@ -41,11 +45,10 @@ class WallClock:
         if not speedup > 0:
             raise ValueError(f"speedup must be > 0, got {speedup}")
         self.speedup = float(speedup)
-        self._t0 = time.monotonic()
 
     def now(self) -> float:
-        """Seconds since the clock was made, in simulated time."""
-        return (time.monotonic() - self._t0) * self.speedup
+        """Monotonic seconds (simulated seconds when sped up)."""
+        return time.perf_counter() * self.speedup
 
     def sleep(self, dt_s: float) -> None:
         """Block for ``dt_s`` simulated seconds (no-op when <= 0)."""

@@ -386,6 +386,7 @@ class BridgeConfig:
     """How the bridge flies (see docs/bridge.md)."""
 
     rate_hz: float = 20.0
+    telemetry_rate_hz: float | None = None  # GLOBAL_POSITION_INT rate; None: twice rate_hz (at least 10 Hz)
     velocity_time_constant_s: float = 0.6
     speed_max_m_s: float = 10.0
     accel_max_m_s2: float = 1.6
@@ -674,6 +675,8 @@ def _bridge(node: Node) -> BridgeConfig:
         origin = (lat, lon, alt)
     out = BridgeConfig(
         rate_hz=node.get_float("rate_hz", d.rate_hz, gt=0.0, le=400.0),
+        telemetry_rate_hz=(None if node.child("telemetry_rate_hz", None).value is None
+                           else node.get_float("telemetry_rate_hz", gt=0.0, le=400.0)),
         velocity_time_constant_s=node.get_float("velocity_time_constant_s", d.velocity_time_constant_s, ge=0.0, le=10.0),
         speed_max_m_s=node.get_float("speed_max_m_s", d.speed_max_m_s, gt=0.0, le=100.0),
         accel_max_m_s2=node.get_float("accel_max_m_s2", d.accel_max_m_s2, gt=0.0, le=50.0),

@@ -75,19 +75,23 @@ def fig3(link: rel.LinkParams, densities: list[float], requirement_s: float, pat
 
 
 def trajectories(pos: np.ndarray, names: list[str], path: Path) -> Path:
-    """Top-down tracks (east right, north up) with the formation drawn every few seconds."""
-    fig, ax = plt.subplots(figsize=(6, 6))
+    """Top-down tracks (east right, north up), and the same relative to the leader."""
+    fig, (ax, axr) = plt.subplots(1, 2, figsize=(11, 5.5))
     for i, nm in enumerate(names):
         ax.plot(pos[:, i, 1], pos[:, i, 0], label=nm)
+        rel_ne = pos[:, i, :] - pos[:, 0, :]
+        axr.plot(rel_ne[:, 1], rel_ne[:, 0], label=nm)
+        axr.plot(rel_ne[-1, 1], rel_ne[-1, 0], "o", color=axr.lines[-1].get_color())
     for k in np.linspace(0, len(pos) - 1, 6).astype(int):
         tri = np.vstack([pos[k, :, :], pos[k, :1, :]])
         ax.plot(tri[:, 1], tri[:, 0], "k-", lw=0.6, alpha=0.6)
-    ax.set_xlabel("east (m)")
-    ax.set_ylabel("north (m)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Formation tracks (common NED frame)")
+    for a, title in ((ax, "tracks (common NED frame)"), (axr, "relative to the leader (dots: end)")):
+        a.set_xlabel("east (m)")
+        a.set_ylabel("north (m)")
+        a.set_aspect("equal", adjustable="datalim")
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize=8)
+        a.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

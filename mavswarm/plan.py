@@ -194,13 +194,15 @@ def dry_run(
     from sitl_mock import Fleet
     from sitl_mock import VirtualClock as MockClock
 
-    from .bridge import Bridge, DelayedLinks
+    from .bridge import Bridge, make_links
     from .clock import VirtualClock
     from .vehicle import MemoryTransport, Vehicle
 
     t0 = time.perf_counter()
     dens = max(scenario.wireless.interferer_densities_per_m2) if density_per_m2 is None else density_per_m2
-    sc = dataclasses.replace(scenario, bridge=dataclasses.replace(scenario.bridge, runup_s=runup_s))
+    # on the virtual clock telemetry and control ticks are phase-locked: position at the control rate suffices
+    sc = dataclasses.replace(scenario, bridge=dataclasses.replace(
+        scenario.bridge, runup_s=runup_s, telemetry_rate_hz=scenario.bridge.telemetry_rate_hz or scenario.bridge.rate_hz))
     shim = _shim_for(sc, shim_mode, dens, seed)
     n = len(sc.formation.followers)
     fleet = Fleet(count=n + 1, personality=personality, clock=MockClock(), seed=seed)
@@ -209,8 +211,7 @@ def dry_run(
     names = ["leader"] + [f"follower{f.id}" for f in sc.formation.followers]
     vehicles = [Vehicle(names[i], MemoryTransport(fleet.memory_link(i), f"mem{i}"), clock, i + 1)
                 for i in range(n + 1)]
-    ids = [1] + [f.id for f in sc.formation.followers]
-    links = DelayedLinks(lambda name: shim.delay_line(clock, name), sc.formation.neighbour_indices(), ids)
+    links = make_links(dataclasses.replace(sc, shim=shim), clock)
     trajectory: dict[str, list] | None = {"t_s": [], "pos": [], "err": []} if record else None
     bridge = Bridge(sc, vehicles, clock, links=links, on_tick=None if trajectory is None else
                     (lambda t, pos, err: (trajectory["t_s"].append(t), trajectory["pos"].append(pos),
@@ -233,11 +234,29 @@ def _mc_job(args: tuple) -> DryRunResult:
     return dry_run(scenario, seed, density, duration_s, runup_s, personality)
 
 
+def _initial_separation_m(scenario: Scenario, delta: np.ndarray, z: np.ndarray, lookback_s: float = 3.0) -> float:
+    """Smallest distance between two UAVs at engagement and over the ``lookback_s`` before it
+    (the run-up puts the followers there at constant velocity errors)."""
+    offs = np.array([f.offset_m for f in scenario.formation.followers])
+    t = np.linspace(-lookback_s, 0.0, 16)[:, None, None]
+    pos = np.concatenate([np.zeros((t.shape[0], 1, 2)), -offs - delta + z * t], axis=1)
+    diff = pos[:, :, None, :] - pos[:, None, :, :]
+    d = np.sqrt((diff ** 2).sum(-1))
+    iu = np.triu_indices(pos.shape[1], 1)
+    return float(d[:, iu[0], iu[1]].min())
+
+
 def _random_initial_conditions(scenario: Scenario, rng: np.random.Generator, a_m: float, b_m_s: float) -> Scenario:
-    ics = tuple(
-        InitialCondition(f.id, tuple(rng.uniform(-a_m, a_m, 2)), tuple(rng.uniform(-b_m_s, b_m_s, 2)))
-        for f in scenario.formation.followers
-    )
+    """Uniform random initial spacing and velocity errors, redrawn (up to 100 times) until the start
+    configuration keeps every pair of UAVs 25 % farther apart than the separation guard."""
+    n = len(scenario.formation.followers)
+    need = 1.25 * scenario.bridge.min_separation_m
+    for _ in range(100):
+        delta = rng.uniform(-a_m, a_m, (n, 2))
+        z = rng.uniform(-b_m_s, b_m_s, (n, 2))
+        if _initial_separation_m(scenario, delta, z) >= need:
+            break
+    ics = tuple(InitialCondition(f.id, tuple(delta[i]), tuple(z[i])) for i, f in enumerate(scenario.formation.followers))
     return dataclasses.replace(scenario, simulation=dataclasses.replace(scenario.simulation, initial_conditions=ics))
 
 

@@ -52,6 +52,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from .clock import Clock as _Clock
+from .clock import VirtualClock as _VirtualClock
+from .clock import WallClock as _WallClock
 from .config import ConfigError, Node, Scenario, load_scenario, parse_yaml
 from .reliability import LinkParams, reliability_approx, reliability_exact, sample_sinr
 
@@ -85,53 +88,10 @@ POLICIES = ("deliver_late", "drop_late", "drop_below_sinr_floor")
 _LN2 = math.log(2.0)
 
 
-# --------------------------------------------------------------------------- #
-# Clocks
-# --------------------------------------------------------------------------- #
-
-
-class Clock(Protocol):
-    """Anything with ``now() -> float`` seconds (monotonic)."""
-
-    def now(self) -> float:  # pragma: no cover - protocol
-        """Current time, s."""
-        ...
-
-
-class WallClock:
-    """The machine's monotonic clock (``time.perf_counter``), in seconds.
-
-    On Linux ``perf_counter`` is ``CLOCK_MONOTONIC``, shared by all processes,
-    so time stamps taken in different processes can be compared.
-    """
-
-    def now(self) -> float:
-        """Current time, s."""
-        return time.perf_counter()
-
-
-class VirtualClock:
-    """A clock that only moves when told to: for tests and dry runs.
-
-    Parameters
-    ----------
-    t0_s : float
-        Initial time.
-    """
-
-    def __init__(self, t0_s: float = 0.0):
-        self.t_s = float(t0_s)
-
-    def now(self) -> float:
-        """Current virtual time, s."""
-        return self.t_s
-
-    def advance(self, dt_s: float) -> float:
-        """Move the clock forward by ``dt_s`` (>= 0) and return the new time."""
-        if not dt_s >= 0:
-            raise ValueError(f"a clock cannot go backwards (dt_s = {dt_s})")
-        self.t_s += float(dt_s)
-        return self.t_s
+# Clocks: the project's (see mavswarm.clock); re-exported for the proxy and the tests.
+Clock = _Clock
+WallClock = _WallClock
+VirtualClock = _VirtualClock
 
 
 def make_rng(seed: int | None, link: str | None = None) -> np.random.Generator:

@@ -399,7 +399,7 @@ class Vehicle:
             self.extended_landed_state = m.landed_state
 
     # ------------------------------------------------------------ waits
-    def wait_for(self, predicate: Callable[[], bool], timeout_s: float, step_s: float = 0.01) -> bool:
+    def wait_for(self, predicate: Callable[[], bool], timeout_s: float, step_s: float = 0.02) -> bool:
         """Poll until ``predicate()`` is true or ``timeout_s`` passes on the clock."""
         deadline = self.clock.now() + timeout_s
         while True:
@@ -460,10 +460,21 @@ class Vehicle:
         self.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
     def request_streams(self, position_rate_hz: float = 20.0) -> None:
-        """Ask for the telemetry the bridge needs (ArduPilot Copter streams nothing until asked)."""
+        """Ask for the telemetry the bridge needs (ArduPilot Copter streams nothing until asked).
+
+        SET_MESSAGE_INTERVAL per message; the position interval waits for its
+        COMMAND_ACK, and only when that is not ACCEPTED (older firmware, some
+        routers) does it fall back to the legacy REQUEST_DATA_STREAM (which on
+        ArduPilot also turns on LOCAL_POSITION_NED and more at the same rate).
+        """
         us = int(1e6 / position_rate_hz)
+        try:
+            pos_ok = self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                       mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, us,
+                                       timeout_s=1.0, retries=2) == mavlink.MAV_RESULT_ACCEPTED
+        except (CommandDenied, CommandTimeout):
+            pos_ok = False
         wanted = [
-            (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, us),
             (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 200_000),
             (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 500_000),
             (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 500_000),
@@ -472,8 +483,9 @@ class Vehicle:
             wanted.append((mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 500_000))
         for msg_id, interval in wanted:
             self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, wait=False)
-        if self.dialect == "ardupilot":
-            # older firmware and some routers only honour the legacy request
+        self.counters["legacy_stream_request"] = 0
+        if not pos_ok and self.dialect == "ardupilot":
+            self.counters["legacy_stream_request"] = 1
             self.mav.request_data_stream_send(self.target_system or 1, self.target_component,
                                               mavlink.MAV_DATA_STREAM_POSITION, int(position_rate_hz), 1)
 

@@ -1,0 +1,12 @@
+# Field plan for the paper's scenario: `mavswarm plan configs/plan-paper.yaml`
+extends: paper-triangle.yaml
+plan:
+  bound: time_varying        # the real link's delay varies: use the certified time-varying bound
+  dry_run_s: 30              # formation seconds per dry run (after the run-up)
+  runup_s: 20
+  personality: ardupilot
+  monte_carlo_runs: 40
+  initial_spacing_error_m: 0.5
+  initial_velocity_error_m_s: 0.5
+  min_convergence_rate: 0.95
+  seed: 0
