@@ -55,6 +55,13 @@ __all__ = [
 ]
 
 
+def phase_of(now_s: float, t_engage_s: float) -> str:
+    """'run-up' before the formation engages, else 'formation'."""
+    if math.isinf(t_engage_s):
+        return "assembly"
+    return "run-up" if now_s < t_engage_s else "formation"
+
+
 class FormationAborted(Exception):
     """The run stopped on a guard (the reason is in the message and the summary)."""
 
@@ -176,7 +183,8 @@ class RunSummary:
 
 
 STAGGER_M = 3.0
-DESCEND_S = 6.0
+JOIN_RADIUS_M = 1.0
+ASSEMBLE_TIMEOUT_S = 120.0
 SPACING_TOL_M = 0.2
 VELOCITY_TOL_M_S = 0.1
 
@@ -242,6 +250,8 @@ class Bridge:
         self.t_engage_s = math.nan
         self.holding = False
         self.tick_latency_s: list[float] = []
+        self._descended: set[int] = set()
+        self._slot_err = [math.inf] * len(self.offsets)
         for v in self.vehicles:
             v.idle_hook = self._keepalive_all
 
@@ -357,17 +367,30 @@ class Bridge:
         age = min(max(v.seconds_since_position(), 0.0), 0.25)
         return np.array(v.state.pos_ned_m[:2], float) + age * np.array(v.state.vel_ned_m_s[:2], float)
 
-    def _runup_altitude_m(self, i: int, t_rel_s: float) -> float:
-        """Follower ``i`` (0-based) joins at a staggered altitude and descends before t = 0.
+    def _runup_altitude_m(self, i: int, slot_error_m: float) -> float:
+        """Follower ``i`` (0-based) joins at a staggered altitude and descends at its slot.
 
         Straight-line joins from arbitrary take-off spots can cross; a
-        vertical stagger of ``STAGGER_M`` per follower keeps them apart until
-        ``DESCEND_S`` + 3 s before the formation engages.
+        vertical stagger of ``STAGGER_M`` per follower keeps them apart. While
+        the leader hovers, a follower descends to the formation altitude once
+        it is within ``JOIN_RADIUS_M`` of its slot and every follower below it
+        has descended (nobody descends through another's layer).
         """
         alt = self.sc.formation.altitude_m
-        if t_rel_s < -(DESCEND_S + 3.0):
-            return alt + STAGGER_M * (i + 1)
-        return alt
+        if i in self._descended:
+            return alt
+        lower_done = all(j in self._descended for j in range(i))
+        if slot_error_m < JOIN_RADIUS_M and lower_done:
+            self._descended.add(i)
+            return alt
+        return alt + STAGGER_M * (i + 1)
+
+    def _assembled(self, pos: np.ndarray) -> bool:
+        """Every follower descended and within ``JOIN_RADIUS_M`` of its slot, at the formation altitude."""
+        alt = self.sc.formation.altitude_m
+        return len(self._descended) == self.n and all(
+            self._slot_err[i] < JOIN_RADIUS_M and abs(self.vehicles[i + 1].state.relative_alt_m - alt) < 0.5
+            for i in range(self.n))
 
     def _vel(self, v: Vehicle) -> np.ndarray:
         return np.array(v.state.vel_ned_m_s[:2], float)
@@ -451,8 +474,10 @@ class Bridge:
         cfg = self.cfg
         period = 1.0 / cfg.rate_hz
         t_start = self.clock.now()
-        self.t_engage_s = t_start + cfg.runup_s
-        t_end = self.t_engage_s + duration_s
+        # assemble (leader hovers, followers join their slots), then run up for runup_s
+        self.t_engage_s = math.inf
+        t_end = math.inf
+        assemble_deadline = t_start + ASSEMBLE_TIMEOUT_S
         n = self.n
         last_bad = -math.inf
         worst = 0.0
@@ -499,19 +524,36 @@ class Bridge:
             # ---- separation (3-D) and geofence guards
             p3 = np.array([v.state.pos_ned_m for v in self.vehicles], float)
             diff = p3[:, None, :] - p3[None, :, :]
-            dist = np.sqrt((diff ** 2).sum(-1))[np.triu_indices(n + 1, 1)]
-            dmin = float(dist.min())
+            iu = np.triu_indices(n + 1, 1)
+            dist = np.sqrt((diff ** 2).sum(-1))[iu]
+            k_min = int(np.argmin(dist))
+            dmin = float(dist[k_min])
             self.summary.min_separation_m = min(self.summary.min_separation_m, dmin)
             if dmin < cfg.min_separation_m:
-                raise FormationAborted(f"minimum separation {dmin:.2f} m < {cfg.min_separation_m:g} m")
+                a, b = self.vehicles[iu[0][k_min]].name, self.vehicles[iu[1][k_min]].name
+                raise FormationAborted(f"minimum separation {dmin:.2f} m < {cfg.min_separation_m:g} m "
+                                       f"({a}-{b}, {phase_of(now, self.t_engage_s)})")
             far = np.hypot(pos[:, 0], pos[:, 1]).max()
             if far > cfg.geofence_radius_m:
                 raise FormationAborted(f"geofence: {far:.0f} m from the origin > {cfg.geofence_radius_m:g} m")
             # ---- neighbour states through the links
             self.links.publish(now, vel, pos)
-            phase = "runup" if now < self.t_engage_s else "formation"
-            # leader: its target velocity (the current leg's after t = 0)
-            self.vbar = np.array(self.sc.formation.leader_velocity_at(now - self.t_engage_s), float)
+            if math.isinf(self.t_engage_s):
+                phase = "assemble"
+                if self._assembled(pos):
+                    self.t_engage_s = now + cfg.runup_s
+                    t_end = self.t_engage_s + duration_s
+                    self._event(f"assembled at hover; running up for {cfg.runup_s:g} s")
+                    phase = "runup" if cfg.runup_s > 0 else "formation"
+                elif now > assemble_deadline:
+                    raise FormationAborted(f"followers did not reach their slots within {ASSEMBLE_TIMEOUT_S:g} s")
+            else:
+                phase = "runup" if now < self.t_engage_s else "formation"
+            # leader: hover while assembling, then its target velocity (the current leg's after t = 0)
+            if phase == "assemble":
+                self.vbar = np.zeros(2)
+            else:
+                self.vbar = np.array(self.sc.formation.leader_velocity_at(now - self.t_engage_s), float)
             self._send(self.vehicles[0], self.vbar.copy())
             cmds = np.zeros((n, 2))
             us = np.zeros((n, 2))
@@ -522,16 +564,18 @@ class Bridge:
                 d1 = pos[0] - pos[me] - self.offsets[i]
                 e_spacing[i] = d1
                 e_vel[i] = v_i - self.vbar
-                if phase == "runup":
+                if phase != "formation":
                     # moving slot: initial spacing error delta0 and velocity error z0 at t_engage
-                    t_rel = now - self.t_engage_s
                     tz = min(3.0, cfg.runup_s)
+                    t_rel = -math.inf if phase == "assemble" else now - self.t_engage_s
                     shift = self.z0[i] * max(t_rel, -tz)
                     slot = pos[0] - self.offsets[i] - self.delta0[i] + shift
                     v_slot = vel[0] + (self.z0[i] if t_rel > -tz else 0.0)
                     cmd = v_slot + cfg.runup_gain_1_s * (slot - pos[me])
                     cmds[i] = cmd
-                    self._send(self.vehicles[me], cmd, self._runup_altitude_m(i, t_rel))
+                    slot_err = float(np.hypot(*(slot - pos[me])))
+                    self._slot_err[i] = slot_err
+                    self._send(self.vehicles[me], cmds[i], self._runup_altitude_m(i, slot_err))
                     continue
                 else:
                     leader_view = self.links.view(me, 0, now)

@@ -1,0 +1,135 @@
+"""`mavswarm plan`: the verdict flips for the right reasons; every figure is written."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from mavswarm.config import Node, load_scenario_text
+from mavswarm.plan import PlanSettings, dry_run, load_plan, parse_plan_section, run_plan, write_report
+
+REPO = Path(__file__).resolve().parents[1]
+QUICK = PlanSettings(dry_run_s=20.0, runup_s=15.0, monte_carlo_runs=4, workers=2, seed=1)
+
+
+def paper_dict():
+    return yaml.safe_load((REPO / "configs" / "paper-triangle.yaml").read_text())
+
+
+def scenario(d, allow_unstable=True):
+    return load_scenario_text(yaml.safe_dump(d), "plan-test.yaml", allow_unstable=allow_unstable)
+
+
+def test_paper_plan_is_go_and_writes_every_figure(tmp_path):
+    sc = scenario(paper_dict())
+    rep = run_plan(sc, QUICK)
+    assert rep.go, rep.checks
+    names = [n for n, _, _ in rep.checks]
+    assert names == ["delay requirement within the stability bound", "follower-link reliability meets the target",
+                     "dry run converges", "Monte Carlo convergence rate"]
+    assert rep.mc_stats()["convergence_rate"] == 1.0
+    out = write_report(rep, tmp_path)
+    assert sorted(out["figures"]) == ["fig2_errors.png", "fig3_reliability.png", "trajectories.png"]
+    for f in out["figures"]:
+        data = (tmp_path / f).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    d = json.loads((tmp_path / "report.json").read_text())
+    assert d["verdict"] == "GO" and d["bound_used"] == "time_varying"
+    assert d["bound_s"] == pytest.approx(0.45417, abs=1e-4)
+    assert d["monte_carlo"]["runs"] == 4
+    md = (tmp_path / "report.md").read_text()
+    assert "**Verdict: GO**" in md and "fig3_reliability.png" in md
+
+
+def test_spacing_too_large_for_the_density_is_no_go():
+    d = paper_dict()
+    # follower 3 moved so the followers are 5 m apart: at λ = 0.1 the 90 % rule allows 2.79 m
+    d["formation"]["followers"][1]["offset_m"] = [3.0 + 3.0, 4.0 - 4.0]
+    d["formation"].pop("pair_targets_m")
+    d["simulation"]["initial_conditions"] = []
+    rep = run_plan(scenario(d), dataclasses.replace(QUICK, monte_carlo_runs=0), figures=False)
+    assert not rep.go
+    failed = [n for n, ok, _ in rep.checks if not ok]
+    assert failed == ["follower-link reliability meets the target"]
+    assert "spacing must be below 2.79 m" in " ".join(rep.reasons)
+    # and with only the low density planned the same spacing is fine
+    d["wireless"]["interferer_densities_per_m2"] = [1e-2]
+    rep2 = run_plan(scenario(d), dataclasses.replace(QUICK, monte_carlo_runs=0), figures=False)
+    assert rep2.go, rep2.checks
+
+
+def test_unstable_gains_are_no_go_not_an_error():
+    d = paper_dict()
+    d["formation"]["followers"][0]["gains"] = {"a": 21.125, "b": 1.089, "a_hat": 0.288, "b_hat": 52.423}
+    d["formation"]["followers"][1]["gains"] = {"a": 0.229, "b": 0.079, "a_hat": 20.922, "b_hat": 12.166}
+    rep = run_plan(scenario(d), QUICK, figures=False)
+    assert not rep.go
+    assert rep.checks[0][0] == "stable without delay" and not rep.checks[0][1]
+    assert "unstable even without delay" in rep.reasons[0]
+    assert rep.dry is None and not rep.monte_carlo  # nothing flown
+
+
+def test_requirement_beyond_the_chosen_bound_is_no_go():
+    d = paper_dict()
+    d["stability"]["delay_requirement_s"] = 0.030
+    sc = scenario(d)
+    # 30 ms: within the certified time-varying bound (454 ms), beyond Corollary 1 (34.8 ms)? no: within
+    assert run_plan(sc, dataclasses.replace(QUICK, monte_carlo_runs=0, bound="corollary1"), figures=False).go is not False
+    d["stability"]["delay_requirement_s"] = 0.040
+    rep = run_plan(scenario(d), dataclasses.replace(QUICK, monte_carlo_runs=0, bound="corollary1"), figures=False)
+    assert [n for n, ok, _ in rep.checks if not ok][0] == "delay requirement within the stability bound"
+    rep_tv = run_plan(scenario(d), dataclasses.replace(QUICK, monte_carlo_runs=0), figures=False)
+    assert rep_tv.checks[0][1]  # 40 ms is fine against the certified time-varying bound
+
+
+def test_dry_run_is_deterministic_for_a_seed():
+    sc = scenario(paper_dict())
+    a = dry_run(sc, seed=5, duration_s=10.0, runup_s=10.0)
+    b = dry_run(sc, seed=5, duration_s=10.0, runup_s=10.0)
+    assert a.summary["final_spacing_error_m"] == b.summary["final_spacing_error_m"]
+    assert a.summary["links"]["2->3"]["count"] == b.summary["links"]["2->3"]["count"] > 0
+    assert a.sim_s > 30.0
+
+
+def test_plan_section_validation():
+    with pytest.raises(Exception) as exc:
+        parse_plan_section(Node({"bound": "sometimes"}, "p.yaml", "plan"))
+    assert "p.yaml: plan.bound: expected one of time_varying, constant, corollary1" in str(exc.value)
+    with pytest.raises(Exception, match="plan.monte_carlo_runz: unknown key"):
+        parse_plan_section(Node({"monte_carlo_runz": 3}, "p.yaml", "plan"))
+
+
+def test_cli_plan_exit_codes(tmp_path):
+    d = paper_dict()
+    d["plan"] = {"dry_run_s": 15, "runup_s": 10, "monte_carlo_runs": 2, "workers": 1}
+    good = tmp_path / "good.yaml"
+    good.write_text(yaml.safe_dump(d))
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "plan", str(good), "--out", str(tmp_path / "g"),
+                        "--no-figures"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.startswith("GO:") and "monte carlo: 2/2" in r.stderr
+    assert (tmp_path / "g" / "report.md").exists()
+    assert "Figures skipped: --no-figures" in (tmp_path / "g" / "report.md").read_text()
+    d["formation"]["followers"][1]["offset_m"] = [6.0, 0.0]
+    d["formation"].pop("pair_targets_m")
+    d["simulation"]["initial_conditions"] = []
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(d))
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "plan", str(bad), "--out", str(tmp_path / "b"),
+                        "--no-figures", "--runs", "0"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and r.stdout.startswith("NO-GO:")
+    bad.write_text("plan: [1, 2\n")
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "plan", str(bad)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "invalid YAML" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_repo_plan_file_loads():
+    sc, st = load_plan(REPO / "configs" / "plan-paper.yaml")
+    assert st.bound == "time_varying" and st.monte_carlo_runs == 40 and sc.name == "paper-triangle"
