@@ -18,10 +18,6 @@ import argparse
 import json
 import os
 import platform
-import socket
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -31,29 +27,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 
 
-def free_base(count: int) -> int:
-    for _ in range(100):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + 10 * count > 65535:
-            continue
-        socks = []
-        try:
-            for k in range(count):
-                x = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(x)
-                x.bind(("127.0.0.1", base + 10 * k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for x in socks:
-                x.close()
-    raise RuntimeError("no free port range")
-
-
-def scenario(count: int, base: int) -> dict:
+def scenario(count: int, connections: list[str]) -> dict:
     d = yaml.safe_load((REPO / "configs" / "paper-triangle.yaml").read_text())
     gains = {"a": 1.0, "b": 1.0, "a_hat": 1.5, "b_hat": 1.5}
     if count > 3:
@@ -68,8 +42,8 @@ def scenario(count: int, base: int) -> dict:
         d["simulation"]["initial_conditions"] = []
     ids = [f["id"] for f in d["formation"]["followers"]]
     d["vehicles"] = {
-        "leader": {"connection": f"udpout:127.0.0.1:{base}", "system_id": 1},
-        "followers": [{"id": fid, "connection": f"udpout:127.0.0.1:{base + 10 * (k + 1)}", "system_id": k + 2}
+        "leader": {"connection": connections[0], "system_id": 1},
+        "followers": [{"id": fid, "connection": connections[k + 1], "system_id": k + 2}
                       for k, fid in enumerate(ids)],
         "ready_timeout_s": 60,
     }
@@ -82,19 +56,12 @@ def run(count: int, seconds: float) -> dict:
     from mavswarm.bridge import Bridge
     from mavswarm.clock import WallClock
     from mavswarm.config import load_scenario_text
+    from mavswarm.demo import start_mock
     from mavswarm.vehicle import Vehicle, open_transport
 
-    base = free_base(count)
-    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock.cli", "--count", str(count), "--base-port", str(base),
-                             "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    mock = start_mock(count, "ardupilot", 1.0)
     try:
-        ready = 0
-        while ready < count:
-            line = mock.stdout.readline()
-            if not line:
-                raise RuntimeError(mock.stderr.read())
-            ready += "ready" in line
-        sc = load_scenario_text(yaml.safe_dump(scenario(count, base)), f"bench-{count}")
+        sc = load_scenario_text(yaml.safe_dump(scenario(count, mock.connections)), f"bench-{count}")
         clock = WallClock()
         eps = [sc.vehicles.leader, *sc.vehicles.followers]
         vs = [Vehicle(e.role, open_transport(e.connection), clock, e.system_id) for e in eps]
@@ -117,8 +84,7 @@ def run(count: int, seconds: float) -> dict:
             "target_p99_ms": 2.0 if count <= 3 else 5.0,
         }
     finally:
-        mock.terminate()
-        mock.wait(timeout=10)
+        mock.stop()
 
 
 def main() -> None:

@@ -47,6 +47,7 @@ __all__ = [
     "BridgeConfig",
     "load_scenario",
     "load_scenario_text",
+    "read_config_text",
     "default_scenario_path",
     "Node",
 ]
@@ -763,15 +764,21 @@ def load_scenario(path: str | Path | None = None, allow_unstable: bool = False) 
     """
     p = default_scenario_path() if path is None else Path(path)
     source = str(path) if path is not None else "paper-triangle.yaml (embedded)"
+    text = read_config_text(p, source)
+    return load_scenario_text(text, source, Path(p).parent, allow_unstable)
+
+
+def read_config_text(path: str | Path, source: str | None = None) -> str:
+    """Read a config file as UTF-8; every failure is a one-line :class:`ConfigError`."""
+    source = str(path) if source is None else source
     try:
-        text = Path(p).read_text(encoding="utf-8")
+        return Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(source, "", "no such file") from None
     except IsADirectoryError:
         raise ConfigError(source, "", "is a directory, expected a YAML file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(source, "", f"cannot read: {exc.__class__.__name__}: {exc}") from None
-    return load_scenario_text(text, source, Path(p).parent, allow_unstable)
 
 
 def default_scenario_path() -> Path:

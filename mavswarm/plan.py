@@ -42,7 +42,7 @@ import numpy as np
 
 from . import reliability as rel
 from .analysis import AnalysisReport, analyze_scenario
-from .config import ConfigError, InitialCondition, Node, Scenario, load_scenario
+from .config import InitialCondition, Node, Scenario, load_scenario
 from .stability import is_hurwitz
 
 __all__ = ["PlanSettings", "parse_plan_section", "dry_run", "DryRunResult", "PlanReport", "run_plan",
@@ -133,7 +133,6 @@ class DryRunResult:
 
 
 def _shim_for(scenario: Scenario, mode: str | None, density: float, seed: int):
-    from .config import parse_yaml  # noqa: F401 - keeps the import graph obvious
     from .shim import parse_shim_section
 
     section: dict[str, Any] = {"seed": int(seed), "density_per_m2": float(density)}
@@ -341,15 +340,12 @@ class PlanReport:
 
 def _planned_links(scenario: Scenario) -> list[tuple[str, float, bool]]:
     """(name, target distance, follower-to-follower?) for every directed link a follower listens to."""
-    fs = scenario.formation.followers
-    by_id = {f.id: f for f in fs}
     out = []
-    for f in fs:
+    for f in scenario.formation.followers:
         out.append((f"1->{f.id}", math.hypot(*f.offset_m), False))
         for j in f.neighbours:
             dx, dy = scenario.formation.pair_target_m(j, f.id)
             out.append((f"{j}->{f.id}", math.hypot(dx, dy), True))
-    del by_id
     return out
 
 

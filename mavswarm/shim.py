@@ -44,11 +44,10 @@ from __future__ import annotations
 import csv
 import heapq
 import math
-import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -760,16 +759,7 @@ class DelayLine:
 
     def pop_due(self, now_s: float | None = None) -> list:
         """Messages whose delivery time is <= ``now_s``, in delivery order (ties: push order)."""
-        now = self._now(now_s)
-        h = self._heap
-        out = []
-        while h and h[0][0] <= now:
-            due, seq, sent, drawn, payload = heapq.heappop(h)
-            self.stats.record_delivery(due - sent, drawn)
-            if seq > self._latest_seq:
-                self._latest, self._latest_seq = payload, seq
-            out.append(payload)
-        return out
+        return [payload for _, _, payload in self.pop_due_timed(now_s)]
 
     def pop_due_timed(self, now_s: float | None = None) -> list[tuple[float, float, Any]]:
         """Like :meth:`pop_due` but returns ``(due_s, requested_delay_s, payload)`` per message."""
@@ -971,14 +961,7 @@ def load_shim_model(path: str | Path) -> tuple[Scenario, ShimConfig]:
     from . import config as _config
 
     source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(source, "", "no such file") from None
-    except IsADirectoryError:
-        raise ConfigError(source, "", "is a directory, expected a YAML file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(source, "", f"cannot read: {exc.__class__.__name__}: {exc}") from None
+    text = _config.read_config_text(path, source)
     data = parse_yaml(text, source)
     if data is None:
         raise ConfigError(source, "", "the file is empty; expected a scenario and/or a shim: section")

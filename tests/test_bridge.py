@@ -5,9 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,6 +19,7 @@ from mavswarm.bridge import Bridge
 from mavswarm.clock import VirtualClock
 from mavswarm.config import load_scenario
 from mavswarm.control import simulate_formation
+from mavswarm.demo import start_mock
 from mavswarm.vehicle import MemoryTransport, TlogWriter, Vehicle
 from sitl_mock import Fleet
 from sitl_mock import VirtualClock as MockClock
@@ -145,49 +144,11 @@ def test_minimum_separation_guard_stops_a_collision_course(tmp_path):
     assert all(v.mode == "BRAKE" for v in bridge.vehicles)
 
 
-def free_udp_base():
-    """A base port with base, base+10, base+20 free on 127.0.0.1."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + 20 > 65535:
-            continue
-        try:
-            socks = []
-            for k in range(3):
-                x = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(x)
-                x.bind(("127.0.0.1", base + 10 * k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for x in socks:
-                x.close()
-    raise RuntimeError("no free ports")
-
-
-def start_mock(personality, base, speedup):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl_mock.cli", "--count", "3", "--personality", personality,
-         "--base-port", str(base), "--speedup", str(speedup), "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    ready = 0
-    deadline = time.monotonic() + 20
-    while ready < 3 and time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        ready += "ready" in line
-    assert ready == 3, proc.stderr.read() if proc.poll() is not None else "mock did not become ready"
-    return proc
-
-
-def write_udp_config(tmp_path, base, personality):
+def write_udp_config(tmp_path, connections, personality):
+    """configs/mock.yaml pointed at the mock's announced endpoints."""
     text = (REPO / "configs" / "mock.yaml").read_text()
-    for k in range(3):
-        text = text.replace(f"udpout:127.0.0.1:{5760 + 10 * k}", f"udpout:127.0.0.1:{base + 10 * k}")
+    for k, conn in enumerate(connections):
+        text = text.replace(f"udpout:127.0.0.1:{5760 + 10 * k}", conn)
     text = text.replace("extends: paper-triangle.yaml", f"extends: {REPO / 'configs' / 'paper-triangle.yaml'}")
     cfg = tmp_path / f"{personality}.yaml"
     cfg.write_text(text)
@@ -197,10 +158,9 @@ def write_udp_config(tmp_path, base, personality):
 @pytest.mark.parametrize("personality", ["ardupilot", "px4"])
 def test_udp_closed_loop_with_the_cli(personality, tmp_path):
     speedup = 5
-    base = free_udp_base()
-    mock = start_mock(personality, base, speedup)
+    mock = start_mock(3, personality, speedup)
     try:
-        cfg = write_udp_config(tmp_path, base, personality)
+        cfg = write_udp_config(tmp_path, mock.connections, personality)
         r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(cfg), "--speedup", str(speedup),
                             "--duration", "30", "--log-dir", str(tmp_path / "runs")],
                            capture_output=True, text=True, timeout=120)
@@ -213,16 +173,14 @@ def test_udp_closed_loop_with_the_cli(personality, tmp_path):
         assert_converged_within_30_s(E)
         assert json.loads((run / "summary.json").read_text())["converged"] is True
     finally:
-        mock.terminate()
-        mock.wait(timeout=10)
+        mock.stop()
 
 
 def test_sigterm_mid_run_leaves_vehicles_holding_and_logs_complete(tmp_path):
     speedup = 5
-    base = free_udp_base()
-    mock = start_mock("ardupilot", base, speedup)
+    mock = start_mock(3, "ardupilot", speedup)
     try:
-        cfg = write_udp_config(tmp_path, base, "ardupilot")
+        cfg = write_udp_config(tmp_path, mock.connections, "ardupilot")
         proc = subprocess.Popen([sys.executable, "-m", "mavswarm.cli", "fly", str(cfg), "--speedup", str(speedup),
                                  "--log-dir", str(tmp_path / "runs")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
@@ -249,14 +207,13 @@ def test_sigterm_mid_run_leaves_vehicles_holding_and_logs_complete(tmp_path):
                 brake += 1
         assert brake >= 3
         # and the vehicles really are braking: a fresh client sees BRAKE (17) and slowing
-        c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base}", source_system=250)
+        c = mavutil.mavlink_connection(mock.connections[0], source_system=250)
         c.mav.heartbeat_send(6, 8, 0, 0, 0)
         hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
         assert hb is not None and hb.custom_mode == 17
         c.close()
     finally:
-        mock.terminate()
-        mock.wait(timeout=10)
+        mock.stop()
 
 
 def test_leader_legs_are_followed(tmp_path):
