@@ -329,15 +329,8 @@ class Vehicle:
         if not data:
             return 0
         now = self.clock.now()
-        try:
-            msgs = self.mav.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some malformed input even in robust mode
-            self.counters["rx_bad"] += 1
-            self.mav.buf = bytearray()
-            self.mav.buf_index = 0
-            return 0
         n = 0
-        for m in msgs:
+        for m in self._parse(data):
             if m.get_type() == "BAD_DATA":
                 self.counters["rx_bad"] += 1
                 continue
@@ -355,6 +348,45 @@ class Vehicle:
                 cb(m)
             n += 1
         return n
+
+    def _parse(self, data: bytes) -> list:
+        """Parse bytes into messages, resynchronising the way the MAVLink C library does.
+
+        pymavlink, on a frame whose CRC fails, drops the whole declared length:
+        a false start byte (0xFD/0xFE inside garbage or a damaged frame) can
+        then swallow up to 280 bytes of good frames, and on a periodic stream
+        it can lock onto the same false start again and again. Here a rejected
+        frame is rescanned from the byte after its start marker, and a MAVLink 2
+        header with unknown incompatibility flags is rejected at once instead of
+        waiting for its length.
+        """
+        mav = self.mav
+        out = []
+        try:
+            mav.buf.extend(data)
+            while True:
+                idx = mav.buf_index
+                buf = mav.buf
+                if len(buf) - idx >= 3 and buf[idx] == 0xFD and buf[idx + 2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
+                    mav.buf_index = idx + 1  # not a real MAVLink 2 header
+                    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+                    out.append(mavlink.MAVLink_bad_data(bytearray(buf[idx:idx + 1]), "invalid incompat_flags"))
+                    continue
+                m = mav.parse_char(b"")
+                if m is None:
+                    break
+                if m.get_type() == "BAD_DATA" and len(m.data) > 1 and m.data[0] in (0xFD, 0xFE):
+                    # rescan what the rejected frame covered, minus its false start
+                    mav.buf = bytearray(m.data[1:]) + mav.buf[mav.buf_index:]
+                    mav.buf_index = 0
+                    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+                out.append(m)
+        except Exception:  # noqa: BLE001 - pymavlink can raise on some malformed input even in robust mode
+            out.append(mavlink.MAVLink_bad_data(bytearray(), "parser error"))
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        return out
 
     def _handle(self, m: Any, now: float) -> None:
         t = m.get_type()

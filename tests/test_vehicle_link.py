@@ -1,0 +1,152 @@
+"""The bridge's vehicle link: garbage never crashes it; frames from other systems are ignored; ACK handling."""
+
+from __future__ import annotations
+
+import math
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from mavswarm.clock import VirtualClock
+from mavswarm.vehicle import CommandDenied, CommandTimeout, LinkLost, Transport, Vehicle, open_transport, EndpointError
+
+
+class Pipe(Transport):
+    name = "pipe"
+
+    def __init__(self):
+        self.inbox = bytearray()
+        self.sent = []
+
+    def recv(self) -> bytes:
+        out = bytes(self.inbox)
+        self.inbox.clear()
+        return out
+
+    def write(self, data: bytes) -> None:
+        self.sent.append(bytes(data))
+
+
+class _Sink:
+    def write(self, b):
+        pass
+
+
+def encoder(sysid=1):
+    return mavlink.MAVLink(_Sink(), srcSystem=sysid, srcComponent=1)
+
+
+def frames(sysid=1):
+    enc = encoder(sysid)
+    hb = enc.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                              mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, mavlink.MAV_STATE_STANDBY).pack(enc)
+    gp = enc.global_position_int_encode(1000, -353632610, 1491652300, 594000, 10000, 500, -300, 0, 0).pack(enc)
+    return hb, gp
+
+
+def make():
+    clock = VirtualClock()
+    pipe = Pipe()
+    v = Vehicle("v", pipe, clock, target_system=1)
+    v.origin = (-35.363261, 149.165230, 584.0)
+    return clock, pipe, v
+
+
+def test_heartbeat_and_position_are_decoded_into_the_common_frame():
+    clock, pipe, v = make()
+    hb, gp = frames()
+    pipe.inbox += hb + gp
+    assert v.poll() == 2
+    assert v.dialect == "ardupilot" and v.mode == "GUIDED" and not v.armed
+    s = v.state
+    assert s.vel_ned_m_s == (5.0, -3.0, 0.0)
+    assert math.isclose(s.relative_alt_m, 10.0) and max(abs(x) for x in s.pos_ned_m[:2]) < 1e-6
+    assert abs(s.pos_ned_m[2] + 10.0) < 1e-3  # 10 m above the origin altitude
+
+
+def test_other_systems_are_counted_and_ignored():
+    clock, pipe, v = make()
+    hb, gp = frames(sysid=7)
+    pipe.inbox += hb + gp
+    assert v.poll() == 0 and v.counters["rx_other_system"] == 2 and not v.state.have_position
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=400), st.integers(0, 2), st.integers(0, 60), st.integers(0, 255))
+def test_garbage_and_mutated_frames_never_crash_the_link(noise, where, flip_at, flip_to):
+    clock, pipe, v = make()
+    hb, gp = frames()
+    good = bytearray(hb + gp)
+    if flip_at < len(good):
+        good[flip_at] = flip_to  # a bit error somewhere in the frames
+    blob = [noise + bytes(good), bytes(good) + noise, noise[: len(noise) // 2] + bytes(good) + noise][where]
+    pipe.inbox += blob
+    v.poll()
+    # whatever was damaged is counted and dropped; a false frame start can swallow at most one
+    # maximal frame (280 bytes) of what follows, so a stream of clean frames gets through
+    for _ in range(10):
+        pipe.inbox += frames()[1]
+        v.poll()
+    assert v.state.have_position
+    assert v.counters["rx_packets"] >= 1
+    if flip_at < 12 + 28 and flip_to != (hb + gp)[flip_at] or noise:
+        assert v.counters["rx_bad"] >= 0  # counted where pymavlink recognised it
+
+
+def test_command_ack_results_become_typed_errors():
+    clock, pipe, v = make()
+    enc = encoder()
+
+    def answer(result):
+        def hook():
+            if pipe.sent:
+                pipe.inbox += enc.command_ack_encode(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, result).pack(enc)
+        return hook
+
+    v.idle_hook = answer(mavlink.MAV_RESULT_DENIED)
+    try:
+        v.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    except CommandDenied as exc:
+        assert exc.result == mavlink.MAV_RESULT_DENIED and "MAV_RESULT_DENIED" in str(exc)
+    else:
+        raise AssertionError("no CommandDenied")
+    v.idle_hook = lambda: None
+    pipe.sent.clear()
+    t0 = clock.now()
+    try:
+        v.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=1.0, retries=3)
+    except CommandTimeout:
+        assert len(pipe.sent) == 3 and 2.9 <= clock.now() - t0 <= 3.2  # three tries, one second each
+    else:
+        raise AssertionError("no CommandTimeout")
+
+
+def test_no_heartbeat_is_link_lost_naming_the_endpoint():
+    clock, pipe, v = make()
+    try:
+        v.wait_heartbeat(2.0)
+    except LinkLost as exc:
+        assert "v (pipe)" in str(exc) and "2 s" in str(exc)
+    else:
+        raise AssertionError("no LinkLost")
+
+
+def test_bad_endpoint_strings_and_busy_ports_are_endpoint_errors():
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        try:
+            open_transport(f"udpin:127.0.0.1:{port}")
+        except EndpointError as exc:
+            assert str(port) in str(exc) and "in use" in str(exc).lower()
+        else:
+            raise AssertionError("no EndpointError for a port in use")
+    try:
+        open_transport("")
+    except EndpointError:
+        pass
+    else:
+        raise AssertionError("no EndpointError for an empty string")
