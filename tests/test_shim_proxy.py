@@ -55,9 +55,10 @@ def wait_for(cond, timeout_s: float, what: str, step_s: float = 0.01):
 class Proxy:
     """``mavswarm shim`` in a subprocess; reads its stderr in a thread."""
 
-    def __init__(self, tmp_path: Path, model_yaml: str, *extra: str, listen_port: int | None = None):
+    def __init__(self, tmp_path: Path, model_yaml: str, *extra: str, listen_port: int | None = None,
+                 forward_port: int | None = None):
         self.listen_port = listen_port or free_udp_port()
-        self.forward_port = free_udp_port()
+        self.forward_port = forward_port or free_udp_port()
         self.model = tmp_path / "model.yaml"
         self.model.write_text(model_yaml)
         self.log = tmp_path / "packets.csv"
