@@ -111,7 +111,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
     from .bridge import Bridge, FormationAborted, make_links
     from .clock import WallClock
-    from .vehicle import TlogWriter, Vehicle, VehicleError, open_transport
+    from .vehicle import TlogWriter, Vehicle, VehicleError, load_signing_key, open_transport
 
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration must be > 0, got {args.duration:g}")
@@ -136,10 +136,17 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     vehicles = []
     try:
+        try:
+            key = load_signing_key(None if sc.vehicles.signing_key_file is None else str(sc.vehicles.signing_key_file),
+                                   sc.vehicles.signing_key_env)
+        except ValueError as exc:
+            raise ConfigError(args.config, "vehicles", str(exc)) from None
+        if key is not None:
+            print("mavswarm fly: MAVLink 2 signing on (unsigned or wrongly signed frames are rejected)", flush=True)
         eps = [sc.vehicles.leader, *sc.vehicles.followers]
         for ep in eps:
             vehicles.append(Vehicle(ep.role, open_transport(ep.connection), clock, ep.system_id,
-                                    sc.vehicles.dialect, tlog))
+                                    sc.vehicles.dialect, tlog, signing_key=key))
         bridge = Bridge(sc, vehicles, clock, links=make_links(sc, clock), log_dir=log_dir,
                         stop_requested=lambda: stop["signal"] != 0,
                         on_second=lambda line: print(line, flush=True))

@@ -380,6 +380,8 @@ class VehiclesConfig:
     followers: tuple[Endpoint, ...]  # in the order of formation.followers
     heartbeat_timeout_s: float
     ready_timeout_s: float
+    signing_key_file: Path | None = None  # MAVLink 2 signing: key from a file (relative to the config) ...
+    signing_key_env: str | None = None  # ... or from this environment variable; never on the command line
 
 
 @dataclass(frozen=True)
@@ -654,12 +656,24 @@ def _vehicles(node: Node, formation: Formation) -> VehiclesConfig | None:
     sids = [e.system_id for e in eps if e.system_id is not None]
     if len(set(sids)) != len(sids):
         raise node.error(f"system ids must differ, found {sids}", "followers")
+    key_file = node.child("signing_key_file", None)
+    key_env = node.child("signing_key_env", None)
+    if key_file.value is not None and key_env.value is not None:
+        raise node.error("give signing_key_file or signing_key_env, not both", "signing_key_env")
+    kf = None
+    if key_file.value is not None:
+        kf = Path(node.source).parent / key_file.as_str()  # relative to the config; only ever read
+    ke = None if key_env.value is None else key_env.as_str()
+    if ke is not None and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", ke):
+        raise key_env.error(f"expected an environment variable name, found {ke!r}")
     out = VehiclesConfig(
         dialect,
         leader,
         tuple(by_id[i] for i in ids),
         node.get_float("heartbeat_timeout_s", 10.0, gt=0.0),
         node.get_float("ready_timeout_s", 90.0, gt=0.0),
+        kf,
+        ke,
     )
     node.done()
     return out

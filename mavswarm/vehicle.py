@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import struct
+import time
 from dataclasses import dataclass
 from typing import Any, Callable, BinaryIO
 
@@ -47,7 +48,46 @@ __all__ = [
     "COPTER_MODES",
     "PX4_MODES",
     "VELOCITY_TYPE_MASK",
+    "load_signing_key",
 ]
+
+
+def load_signing_key(path: str | None = None, env: str | None = None) -> bytes | None:
+    """A MAVLink 2 signing key from a file or an environment variable (never the command line).
+
+    The text is 64 hexadecimal digits (the key itself) or a passphrase, hashed
+    with SHA-256 (MAVProxy's ``signing setup`` convention).
+
+    Raises
+    ------
+    ValueError
+        The file cannot be read, or the key is empty (the message never contains the key).
+    """
+    import hashlib
+    import os
+
+    text = None
+    if path is not None:
+        try:
+            with open(path, encoding="utf-8") as fh:
+                text = fh.read()
+        except OSError as exc:
+            raise ValueError(f"signing key file {path}: {exc.strerror or exc}") from None
+    elif env is not None:
+        text = os.environ.get(env)
+        if text is None:
+            raise ValueError(f"signing key environment variable {env} is not set")
+    if text is None:
+        return None
+    t = text.strip()
+    if not t:
+        raise ValueError("the signing key is empty")
+    if len(t) == 64:
+        try:
+            return bytes.fromhex(t)
+        except ValueError:
+            pass
+    return hashlib.sha256(t.encode("utf-8")).digest()
 
 #: SET_POSITION_TARGET_* type_mask: velocity only (ignore position, acceleration, yaw, yaw rate).
 VELOCITY_TYPE_MASK = 0x0DC7
@@ -277,6 +317,10 @@ class Vehicle:
         ``auto`` decides from the heartbeat's autopilot field.
     tlog : TlogWriter, optional
         Shared log of every packet in and out.
+    signing_key : bytes, optional
+        32-byte MAVLink 2 signing secret: every outgoing frame is signed, and
+        incoming frames that are unsigned, wrongly signed or replayed (an old
+        timestamp) are rejected and counted (``rx_bad_signature``).
     """
 
     def __init__(
@@ -287,6 +331,7 @@ class Vehicle:
         target_system: int | None = None,
         dialect: str = "auto",
         tlog: TlogWriter | None = None,
+        signing_key: bytes | None = None,
     ):
         if dialect not in ("auto", "ardupilot", "px4"):
             raise ValueError(f"dialect must be auto, ardupilot or px4, got {dialect!r}")
@@ -299,10 +344,20 @@ class Vehicle:
         self.dialect = dialect
         self.mav = mavlink.MAVLink(_LoggingFile(self), srcSystem=255, srcComponent=mavlink.MAV_COMP_ID_MISSIONPLANNER)
         self.mav.robust_parsing = True
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError("signing_key must be 32 bytes")
+            sg = self.mav.signing
+            sg.secret_key = bytes(signing_key)
+            sg.sign_outgoing = True
+            sg.link_id = 0
+            # 10 us units since 2015-01-01 UTC; must only grow, so start from the wall time
+            sg.timestamp = max(0, int((time.time() - 1420070400.0) * 1e5))
+            sg.allow_unsigned_callback = lambda _mav, msg_id: msg_id == mavlink.MAVLINK_MSG_ID_RADIO_STATUS
         self.state = VehicleState()
         self.origin: tuple[float, float, float] | None = None
         self.counters: dict[str, int] = {
-            "rx_packets": 0, "rx_bad": 0, "rx_other_system": 0, "tx_packets": 0,
+            "rx_packets": 0, "rx_bad": 0, "rx_bad_signature": 0, "rx_other_system": 0, "tx_packets": 0,
         }
         self.last_heartbeat_s = -math.inf
         self.custom_mode = -1
@@ -332,7 +387,8 @@ class Vehicle:
         n = 0
         for m in self._parse(data):
             if m.get_type() == "BAD_DATA":
-                self.counters["rx_bad"] += 1
+                reason = str(getattr(m, "reason", ""))
+                self.counters["rx_bad_signature" if "ignature" in reason else "rx_bad"] += 1
                 continue
             if self.tlog is not None:
                 self.tlog.write(now, bytes(m.get_msgbuf()))
@@ -375,7 +431,8 @@ class Vehicle:
                 m = mav.parse_char(b"")
                 if m is None:
                     break
-                if m.get_type() == "BAD_DATA" and len(m.data) > 1 and m.data[0] in (0xFD, 0xFE):
+                if (m.get_type() == "BAD_DATA" and len(m.data) > 1 and m.data[0] in (0xFD, 0xFE)
+                        and "ignature" not in str(getattr(m, "reason", ""))):
                     # rescan what the rejected frame covered, minus its false start
                     mav.buf = bytearray(m.data[1:]) + mav.buf[mav.buf_index:]
                     mav.buf_index = 0
