@@ -42,7 +42,7 @@ import numpy as np
 from .clock import Clock
 from .config import BridgeConfig, Scenario
 from .control import control_accel
-from .vehicle import CommandDenied, CommandTimeout, LinkLost, NotReady, Vehicle, VehicleError
+from .vehicle import NotReady, Vehicle, VehicleError
 
 __all__ = [
     "NeighbourLinks",
@@ -248,7 +248,6 @@ class Bridge:
         self._csv_file = None
         self._csv = None
         self.t_engage_s = math.nan
-        self.holding = False
         self.tick_latency_s: list[float] = []
         self._descended: set[int] = set()
         self._slot_err = [math.inf] * len(self.offsets)
@@ -453,17 +452,11 @@ class Bridge:
         self._open_csv()
         try:
             self._loop(duration_s)
-        except FormationAborted as exc:
-            self.summary.outcome = f"aborted: {exc}"
-            self.hold_all(str(exc))
-        except (LinkLost, CommandDenied, CommandTimeout, NotReady) as exc:
+        except (FormationAborted, VehicleError) as exc:
             self.summary.outcome = f"aborted: {exc}"
             self.hold_all(str(exc))
         else:
-            if self.summary.outcome == "interrupted":
-                self.hold_all("interrupted")
-            else:
-                self.hold_all("run complete")
+            self.hold_all("interrupted" if self.summary.outcome == "interrupted" else "run complete")
         finally:
             self.summary.counters = {v.name: dict(v.counters) for v in self.vehicles}
             self.summary.links = self.links.stats()
@@ -514,11 +507,9 @@ class Bridge:
                 for i, v in enumerate(self.vehicles):
                     if i not in stale:
                         v.send_velocity_ned(0.0, 0.0, self._vd(v))
-                self.holding = True
                 next_tick += period
                 self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
                 continue
-            self.holding = False
             pos = np.array([self._pos(v) for v in self.vehicles])  # (n+1, 2)
             vel = np.array([self._vel(v) for v in self.vehicles])
             # ---- separation (3-D) and geofence guards

@@ -368,6 +368,9 @@ class Vehicle:
         self.gps_fix_type = 0
         self.ekf_flags = 0
         self.ekf_seen = False
+        self.sensors_present = 0
+        self.sensors_enabled = 0
+        self.sensors_health = 0
         self.statustext: list[tuple[float, str]] = []
         self._acks: dict[int, _Ack] = {}
         self.listeners: list[Callable[[Any], None]] = []
@@ -477,6 +480,10 @@ class Vehicle:
             self._acks[m.command] = _Ack(m.result, now)
         elif t == "GPS_RAW_INT":
             self.gps_fix_type = m.fix_type
+        elif t == "SYS_STATUS":
+            self.sensors_present = m.onboard_control_sensors_present
+            self.sensors_enabled = m.onboard_control_sensors_enabled
+            self.sensors_health = m.onboard_control_sensors_health
         elif t == "EKF_STATUS_REPORT":
             self.ekf_flags = m.flags
             self.ekf_seen = True
@@ -666,6 +673,11 @@ class Vehicle:
                 return f"EKF flags 0x{self.ekf_flags:x} lack horizontal position"
         if not self.state.have_position:
             return "no GLOBAL_POSITION_INT yet"
+        pre = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        if self.sensors_present & pre and self.sensors_enabled & pre and not self.sensors_health & pre:
+            # ArduPilot: EKF and GPS can be fine while other pre-arm checks still fail
+            why = next((t for _, t in reversed(self.statustext) if t.startswith("PreArm")), "")
+            return "pre-arm checks not passed" + (f" ({why})" if why else "")
         return ""
 
     def close(self) -> None:

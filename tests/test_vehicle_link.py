@@ -150,3 +150,22 @@ def test_bad_endpoint_strings_and_busy_ports_are_endpoint_errors():
         pass
     else:
         raise AssertionError("no EndpointError for an empty string")
+
+
+def test_readiness_waits_for_the_prearm_health_bit():
+    """ArduPilot: EKF and GPS can be good while pre-arm checks still fail (SYS_STATUS PREARM_CHECK)."""
+    clock, pipe, v = make()
+    enc = encoder()
+    hb, gp = frames()
+    pre = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    ekf_ok = mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_ABS
+    pipe.inbox += hb + gp
+    pipe.inbox += enc.gps_raw_int_encode(0, 3, 0, 0, 0, 100, 100, 0, 0, 10).pack(enc)
+    pipe.inbox += enc.ekf_status_report_encode(ekf_ok, 0.1, 0.1, 0.1, 0.1, 0.1).pack(enc)
+    pipe.inbox += enc.sys_status_encode(pre, pre, 0, 500, 12000, 0, 90, 0, 0, 0, 0, 0, 0).pack(enc)
+    pipe.inbox += enc.statustext_encode(3, b"PreArm: Compass not calibrated").pack(enc)
+    v.poll()
+    assert v.readiness() == "pre-arm checks not passed (PreArm: Compass not calibrated)"
+    pipe.inbox += enc.sys_status_encode(pre, pre, pre, 500, 12000, 0, 90, 0, 0, 0, 0, 0, 0).pack(enc)
+    v.poll()
+    assert v.readiness() == ""
