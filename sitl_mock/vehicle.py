@@ -390,9 +390,8 @@ class MockVehicle:
         if not self.alive:
             return
         mav = self.mav
-        buf = msg.pack(mav)
+        self.outbox.append(msg.pack(mav))
         mav.seq = (mav.seq + 1) & 0xFF
-        self.outbox.append(buf)
         self.counters["tx_msgs"] += 1
 
     def take_output(self) -> list[bytes]:
@@ -693,9 +692,13 @@ class MockVehicle:
         hdg = int(math.degrees(self.yaw_rad) % 360.0 * 100)
         if not self.ready:
             return self.global_position_not_ready(hdg)
-        n, e, d = self._noisy_position()
+        cfg = self.cfg
+        if cfg.gps_noise_m > 0.0 or cfg.velocity_noise_m_s > 0.0:
+            n, e, d = self._noisy_position()
+            vn, ve, vd = self._noisy_velocity()
+        else:
+            n, e, d, vn, ve, vd = self.pn, self.pe, self.pd, self.vn, self.ve, self.vd
         lat, lon, alt = self.home.to_geodetic(n, e, d)
-        vn, ve, vd = self._noisy_velocity()
         return self.mav.global_position_int_encode(self.time_boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
                                                    int(round(alt * 1000)), int(round((self.home.alt_m - alt) * -1000)),
                                                    int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)), hdg)
