@@ -241,7 +241,9 @@ def test_cli_signing_key_from_env_rejects_unsigned():
             signed.close()
             plain.close()
     finally:
-        assert _stop(p) == 0
+        p.send_signal(signal.SIGINT)  # Ctrl-C is a clean shutdown too
+        assert p.wait(10) == 0
+        assert "Traceback" not in p.stderr.read()
 
 
 def test_pymavlink_script_flies_ardupilot_guided_velocity():
