@@ -184,3 +184,50 @@ def test_virtual_clock_is_fast():
         best = max(best, 10.0 / (time.perf_counter() - t0))
     assert n_msgs >= 5 * 3 * 20 * 10 * 0.99
     assert best >= 500, best
+
+
+def test_same_global_target_gives_different_local_positions():
+    """The multi-vehicle trap: one lat/lon target, two vehicles, two different LOCAL_POSITION_NED values."""
+    from mockutil import ap_set_mode
+    fleet, clock = make_fleet(2, "ardupilot")
+    cs = [MemClient(fleet, i) for i in range(2)]
+    cs[0].step(0.1, 25)
+    for c in cs:
+        ap_set_mode(c, "GUIDED")
+        c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        c.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5)
+    cs[0].step(0.1, 120)
+    lat, lon, _ = fleet.vehicles[0].home.to_geodetic(20.0, 20.0, 0.0)
+    for c in cs:
+        c.send(c.mav.set_position_target_global_int_encode(0, c.target, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0x0DF8,
+                                                           int(round(lat * 1e7)), int(round(lon * 1e7)), 5.0,
+                                                           0, 0, 0, 0, 0, 0, 0, 0))
+        c.send(c.mav.request_data_stream_encode(c.target, 1, M.MAV_DATA_STREAM_POSITION, 5, 1))
+    cs[0].step(0.1, 300)
+    for c in cs:
+        c.pump()
+    g = [c.of_type("GLOBAL_POSITION_INT")[-1] for c in cs]
+    loc = [c.of_type("LOCAL_POSITION_NED")[-1] for c in cs]
+    assert abs(g[0].lat - g[1].lat) <= 3 and abs(g[0].lon - g[1].lon) <= 3  # same place (within ~30 cm)
+    assert loc[0].x == pytest.approx(20.0, abs=0.3) and loc[0].y == pytest.approx(20.0, abs=0.3)
+    assert loc[1].x == pytest.approx(20.0, abs=0.3) and loc[1].y == pytest.approx(15.0, abs=0.3)  # home 5 m east
+
+
+def test_feed_arbitrary_bytes_never_raises():
+    from hypothesis import given, settings, strategies as st
+
+    fleet, c = ready_vehicle("ardupilot")
+    v = fleet.vehicles[0]
+    good = c.mav.heartbeat_encode(6, 8, 0, 0, 0).pack(c.mav)
+
+    @settings(max_examples=300, deadline=None, derandomize=True)
+    @given(st.lists(st.one_of(st.binary(max_size=300), st.just(good),
+                              st.builds(lambda b, i, x: b[:i] + bytes([x]) + b[i + 1:], st.just(good),
+                                        st.integers(0, len(good) - 1), st.integers(0, 255))), max_size=8))
+    def run(chunks):
+        for chunk in chunks:
+            v.feed(chunk, "fuzz")
+        v.advance_to(v.t_s + 0.01)
+    run()
+    assert v.counters["handler_errors"] == 0 and v.counters["parse_errors"] == 0
+    assert v.counters["bad_data"] > 0 and v.alive
