@@ -51,6 +51,7 @@ class _Lines:
 
 
 def test_mavproxy_connects_changes_mode_arms_and_takes_off(tmp_path):
+    """MAVProxy driven line by line through its stdin (a pipe, no terminal)."""
     fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=4.0), config=MockConfig(ekf_ready_delay_s=2.0))
     srv = UdpFleetServer(fleet, base_port=0).start()
     proc = subprocess.Popen(
@@ -89,6 +90,40 @@ def test_mavproxy_connects_changes_mode_arms_and_takes_off(tmp_path):
         wait_for(lambda: v.mode == "LAND", 5, "LAND")
     finally:
         proc.terminate()  # MAVProxy's own "exit" takes many seconds to tear its threads down
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+        srv.stop()
+
+
+def test_mavproxy_non_interactive_flies_from_command_line(tmp_path):
+    """``mavproxy.py --non-interactive`` with only ``--cmd``: MAVProxy's ``repeat`` re-issues the commands
+    until each succeeds (a repeated ``mode guided`` is a no-op, ``arm throttle`` when armed is ACCEPTED,
+    ``takeoff`` once airborne FAILED, all as on Copter)."""
+    fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=4.0), config=MockConfig(ekf_ready_delay_s=2.0))
+    srv = UdpFleetServer(fleet, base_port=0).start()
+    cmds = "repeat add 1 mode guided; repeat add 1 arm throttle; repeat add 1 takeoff 5"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{srv.udp_ports[0]}",
+         "--non-interactive", "--state-basedir", str(tmp_path), "--default-modules=mode,arm,param,misc,cmdlong",
+         f"--cmd={cmds}"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+        cwd=str(tmp_path))
+    out = _Lines(proc.stdout)
+    v = fleet.vehicles[0]
+    try:
+        out.wait("Detected vehicle 1:1", 20)
+        # MAVProxy prints ACKs and heartbeat-derived state ("ARMED") in no fixed order
+        out.wait("DO_SET_MODE: ACCEPTED", 15, anywhere=True)
+        out.wait("ARMED", 15, anywhere=True)
+        out.wait("NAV_TAKEOFF: ACCEPTED", 15, anywhere=True)
+        wait_for(lambda: v.pd <= -4.8, 15, "vehicle to climb to 5 m")
+        assert v.mode == "GUIDED" and v.armed and v.counters["handler_errors"] == 0
+        assert v.counters["commands"] >= 3
+    finally:
+        proc.terminate()
         try:
             proc.wait(5)
         except subprocess.TimeoutExpired:
