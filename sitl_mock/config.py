@@ -204,7 +204,10 @@ def load_config(path: str | Path) -> MockConfig:
         elif suffix == ".json":
             data = json.loads(text)
         elif suffix == ".toml":
-            import tomllib
+            try:
+                import tomllib
+            except ImportError:  # Python 3.10
+                raise ConfigError(f"{p}: TOML config files need Python >= 3.11; use YAML or JSON") from None
             data = tomllib.loads(text)
         else:
             raise ConfigError(f"{p}: unknown config format {suffix!r}; expected .yaml, .yml, .json or .toml")

@@ -1210,8 +1210,12 @@ class ArduPilotVehicle(MockVehicle):
         return M.MAV_RESULT_ACCEPTED
 
     def _h_set_mode(self, m: Any) -> None:
+        # Copter acks the SET_MODE *message* with COMMAND_ACK.command = 11 (its message id)
         if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            self._mode_result(int(m.custom_mode))
+            result = self._mode_result(int(m.custom_mode))
+        else:
+            result = M.MAV_RESULT_UNSUPPORTED
+        self._ack(m, M.MAVLINK_MSG_ID_SET_MODE, result)
 
     def _cmd_arm_disarm(self, p: tuple, frame: Any, m: Any) -> Any:
         force = _ival(p[1]) == _FORCE_MAGIC
@@ -1551,9 +1555,13 @@ class PX4Vehicle(MockVehicle):
         return self._mode_from_numbers(_ival(p[1]), _ival(p[2]))
 
     def _h_set_mode(self, m: Any) -> None:
+        # PX4 turns SET_MODE into a DO_SET_MODE vehicle command, which commander acks
         if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             cm = int(m.custom_mode)
-            self._mode_from_numbers((cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+            result = self._mode_from_numbers((cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+        else:
+            result = M.MAV_RESULT_UNSUPPORTED
+        self._ack(m, M.MAV_CMD_DO_SET_MODE, result)
 
     def _cmd_arm_disarm(self, p: tuple, frame: Any, m: Any) -> Any:
         force = _ival(p[1]) == _FORCE_MAGIC

@@ -102,10 +102,12 @@ def test_unknown_mode_fails_and_heartbeat_reports_each_mode_number():
         assert ap_set_mode(c, name) == M.MAV_RESULT_ACCEPTED
         hb = c.wait("HEARTBEAT", timeout_s=1.5)
         assert hb.custom_mode == number, name
-    # SET_MODE message (older clients) works too
+    # SET_MODE message (older clients) works too, acked as Copter does with command = 11 (SET_MODE's id)
     c.send(c.mav.set_mode_encode(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4))
-    c.step(0.02)
+    assert c.ack(M.MAVLINK_MSG_ID_SET_MODE) == M.MAV_RESULT_ACCEPTED
     assert fleet.vehicles[0].mode == "GUIDED"
+    c.send(c.mav.set_mode_encode(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 77))
+    assert c.ack(M.MAVLINK_MSG_ID_SET_MODE) == M.MAV_RESULT_FAILED
 
 
 def test_takeoff_only_in_guided_and_armed():

@@ -94,6 +94,9 @@ def test_offboard_requires_setpoint_stream():
         c.step(0.05)
     assert v.mode == "AUTO.LOITER" and abs(v.vn) < 0.05  # set-points are not flown outside OFFBOARD
     assert px4_set_mode(c, "OFFBOARD") == M.MAV_RESULT_ACCEPTED
+    # the SET_MODE message works too (acked as DO_SET_MODE by commander)
+    c.send(c.mav.set_mode_encode(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, px4_custom_mode("OFFBOARD")))
+    assert c.ack(M.MAV_CMD_DO_SET_MODE) == M.MAV_RESULT_ACCEPTED
     for _ in range(80):
         c.velocity(1.0, 0.0, 0.0)
         c.step(0.05)
