@@ -184,6 +184,7 @@ class MockVehicle:
         self.has_flown = False
         self._landed_since_s = self.t_s
         self._armed_at_s = self.t_s
+        self._climb_commanded = False
         self.consumed_mah = 0.0
         self.mode = self.initial_mode()
         self._ctl: tuple = ("idle",)
@@ -494,6 +495,7 @@ class MockVehicle:
         self.pe += self.ve * dt
         self.pd += self.vd * dt
         climbing = self.armed and cd < -0.1
+        self._climb_commanded = climbing
         if self.pd >= 0.0:
             self.pd = 0.0
             if self.vd > 0.0:
@@ -571,8 +573,8 @@ class MockVehicle:
                 self._ctl = ("land", 0.0, 0.0)
         elif kind == "brake" and self.armed and math.hypot(self.vn, self.ve) < 0.05:
             self._ctl = ("hold", self.pn, self.pe, self.pd)
-        # auto-disarm on the ground
-        if self.armed and self.landed:
+        # auto-disarm on the ground (not while a climb is commanded: throttle is up)
+        if self.armed and self.landed and not self._climb_commanded:
             if self.has_flown and self._touchdown_disarms(kind):
                 if self.t_s - self._landed_since_s >= self.cfg.land_disarm_delay_s - _EPS_S:
                     self.disarm("landed")

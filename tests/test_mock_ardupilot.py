@@ -294,3 +294,16 @@ def test_setting_the_current_mode_again_keeps_the_target():
     assert ap_set_mode(c, "GUIDED") == M.MAV_RESULT_ACCEPTED  # MAVProxy re-sends modes freely
     c.step(0.1, 5)
     assert v._ctl[0] == "vel" and v.vn > 1.8
+
+
+def test_takeoff_just_before_disarm_delay_is_not_cut_short():
+    fleet, c = ready_vehicle("ardupilot")
+    v = fleet.vehicles[0]
+    assert ap_set_mode(c, "GUIDED") == M.MAV_RESULT_ACCEPTED
+    c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert c.ack(M.MAV_CMD_COMPONENT_ARM_DISARM) == M.MAV_RESULT_ACCEPTED
+    c.step(0.02, int(9.96 / 0.02))  # DISARM_DELAY is 10 s
+    c.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3)
+    assert c.ack(M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
+    c.step(0.1, 30)
+    assert v.armed and v.pd < -1.0
