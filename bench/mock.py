@@ -108,18 +108,71 @@ def bench_virtual(sim_s: float) -> list[dict]:
         steps = int(sim_s / dt)
         best = None
         reps = 3
+        best_cpu = None
         for _rep in range(reps):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for _ in range(steps):
                 fleet.step(dt)
                 for link, p in zip(links, parsers):
                     n_msgs += len(p.parse_buffer(link.read()) or [])
-            w = time.perf_counter() - t0
+            w, c = time.perf_counter() - t0, time.process_time() - c0
             best = w if best is None else min(best, w)
+            best_cpu = c if best_cpu is None else min(best_cpu, c)
         out.append({"case": label, "vehicles": 3, "step_s": dt, "simulated_s": sim_s,
                     "speed_x_real_time": round(sim_s / best, 1),
+                    "speed_x_per_cpu_second": round(sim_s / best_cpu, 1),
                     "messages_decoded_per_vehicle_per_sim_s": round(n_msgs / (reps * 3 * sim_s), 1)})
     return out
+
+
+def bench_closed_loop(sim_s: float) -> dict:
+    """3 PX4 vehicles in OFFBOARD: each step a client encodes a velocity set-point per vehicle, the
+    vehicles decode it, fly, and stream GLOBAL_POSITION_INT at 20 Hz, which the client decodes."""
+    off = {k: 0 for k in ("ATTITUDE", "LOCAL_POSITION_NED", "VFR_HUD", "SYS_STATUS", "GPS_RAW_INT",
+                          "BATTERY_STATUS", "SYSTEM_TIME", "EXTENDED_SYS_STATE", "HOME_POSITION")}
+    fleet = Fleet(3, "px4", clock=VirtualClock(),
+                  config=MockConfig(ekf_ready_delay_s=0.0, physics_dt_s=0.05,
+                                    telemetry_rates_hz={"GLOBAL_POSITION_INT": 20, **off}))
+    links = [fleet.memory_link(i) for i in range(3)]
+    gcs = [mavlink.MAVLink(None, 255, 190) for _ in range(3)]
+
+    def send(i, msg):
+        links[i].write(msg.pack(gcs[i]))
+        gcs[i].seq = (gcs[i].seq + 1) & 0xFF
+
+    def setpoint(i):
+        send(i, gcs[i].set_position_target_local_ned_encode(0, i + 1, 1, 1, 0x0DC7, 0, 0, 0, 1.0, 0.5, 0,
+                                                            0, 0, 0, 0, 0))
+    for i in range(3):
+        send(i, gcs[i].command_long_encode(i + 1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+        send(i, gcs[i].command_long_encode(i + 1, 1, 22, 0, *[float("nan")] * 7))
+    for _ in range(200):
+        fleet.step(0.05)
+    for _ in range(3):
+        for i in range(3):
+            setpoint(i)
+        fleet.step(0.05)
+    for i in range(3):
+        send(i, gcs[i].command_long_encode(i + 1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0))
+    fleet.step(0.05)
+    assert all(v.mode == "OFFBOARD" for v in fleet.vehicles), [v.mode for v in fleet.vehicles]
+    for i in range(3):
+        gcs[i].parse_buffer(links[i].read())
+    steps = int(sim_s / 0.05)
+    best = None
+    for _rep in range(3):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            for i in range(3):
+                setpoint(i)
+            fleet.step(0.05)
+            for i in range(3):
+                gcs[i].parse_buffer(links[i].read())
+        w = time.perf_counter() - t0
+        best = w if best is None else min(best, w)
+    return {"case": "closed loop: 3 PX4 vehicles in OFFBOARD, velocity set-points in and GLOBAL_POSITION_INT "
+                    "out at 20 Hz, all encoded and decoded", "vehicles": 3, "step_s": 0.05,
+            "simulated_s": sim_s, "speed_x_real_time": round(sim_s / best, 1)}
 
 
 def main() -> int:
@@ -129,7 +182,7 @@ def main() -> int:
     ap.add_argument("--virtual-seconds", type=float, default=60.0)
     args = ap.parse_args()
     result = {"machine": machine(), "realtime": bench_realtime(args.vehicles, args.seconds),
-              "virtual_clock": bench_virtual(args.virtual_seconds)}
+              "virtual_clock": bench_virtual(args.virtual_seconds) + [bench_closed_loop(args.virtual_seconds)]}
     print(json.dumps(result, indent=2))
     return 0
 

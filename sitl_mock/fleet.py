@@ -194,9 +194,8 @@ class Fleet:
         """
         if not hasattr(self.clock, "advance"):
             raise TypeError("Fleet.step() needs a VirtualClock; with a WallClock call update()")
-        self._pump()
         self.clock.advance(dt_s)
-        return self.update()
+        return self.update()  # pumps queued input first, then runs the vehicles
 
     def update(self) -> float:
         """Run every vehicle up to ``clock.now()`` (any clock); return that time."""

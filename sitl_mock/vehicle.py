@@ -449,7 +449,7 @@ class MockVehicle:
 
     def _physics(self, dt: float) -> None:
         cfg = self.cfg
-        cn, ce, cd = self._commanded_velocity()
+        cd = 0.0
         if not self.armed:
             if self.pd < 0.0:  # unpowered in the air: fall
                 self.vn *= 0.99
@@ -458,6 +458,7 @@ class MockVehicle:
             else:
                 self.vn = self.ve = self.vd = 0.0
         else:
+            cn, ce, cd = self._commanded_velocity()
             # horizontal: speed limit, first-order lag, acceleration limit
             sh = math.hypot(cn, ce)
             if sh > cfg.speed_max_m_s:
@@ -701,9 +702,9 @@ class MockVehicle:
         else:
             n, e, d, vn, ve, vd = self.pn, self.pe, self.pd, self.vn, self.ve, self.vd
         lat, lon, alt = self.home.to_geodetic(n, e, d)
-        return self.mav.global_position_int_encode(self.time_boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                                   int(round(alt * 1000)), int(round((self.home.alt_m - alt) * -1000)),
-                                                   int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)), hdg)
+        return self.mav.global_position_int_encode(self.time_boot_ms, round(lat * 1e7), round(lon * 1e7),
+                                                   round(alt * 1000), round((alt - self.home.alt_m) * 1000),
+                                                   round(vn * 100), round(ve * 100), round(vd * 100), hdg)
 
     def global_position_not_ready(self, hdg: int) -> Any:
         """GLOBAL_POSITION_INT before the estimator has a position (None = not sent)."""

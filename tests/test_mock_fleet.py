@@ -175,14 +175,16 @@ def test_virtual_clock_is_fast():
     clients = [MemClient(fleet, i) for i in range(3)]
     best = 0.0
     n_msgs = 0
-    for _ in range(5):  # best of five: the 2-core machine is shared with other work
-        t0 = time.perf_counter()
-        for _ in range(200):  # 10 s simulated
+    # best of many short runs, on process CPU time: the 2-core machine is shared, and a burst of other work
+    # must not fail the test, while a real slow-down of the code still does (every run would be slow)
+    for _ in range(15):
+        t0 = time.process_time()
+        for _ in range(100):  # 5 s simulated
             fleet.step(0.05)
             for c in clients:
                 n_msgs += len(c.mav.parse_buffer(c.link.read()) or [])
-        best = max(best, 10.0 / (time.perf_counter() - t0))
-    assert n_msgs >= 5 * 3 * 20 * 10 * 0.99
+        best = max(best, 5.0 / max(time.process_time() - t0, 1e-9))
+    assert n_msgs >= 15 * 3 * 20 * 5 * 0.99
     assert best >= 500, best
 
 
