@@ -150,13 +150,28 @@ class Fleet:
         self._sinks: list[list[Callable[[Sequence[bytes]], None]]] = [[] for _ in range(count)]
 
     # -------------------------------------------------------------- links
-    def memory_link(self, i: int) -> MemoryLink:
-        """Return the in-memory link to vehicle ``i`` (created on first use, then the same object)."""
+    def memory_link(self, i: int, name: str = "default") -> MemoryLink:
+        """Return an in-memory link to vehicle ``i``.
+
+        Parameters
+        ----------
+        i : int
+            Vehicle index.
+        name : str
+            Links are created on first use and then returned again for the same
+            ``(i, name)``; a different name gives an independent second client
+            (e.g. a GCS next to the bridge), which receives the same frames.
+
+        Returns
+        -------
+        MemoryLink
+        """
         self._check(i)
-        link = self._links.get(i)
+        key = (i, name)
+        link = self._links.get(key)
         if link is None:
             link = MemoryLink(self, i)
-            self._links[i] = link
+            self._links[key] = link
             self._sinks[i].append(link._deliver)
         return link
 

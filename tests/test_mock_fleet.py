@@ -39,6 +39,13 @@ def test_step_advances_clock_and_nothing_moves_without_it():
     assert first and link.read() == b""
     with pytest.raises(TypeError):
         Fleet(1, clock=WallClock()).step(0.1)
+    # a second, independent client of the same vehicle gets the same frames, and its own replies route back
+    gcs = fleet.memory_link(0, name="gcs")
+    assert gcs is not link and gcs is fleet.memory_link(0, name="gcs")
+    fleet.step(1.0)
+    assert link.read() == gcs.read() != b""
+    with pytest.raises(IndexError):
+        fleet.memory_link(1)
 
 
 def test_three_vehicles_distinct_sysids_homes_and_local_frames():
