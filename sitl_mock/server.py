@@ -20,6 +20,8 @@ from typing import Any, Sequence
 __all__ = ["UdpFleetServer", "PortInUseError"]
 
 _MAX_DATAGRAMS_PER_READ = 256
+_MAX_PEERS = 32  # per vehicle: the oldest is forgotten when a new address appears (spoofed-source floods)
+_MAX_TCP_CONNECTIONS = 8  # per vehicle
 
 
 class PortInUseError(OSError):
@@ -72,7 +74,7 @@ class UdpFleetServer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.counters = {"tx_datagrams": 0, "tx_errors": 0, "rx_datagrams": 0, "flood_dropped_bytes": 0,
-                         "tcp_tx_dropped": 0}
+                         "tcp_tx_dropped": 0, "peers_evicted": 0, "tcp_refused": 0}
 
     # ------------------------------------------------------------ setup
     def open(self) -> None:
@@ -203,6 +205,10 @@ class UdpFleetServer:
                 v.counters["flood_dropped_bytes"] += len(data)
                 continue
             budget -= len(data)
+            if addr not in peers and len(peers) >= _MAX_PEERS:
+                oldest = min(peers, key=peers.__getitem__)
+                del peers[oldest]
+                self.counters["peers_evicted"] += 1
             peers[addr] = now_wall
             v.feed(data, ("udp", addr))
 
@@ -210,6 +216,10 @@ class UdpFleetServer:
         try:
             c, _addr = self._tcp_listen[i].accept()
         except OSError:
+            return
+        if len(self._tcp_conns[i]) >= _MAX_TCP_CONNECTIONS:
+            c.close()
+            self.counters["tcp_refused"] += 1
             return
         c.setblocking(False)
         c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)

@@ -78,6 +78,20 @@ def test_every_peer_that_talked_gets_telemetry(server):
         b.close()
 
 
+def test_peer_table_is_bounded(server):
+    fleet, srv = server(1)
+    peers = [UdpPeer(srv.udp_ports[0]) for _ in range(40)]
+    try:
+        for p in peers:
+            p.send(p.mav.heartbeat_encode(6, 8, 0, 0, 0))
+        wait_for(lambda: srv.counters["rx_datagrams"] >= 40, 5, "40 datagrams")
+        assert len(srv._peers[0]) == 32 and srv.counters["peers_evicted"] == 8
+        assert peers[-1].wait("HEARTBEAT").get_srcSystem() == 1  # the newest peers are served
+    finally:
+        for p in peers:
+            p.close()
+
+
 def test_tcp_and_out_push(server):
     out_sock = UdpPeer(bind_port=0)
     fleet, srv = server(2, "px4", tcp_base_port=0, outs=[("127.0.0.1", out_sock.port)])
