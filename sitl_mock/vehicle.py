@@ -1129,8 +1129,35 @@ class ArduPilotVehicle(MockVehicle):
         self._cfg_param("DISARM_DELAY", "disarm_delay_s", 1.0, M.MAV_PARAM_TYPE_INT8, lo=0, hi=127)
         self._cfg_param("MOCK_VEL_TAU", "velocity_tau_s", lo=0.01, hi=10)
         self._cfg_param("MOCK_ACCEL_MAX", "accel_max_m_s2", lo=0.1, hi=50)
+        # SR0_* stream rates (Hz) of the one link: the same groups as REQUEST_DATA_STREAM
+        for pname, stream in (("SR0_RAW_SENS", M.MAV_DATA_STREAM_RAW_SENSORS),
+                              ("SR0_EXT_STAT", M.MAV_DATA_STREAM_EXTENDED_STATUS),
+                              ("SR0_RC_CHAN", M.MAV_DATA_STREAM_RC_CHANNELS),
+                              ("SR0_RAW_CTRL", M.MAV_DATA_STREAM_RAW_CONTROLLER),
+                              ("SR0_POSITION", M.MAV_DATA_STREAM_POSITION),
+                              ("SR0_EXTRA1", M.MAV_DATA_STREAM_EXTRA1),
+                              ("SR0_EXTRA2", M.MAV_DATA_STREAM_EXTRA2),
+                              ("SR0_EXTRA3", M.MAV_DATA_STREAM_EXTRA3)):
+            self._add_param(pname, M.MAV_PARAM_TYPE_INT16,
+                            (lambda st=stream: self._stream_group_hz(st)),
+                            (lambda v, st=stream: self._set_stream_group(st, v)), 0, 50)
+
+    def _stream_group_hz(self, stream: int) -> float:
+        names = _AP_STREAMS.get(stream, ())
+        if not names:
+            return float(self._empty_group_hz.get(stream, 0))
+        iv = self._stream_interval_s.get(TELEMETRY_MESSAGES[names[0]], 0.0)
+        return float(round(1.0 / iv)) if iv > 0 else 0.0
+
+    def _set_stream_group(self, stream: int, hz: float) -> None:
+        names = _AP_STREAMS.get(stream, ())
+        if not names:
+            self._empty_group_hz[stream] = int(hz)
+        for name in names:
+            self._set_interval(TELEMETRY_MESSAGES[name], 1.0 / hz if hz > 0 else 0.0)
 
     def boot(self, t_s: float) -> None:
+        self._empty_group_hz: dict[int, int] = {}
         if getattr(self, "_next_sysid", None) is not None:
             self.sysid = self._next_sysid
         super().boot(t_s)
@@ -1293,14 +1320,10 @@ class ArduPilotVehicle(MockVehicle):
 
     def _h_request_data_stream(self, m: Any) -> None:
         rate = m.req_message_rate if m.start_stop else 0
-        ids = []
-        if m.req_stream_id == M.MAV_DATA_STREAM_ALL:
-            for names in _AP_STREAMS.values():
-                ids.extend(names)
-        else:
-            ids.extend(_AP_STREAMS.get(m.req_stream_id, ()))
-        for name in ids:
-            self._set_interval(TELEMETRY_MESSAGES[name], 1.0 / rate if rate > 0 else 0.0)
+        streams = list(_AP_STREAMS) if m.req_stream_id == M.MAV_DATA_STREAM_ALL else [m.req_stream_id]
+        for st in streams:
+            if st in _AP_STREAMS:
+                self._set_stream_group(st, rate)
 
     # ---- set-points and timeouts
     def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,

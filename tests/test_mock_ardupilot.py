@@ -307,3 +307,17 @@ def test_takeoff_just_before_disarm_delay_is_not_cut_short():
     assert c.ack(M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
     c.step(0.1, 30)
     assert v.armed and v.pd < -1.0
+
+
+def test_sr0_parameters_follow_and_set_stream_rates():
+    fleet, c = ready_vehicle("ardupilot")
+    c.send(c.mav.param_request_read_encode(1, 1, b"SR0_POSITION", -1))
+    assert c.wait("PARAM_VALUE", lambda m: m.param_id == "SR0_POSITION").param_value == 0
+    c.send(c.mav.request_data_stream_encode(1, 1, M.MAV_DATA_STREAM_POSITION, 4, 1))
+    c.send(c.mav.param_request_read_encode(1, 1, b"SR0_POSITION", -1))
+    assert c.wait("PARAM_VALUE", lambda m: m.param_id == "SR0_POSITION").param_value == 4
+    c.send(c.mav.param_set_encode(1, 1, b"SR0_EXTRA1", 10, M.MAV_PARAM_TYPE_INT16))
+    assert c.wait("PARAM_VALUE", lambda m: m.param_id == "SR0_EXTRA1").param_value == 10
+    c.log.clear()
+    c.step(0.1, 10)
+    assert 9 <= len(c.of_type("ATTITUDE")) <= 11 and 3 <= len(c.of_type("GLOBAL_POSITION_INT")) <= 5
