@@ -49,6 +49,9 @@ class MockConfig:
         Default takeoff height when a command gives none (PX4 MIS_TAKEOFF_ALT).
     rtl_alt_m : float
         Return altitude above home (RTL_ALT).
+    boot_delay_s : float
+        Seconds after (re)boot before the autopilot sends or hears anything
+        (ArduCopter SITL: first HEARTBEAT about 1 s after start).
     ekf_ready_delay_s : float
         Seconds after boot until the estimator has a GPS position: before it,
         arming and position modes are refused and GPS_RAW_INT has no 3-D fix.
@@ -102,6 +105,7 @@ class MockConfig:
     position_gain_1_s: float = 0.5
     takeoff_alt_m: float = 2.5
     rtl_alt_m: float = 15.0
+    boot_delay_s: float = 0.0
     ekf_ready_delay_s: float = 2.0
     guided_timeout_s: float = 3.0
     offboard_loss_timeout_s: float = 1.0
@@ -130,7 +134,7 @@ class MockConfig:
                     "climb_speed_m_s", "descent_speed_m_s", "land_speed_m_s", "position_gain_1_s",
                     "takeoff_alt_m", "guided_timeout_s", "offboard_loss_timeout_s",
                     "offboard_min_rate_hz", "battery_capacity_mah", "physics_dt_s", "peer_timeout_s")
-        non_negative = ("land_slow_alt_m", "rtl_alt_m", "ekf_ready_delay_s", "disarm_delay_s",
+        non_negative = ("land_slow_alt_m", "rtl_alt_m", "boot_delay_s", "ekf_ready_delay_s", "disarm_delay_s",
                         "land_disarm_delay_s", "gps_noise_m", "velocity_noise_m_s",
                         "wind_tracking_error", "hover_current_a")
         for name in positive + non_negative:

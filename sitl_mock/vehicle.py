@@ -334,6 +334,9 @@ class MockVehicle:
         """
         if not self.alive or not data:
             return
+        if self.t_s - self.t_boot_s < self.cfg.boot_delay_s - _EPS_S:
+            self.counters["rx_dropped_booting"] += len(data)
+            return
         self.counters["rx_bytes"] += len(data)
         parser = self._parser(channel)
         try:
@@ -445,7 +448,8 @@ class MockVehicle:
             self._logic()
             if not self.alive:
                 return
-            self._run_streams()
+            if self.t_s - self.t_boot_s >= self.cfg.boot_delay_s - _EPS_S:
+                self._run_streams()
 
     def _physics(self, dt: float) -> None:
         cfg = self.cfg

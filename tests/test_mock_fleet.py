@@ -240,3 +240,15 @@ def test_feed_arbitrary_bytes_never_raises():
     run()
     assert v.counters["handler_errors"] == 0 and v.counters["parse_errors"] == 0
     assert v.counters["bad_data"] > 0 and v.alive
+
+
+def test_boot_delay_silences_a_booting_autopilot():
+    fleet, clock = make_fleet(1, "ardupilot", boot_delay_s=1.0)
+    c = MemClient(fleet)
+    c.command_long(M.MAV_CMD_REQUEST_MESSAGE, 148)
+    c.step(0.1, 9)
+    assert not c.log and fleet.vehicles[0].counters["rx_dropped_booting"] > 0
+    hb = c.wait("HEARTBEAT", timeout_s=0.5)
+    assert c.log[0][0] == pytest.approx(1.0, abs=0.11)  # first heartbeat about 1 s after start, like SITL
+    c.command_long(M.MAV_CMD_REQUEST_MESSAGE, 148)
+    assert c.ack(M.MAV_CMD_REQUEST_MESSAGE) == M.MAV_RESULT_ACCEPTED
