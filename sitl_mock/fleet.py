@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import hashlib
-import os
 from typing import Any, Callable, Sequence
 
-from .clock import VirtualClock, WallClock
+from .clock import VirtualClock
 from .config import MockConfig
 from .geo import LocalFrame
 from .vehicle import MockVehicle, make_vehicle

@@ -1430,7 +1430,7 @@ class PX4Vehicle(MockVehicle):
                 "HOME_POSITION": 0.5, "SYSTEM_TIME": 1.0}
 
     def _define_params(self) -> None:
-        I32, F = M.MAV_PARAM_TYPE_INT32, M.MAV_PARAM_TYPE_REAL32
+        I32 = M.MAV_PARAM_TYPE_INT32
         self._add_param("MAV_SYS_ID", I32, lambda: self.sysid, lambda v: None, 1, 255)
         self._cfg_param("COM_OF_LOSS_T", "offboard_loss_timeout_s", lo=0.0, hi=60.0)
         self._cfg_param("COM_OBL_RC_ACT", "offboard_loss_action", ptype=I32, lo=0, hi=7)

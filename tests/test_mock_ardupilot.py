@@ -191,7 +191,7 @@ def test_body_frame_velocity_rotates_with_yaw_and_offset_position():
         c.step(0.1)
     assert v.ve == pytest.approx(2.0, abs=0.05) and abs(v.vn) < 0.05
     # LOCAL_OFFSET_NED position: 10 m north of the current position
-    n0, e0 = v.pn, v.pe
+    n0 = v.pn
     c.send(c.mav.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_OFFSET_NED, 0x0DF8, 10, 0, 0,
                                                       0, 0, 0, 0, 0, 0, 0, 0))
     c.step(0.1, 200)

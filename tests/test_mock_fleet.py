@@ -1,7 +1,6 @@
 """Fleet API: virtual clock, memory links, distinct homes and frames, kill/restart, noise, wind, config."""
 
 import json
-import math
 import time
 
 import pymap3d
@@ -248,7 +247,7 @@ def test_boot_delay_silences_a_booting_autopilot():
     c.command_long(M.MAV_CMD_REQUEST_MESSAGE, 148)
     c.step(0.1, 9)
     assert not c.log and fleet.vehicles[0].counters["rx_dropped_booting"] > 0
-    hb = c.wait("HEARTBEAT", timeout_s=0.5)
+    c.wait("HEARTBEAT", timeout_s=0.5)
     assert c.log[0][0] == pytest.approx(1.0, abs=0.11)  # first heartbeat about 1 s after start, like SITL
     c.command_long(M.MAV_CMD_REQUEST_MESSAGE, 148)
     assert c.ack(M.MAV_CMD_REQUEST_MESSAGE) == M.MAV_RESULT_ACCEPTED

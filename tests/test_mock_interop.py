@@ -134,7 +134,7 @@ def test_mavproxy_non_interactive_flies_from_command_line(tmp_path):
 
 def test_mavsdk_px4_arm_takeoff_offboard_velocity():
     from mavsdk import ComponentType, Configuration, Mavsdk
-    from mavsdk.plugins.action import Action, ActionError
+    from mavsdk.plugins.action import Action
     from mavsdk.plugins.offboard import Offboard, VelocityNedYaw
     from mavsdk.plugins.telemetry import FlightMode, Telemetry
 

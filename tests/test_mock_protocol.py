@@ -1,8 +1,6 @@
 """Protocol services shared by both personalities: commands, params, missions, time, bad input, signing."""
 
-import math
 import os
-import struct
 
 import pytest
 

@@ -5,7 +5,7 @@ import math
 import pymap3d
 import pytest
 
-from mockutil import M, MemClient, ap_airborne, ap_set_mode, ready_vehicle
+from mockutil import M, ap_airborne, ap_set_mode, ready_vehicle
 
 
 def _latest(c, t):

@@ -10,7 +10,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from mockutil import M, UdpPeer, free_port_block, free_udp_port, wait_for
+from mockutil import M, UdpPeer, free_port_block, wait_for
 
 from sitl_mock import Fleet, MockConfig, UdpFleetServer, VirtualClock, WallClock, signing_key_from_text
 
