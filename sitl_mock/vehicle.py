@@ -891,6 +891,7 @@ class MockVehicle:
 
     def _h_mission_request_list(self, m: Any) -> None:
         mt = getattr(m, "mission_type", 0)
+        self.counters["mission_downloads"] += 1
         self.send(self.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(),
                                                 len(self._mission_items(mt)), mt))
 

@@ -85,6 +85,10 @@ def test_mavproxy_connects_changes_mode_arms_and_takes_off(tmp_path):
         wait_for(lambda: v.message_rates_hz().get("GLOBAL_POSITION_INT", 0) == 5.0, 5, "streams requested")
         assert v.message_rates_hz()["ATTITUDE"] == 5.0
         assert v.counters["commands"] >= 3 and v.counters["handler_errors"] == 0
+        # mission download (MAVProxy's wp module): Copter's mission holds home as item 0
+        cmd("wp list")
+        out.wait("Saved 1 waypoints", 10)
+        assert v.counters["mission_downloads"] >= 1
         cmd("mode land")
         out.wait("DO_SET_MODE: ACCEPTED")
         wait_for(lambda: v.mode == "LAND", 5, "LAND")
