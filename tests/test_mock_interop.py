@@ -139,6 +139,7 @@ def test_mavproxy_non_interactive_flies_from_command_line(tmp_path):
 def test_mavsdk_px4_arm_takeoff_offboard_velocity():
     from mavsdk import ComponentType, Configuration, Mavsdk
     from mavsdk.plugins.action import Action
+    from mavsdk.plugins.mission_raw import MissionRaw
     from mavsdk.plugins.offboard import Offboard, VelocityNedYaw
     from mavsdk.plugins.telemetry import FlightMode, Telemetry
 
@@ -156,6 +157,10 @@ def test_mavsdk_px4_arm_takeoff_offboard_velocity():
         wait_for(lambda: (h := tel.health()).is_global_position_ok and h.is_home_position_ok and h.is_armable,
                  10, "MAVSDK health ok")
         assert tel.flight_mode() == FlightMode.HOLD
+        # mission download on connect must not hang: PX4 answers an empty mission
+        t0 = time.monotonic()
+        assert MissionRaw(system).download_mission() == []
+        assert time.monotonic() - t0 < 5.0 and v.counters["mission_downloads"] >= 1
         act.arm()
         wait_for(lambda: tel.armed(), 5, "armed in telemetry")
         act.takeoff()
