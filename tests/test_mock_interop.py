@@ -52,7 +52,10 @@ class _Lines:
 
 def test_mavproxy_connects_changes_mode_arms_and_takes_off(tmp_path):
     """MAVProxy driven line by line through its stdin (a pipe, no terminal)."""
-    fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=4.0), config=MockConfig(ekf_ready_delay_s=2.0))
+    fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=4.0),
+                  # at 4x, DISARM_DELAY (10 s) would be 2.5 s of wall time between "ARMED" and "takeoff":
+                  # too tight for a loaded CI machine
+                  config=MockConfig(ekf_ready_delay_s=2.0, disarm_delay_s=60.0))
     srv = UdpFleetServer(fleet, base_port=0).start()
     proc = subprocess.Popen(
         [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{srv.udp_ports[0]}",
@@ -106,7 +109,10 @@ def test_mavproxy_non_interactive_flies_from_command_line(tmp_path):
     """``mavproxy.py --non-interactive`` with only ``--cmd``: MAVProxy's ``repeat`` re-issues the commands
     until each succeeds (a repeated ``mode guided`` is a no-op, ``arm throttle`` when armed is ACCEPTED,
     ``takeoff`` once airborne FAILED, all as on Copter)."""
-    fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=4.0), config=MockConfig(ekf_ready_delay_s=2.0))
+    fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=4.0),
+                  # at 4x, DISARM_DELAY (10 s) would be 2.5 s of wall time between "ARMED" and "takeoff":
+                  # too tight for a loaded CI machine
+                  config=MockConfig(ekf_ready_delay_s=2.0, disarm_delay_s=60.0))
     srv = UdpFleetServer(fleet, base_port=0).start()
     cmds = "repeat add 1 mode guided; repeat add 1 arm throttle; repeat add 1 takeoff 5"
     proc = subprocess.Popen(

@@ -263,7 +263,7 @@ def test_cli_signing_key_from_env_rejects_unsigned():
 def test_pymavlink_script_flies_ardupilot_guided_velocity():
     """A plain pymavlink client (mavutil) over UDP: GUIDED, arm, takeoff, velocity set-points, stop."""
     base = free_port_block(1)
-    p = _cli("--base-port", str(base), "--speedup", "4")
+    p = _cli("--base-port", str(base), "--speedup", "3")  # GUID_TIMEOUT 3 s = 1 s of wall time
     try:
         _ready_lines(p, 1)
         mav = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base}", source_system=255)
@@ -290,7 +290,7 @@ def test_pymavlink_script_flies_ardupilot_guided_velocity():
             wait_for(lambda: (m := mav.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=1))
                      and m.relative_alt > 4800, 20, "takeoff to 5 m")
             start = mav.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=2)
-            t_end = time.monotonic() + 2.5  # 10 s simulated
+            t_end = time.monotonic() + 10.0 / 3.0  # 10 s simulated
             while time.monotonic() < t_end:
                 mav.mav.set_position_target_local_ned_send(0, 1, 1, M.MAV_FRAME_LOCAL_NED, 0x0DC7,
                                                            0, 0, 0, 3.0, 0, 0, 0, 0, 0, 0, 0)
