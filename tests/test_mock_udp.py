@@ -84,7 +84,7 @@ def test_peer_table_is_bounded(server):
     try:
         for p in peers:
             p.send(p.mav.heartbeat_encode(6, 8, 0, 0, 0))
-        wait_for(lambda: srv.counters["rx_datagrams"] >= 40, 5, "40 datagrams")
+        wait_for(lambda: srv.counters["peers_evicted"] >= 8, 5, "8 evictions")
         assert len(srv._peers[0]) == 32 and srv.counters["peers_evicted"] == 8
         assert peers[-1].wait("HEARTBEAT").get_srcSystem() == 1  # the newest peers are served
     finally:
