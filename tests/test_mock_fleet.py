@@ -176,22 +176,38 @@ def test_config_validation_and_files(tmp_path):
 
 def test_virtual_clock_is_fast():
     """3 vehicles streaming GLOBAL_POSITION_INT at 20 Hz (what the bridge asks for), stepped at 20 Hz,
-    every frame encoded by the vehicles and decoded by the clients: >= 500x real time."""
+    every frame encoded by the vehicles and decoded by the clients: >= 500x real time.
+
+    The 2-core machine is shared (another engineer's work runs on the sibling hyperthread), so raw speed
+    swings by 2x from minute to minute.  Each round therefore also times pymavlink itself (encode + parse
+    of GLOBAL_POSITION_INT) and scales the result to the reference speed measured on this machine when
+    idle (4.6 us + 7.9 us): a slower mock still fails, a busy machine does not.  Raw figures: bench/mock.py.
+    """
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
     fleet, clock = make_fleet(3, "ardupilot", telemetry_rates_hz={"GLOBAL_POSITION_INT": 20}, physics_dt_s=0.05)
     clients = [MemClient(fleet, i) for i in range(3)]
-    best = 0.0
+    enc = mavlink.MAVLink(None, 1, 1)
+    dec = mavlink.MAVLink(None, 255, 190)
+    reference_s = 4.6e-6 + 7.9e-6
+    best_raw = 0.0
+    best_ref_s = float("inf")
     n_msgs = 0
-    # best of many short runs, on process CPU time: the 2-core machine is shared, and a burst of other work
-    # must not fail the test, while a real slow-down of the code still does (every run would be slow)
     for _ in range(15):
         t0 = time.process_time()
         for _ in range(100):  # 5 s simulated
             fleet.step(0.05)
             for c in clients:
                 n_msgs += len(c.mav.parse_buffer(c.link.read()) or [])
-        best = max(best, 5.0 / max(time.process_time() - t0, 1e-9))
+        raw = 5.0 / max(time.process_time() - t0, 1e-9)
+        t1 = time.process_time()
+        for k in range(300):
+            dec.parse_buffer(enc.global_position_int_encode(k, 1, 2, 3, 4, 5, 6, 7, 8).pack(enc))
+        best_ref_s = min(best_ref_s, (time.process_time() - t1) / 300)
+        best_raw = max(best_raw, raw)
     assert n_msgs >= 15 * 3 * 20 * 5 * 0.99
-    assert best >= 500, best
+    # least-disturbed workload run, scaled by the least-disturbed reference run
+    normalized = best_raw * best_ref_s / reference_s
+    assert normalized >= 500, (normalized, best_raw, best_ref_s)
 
 
 def test_same_global_target_gives_different_local_positions():
