@@ -81,8 +81,9 @@ class MemoryLink:
         return out
 
     def _deliver(self, frames: Sequence[bytes]) -> None:
-        for f in frames:
-            self._out += f
+        if not frames:
+            return
+        self._out += b"".join(frames) if len(frames) > 1 else frames[0]
         self.frames_out += len(frames)
         if len(self._out) > 8 * 1024 * 1024:  # nobody reads: keep memory bounded
             del self._out[: len(self._out) - 4 * 1024 * 1024]
@@ -226,10 +227,11 @@ class Fleet:
 
     def flush(self) -> None:
         """Deliver frames produced so far (e.g. replies generated while feeding) to all sinks."""
-        for i, v in enumerate(self.vehicles):
+        for v, sinks in zip(self.vehicles, self._sinks):
             if v.outbox:
-                frames = v.take_output()
-                for sink in self._sinks[i]:
+                frames = v.outbox
+                v.outbox = []
+                for sink in sinks:
                     sink(frames)
 
     # -------------------------------------------------------------- failures

@@ -439,17 +439,19 @@ class MockVehicle:
             self.t_s = max(self.t_s, t_s)
             return
         max_dt = self.cfg.physics_dt_s
+        streams_from_s = self.t_boot_s + self.cfg.boot_delay_s - _EPS_S
+        physics, logic, streams = self._physics, self._logic, self._run_streams
         while self.t_s < t_s - 1e-9:
             dt = t_s - self.t_s
             if dt > max_dt:
                 dt = max_dt
             self.t_s += dt
-            self._physics(dt)
-            self._logic()
+            physics(dt)
+            logic()
             if not self.alive:
                 return
-            if self.t_s - self.t_boot_s >= self.cfg.boot_delay_s - _EPS_S:
-                self._run_streams()
+            if self.t_s >= streams_from_s:
+                streams()
 
     def _physics(self, dt: float) -> None:
         cfg = self.cfg
@@ -568,8 +570,11 @@ class MockVehicle:
             self.on_ready()
         c = self._ctl
         kind = c[0]
-        if kind == "takeoff" and self.pd <= c[3] + 0.1:
-            self.on_takeoff_complete()
+        if kind == "idle" or kind == "vel" or kind == "hold":
+            pass
+        elif kind == "takeoff":
+            if self.pd <= c[3] + 0.1:
+                self.on_takeoff_complete()
         elif kind == "rtl":
             _, phase, alt_d = c
             if phase == "climb" and self.pd <= alt_d + 0.2:
@@ -697,16 +702,18 @@ class MockVehicle:
 
     def _msg_global_position_int(self) -> Any:
         hdg = int(math.degrees(self.yaw_rad) % 360.0 * 100)
-        if not self.ready:
-            return self.global_position_not_ready(hdg)
         cfg = self.cfg
+        since_boot_s = self.t_s - self.t_boot_s
+        if since_boot_s < cfg.ekf_ready_delay_s - _EPS_S:
+            return self.global_position_not_ready(hdg)
         if cfg.gps_noise_m > 0.0 or cfg.velocity_noise_m_s > 0.0:
             n, e, d = self._noisy_position()
             vn, ve, vd = self._noisy_velocity()
         else:
             n, e, d, vn, ve, vd = self.pn, self.pe, self.pd, self.vn, self.ve, self.vd
         lat, lon, alt = self.home.to_geodetic(n, e, d)
-        return self.mav.global_position_int_encode(self.time_boot_ms, round(lat * 1e7), round(lon * 1e7),
+        return self.mav.global_position_int_encode(int(since_boot_s * 1000.0) & 0xFFFFFFFF, round(lat * 1e7),
+                                                   round(lon * 1e7),
                                                    round(alt * 1000), round((alt - self.home.alt_m) * 1000),
                                                    round(vn * 100), round(ve * 100), round(vd * 100), hdg)
 
@@ -1342,7 +1349,7 @@ class ArduPilotVehicle(MockVehicle):
 
     def _logic(self) -> None:
         c = self._ctl
-        if c[0] in ("vel", "posvel") and self.t_s - c[-1] > self.cfg.guided_timeout_s:
+        if (c[0] == "vel" or c[0] == "posvel") and self.t_s - c[-1] > self.cfg.guided_timeout_s:
             # GUID_TIMEOUT: velocity / acceleration target dropped, brake to a stop and hover
             if c[0] == "vel":
                 self._ctl = ("brake",)
