@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import hashlib
-import os
 from typing import Any, Callable, Sequence
 
-from .clock import VirtualClock, WallClock
+from .clock import VirtualClock
 from .config import MockConfig
 from .geo import LocalFrame
 from .vehicle import MockVehicle, make_vehicle
@@ -82,8 +81,9 @@ class MemoryLink:
         return out
 
     def _deliver(self, frames: Sequence[bytes]) -> None:
-        for f in frames:
-            self._out += f
+        if not frames:
+            return
+        self._out += b"".join(frames) if len(frames) > 1 else frames[0]
         self.frames_out += len(frames)
         if len(self._out) > 8 * 1024 * 1024:  # nobody reads: keep memory bounded
             del self._out[: len(self._out) - 4 * 1024 * 1024]
@@ -150,13 +150,28 @@ class Fleet:
         self._sinks: list[list[Callable[[Sequence[bytes]], None]]] = [[] for _ in range(count)]
 
     # -------------------------------------------------------------- links
-    def memory_link(self, i: int) -> MemoryLink:
-        """Return the in-memory link to vehicle ``i`` (created on first use, then the same object)."""
+    def memory_link(self, i: int, name: str = "default") -> MemoryLink:
+        """Return an in-memory link to vehicle ``i``.
+
+        Parameters
+        ----------
+        i : int
+            Vehicle index.
+        name : str
+            Links are created on first use and then returned again for the same
+            ``(i, name)``; a different name gives an independent second client
+            (e.g. a GCS next to the bridge), which receives the same frames.
+
+        Returns
+        -------
+        MemoryLink
+        """
         self._check(i)
-        link = self._links.get(i)
+        key = (i, name)
+        link = self._links.get(key)
         if link is None:
             link = MemoryLink(self, i)
-            self._links[i] = link
+            self._links[key] = link
             self._sinks[i].append(link._deliver)
         return link
 
@@ -194,9 +209,8 @@ class Fleet:
         """
         if not hasattr(self.clock, "advance"):
             raise TypeError("Fleet.step() needs a VirtualClock; with a WallClock call update()")
-        self._pump()
         self.clock.advance(dt_s)
-        return self.update()
+        return self.update()  # pumps queued input first, then runs the vehicles
 
     def update(self) -> float:
         """Run every vehicle up to ``clock.now()`` (any clock); return that time."""
@@ -213,10 +227,11 @@ class Fleet:
 
     def flush(self) -> None:
         """Deliver frames produced so far (e.g. replies generated while feeding) to all sinks."""
-        for i, v in enumerate(self.vehicles):
+        for v, sinks in zip(self.vehicles, self._sinks):
             if v.outbox:
-                frames = v.take_output()
-                for sink in self._sinks[i]:
+                frames = v.outbox
+                v.outbox = []
+                for sink in sinks:
                     sink(frames)
 
     # -------------------------------------------------------------- failures

@@ -184,6 +184,7 @@ class MockVehicle:
         self.has_flown = False
         self._landed_since_s = self.t_s
         self._armed_at_s = self.t_s
+        self._climb_commanded = False
         self.consumed_mah = 0.0
         self.mode = self.initial_mode()
         self._ctl: tuple = ("idle",)
@@ -333,6 +334,9 @@ class MockVehicle:
         """
         if not self.alive or not data:
             return
+        if self.t_s - self.t_boot_s < self.cfg.boot_delay_s - _EPS_S:
+            self.counters["rx_dropped_booting"] += len(data)
+            return
         self.counters["rx_bytes"] += len(data)
         parser = self._parser(channel)
         try:
@@ -390,9 +394,8 @@ class MockVehicle:
         if not self.alive:
             return
         mav = self.mav
-        buf = msg.pack(mav)
+        self.outbox.append(msg.pack(mav))
         mav.seq = (mav.seq + 1) & 0xFF
-        self.outbox.append(buf)
         self.counters["tx_msgs"] += 1
 
     def take_output(self) -> list[bytes]:
@@ -436,20 +439,23 @@ class MockVehicle:
             self.t_s = max(self.t_s, t_s)
             return
         max_dt = self.cfg.physics_dt_s
+        streams_from_s = self.t_boot_s + self.cfg.boot_delay_s - _EPS_S
+        physics, logic, streams = self._physics, self._logic, self._run_streams
         while self.t_s < t_s - 1e-9:
             dt = t_s - self.t_s
             if dt > max_dt:
                 dt = max_dt
             self.t_s += dt
-            self._physics(dt)
-            self._logic()
+            physics(dt)
+            logic()
             if not self.alive:
                 return
-            self._run_streams()
+            if self.t_s >= streams_from_s:
+                streams()
 
     def _physics(self, dt: float) -> None:
         cfg = self.cfg
-        cn, ce, cd = self._commanded_velocity()
+        cd = 0.0
         if not self.armed:
             if self.pd < 0.0:  # unpowered in the air: fall
                 self.vn *= 0.99
@@ -458,6 +464,7 @@ class MockVehicle:
             else:
                 self.vn = self.ve = self.vd = 0.0
         else:
+            cn, ce, cd = self._commanded_velocity()
             # horizontal: speed limit, first-order lag, acceleration limit
             sh = math.hypot(cn, ce)
             if sh > cfg.speed_max_m_s:
@@ -495,6 +502,7 @@ class MockVehicle:
         self.pe += self.ve * dt
         self.pd += self.vd * dt
         climbing = self.armed and cd < -0.1
+        self._climb_commanded = climbing
         if self.pd >= 0.0:
             self.pd = 0.0
             if self.vd > 0.0:
@@ -562,8 +570,11 @@ class MockVehicle:
             self.on_ready()
         c = self._ctl
         kind = c[0]
-        if kind == "takeoff" and self.pd <= c[3] + 0.1:
-            self.on_takeoff_complete()
+        if kind == "idle" or kind == "vel" or kind == "hold":
+            pass
+        elif kind == "takeoff":
+            if self.pd <= c[3] + 0.1:
+                self.on_takeoff_complete()
         elif kind == "rtl":
             _, phase, alt_d = c
             if phase == "climb" and self.pd <= alt_d + 0.2:
@@ -572,8 +583,8 @@ class MockVehicle:
                 self._ctl = ("land", 0.0, 0.0)
         elif kind == "brake" and self.armed and math.hypot(self.vn, self.ve) < 0.05:
             self._ctl = ("hold", self.pn, self.pe, self.pd)
-        # auto-disarm on the ground
-        if self.armed and self.landed:
+        # auto-disarm on the ground (not while a climb is commanded: throttle is up)
+        if self.armed and self.landed and not self._climb_commanded:
             if self.has_flown and self._touchdown_disarms(kind):
                 if self.t_s - self._landed_since_s >= self.cfg.land_disarm_delay_s - _EPS_S:
                     self.disarm("landed")
@@ -691,14 +702,20 @@ class MockVehicle:
 
     def _msg_global_position_int(self) -> Any:
         hdg = int(math.degrees(self.yaw_rad) % 360.0 * 100)
-        if not self.ready:
+        cfg = self.cfg
+        since_boot_s = self.t_s - self.t_boot_s
+        if since_boot_s < cfg.ekf_ready_delay_s - _EPS_S:
             return self.global_position_not_ready(hdg)
-        n, e, d = self._noisy_position()
+        if cfg.gps_noise_m > 0.0 or cfg.velocity_noise_m_s > 0.0:
+            n, e, d = self._noisy_position()
+            vn, ve, vd = self._noisy_velocity()
+        else:
+            n, e, d, vn, ve, vd = self.pn, self.pe, self.pd, self.vn, self.ve, self.vd
         lat, lon, alt = self.home.to_geodetic(n, e, d)
-        vn, ve, vd = self._noisy_velocity()
-        return self.mav.global_position_int_encode(self.time_boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                                   int(round(alt * 1000)), int(round((self.home.alt_m - alt) * -1000)),
-                                                   int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)), hdg)
+        return self.mav.global_position_int_encode(int(since_boot_s * 1000.0) & 0xFFFFFFFF, round(lat * 1e7),
+                                                   round(lon * 1e7),
+                                                   round(alt * 1000), round((alt - self.home.alt_m) * 1000),
+                                                   round(vn * 100), round(ve * 100), round(vd * 100), hdg)
 
     def global_position_not_ready(self, hdg: int) -> Any:
         """GLOBAL_POSITION_INT before the estimator has a position (None = not sent)."""
@@ -881,6 +898,7 @@ class MockVehicle:
 
     def _h_mission_request_list(self, m: Any) -> None:
         mt = getattr(m, "mission_type", 0)
+        self.counters["mission_downloads"] += 1
         self.send(self.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(),
                                                 len(self._mission_items(mt)), mt))
 
@@ -1123,8 +1141,35 @@ class ArduPilotVehicle(MockVehicle):
         self._cfg_param("DISARM_DELAY", "disarm_delay_s", 1.0, M.MAV_PARAM_TYPE_INT8, lo=0, hi=127)
         self._cfg_param("MOCK_VEL_TAU", "velocity_tau_s", lo=0.01, hi=10)
         self._cfg_param("MOCK_ACCEL_MAX", "accel_max_m_s2", lo=0.1, hi=50)
+        # SR0_* stream rates (Hz) of the one link: the same groups as REQUEST_DATA_STREAM
+        for pname, stream in (("SR0_RAW_SENS", M.MAV_DATA_STREAM_RAW_SENSORS),
+                              ("SR0_EXT_STAT", M.MAV_DATA_STREAM_EXTENDED_STATUS),
+                              ("SR0_RC_CHAN", M.MAV_DATA_STREAM_RC_CHANNELS),
+                              ("SR0_RAW_CTRL", M.MAV_DATA_STREAM_RAW_CONTROLLER),
+                              ("SR0_POSITION", M.MAV_DATA_STREAM_POSITION),
+                              ("SR0_EXTRA1", M.MAV_DATA_STREAM_EXTRA1),
+                              ("SR0_EXTRA2", M.MAV_DATA_STREAM_EXTRA2),
+                              ("SR0_EXTRA3", M.MAV_DATA_STREAM_EXTRA3)):
+            self._add_param(pname, M.MAV_PARAM_TYPE_INT16,
+                            (lambda st=stream: self._stream_group_hz(st)),
+                            (lambda v, st=stream: self._set_stream_group(st, v)), 0, 50)
+
+    def _stream_group_hz(self, stream: int) -> float:
+        names = _AP_STREAMS.get(stream, ())
+        if not names:
+            return float(self._empty_group_hz.get(stream, 0))
+        iv = self._stream_interval_s.get(TELEMETRY_MESSAGES[names[0]], 0.0)
+        return float(round(1.0 / iv)) if iv > 0 else 0.0
+
+    def _set_stream_group(self, stream: int, hz: float) -> None:
+        names = _AP_STREAMS.get(stream, ())
+        if not names:
+            self._empty_group_hz[stream] = int(hz)
+        for name in names:
+            self._set_interval(TELEMETRY_MESSAGES[name], 1.0 / hz if hz > 0 else 0.0)
 
     def boot(self, t_s: float) -> None:
+        self._empty_group_hz: dict[int, int] = {}
         if getattr(self, "_next_sysid", None) is not None:
             self.sysid = self._next_sysid
         super().boot(t_s)
@@ -1207,8 +1252,12 @@ class ArduPilotVehicle(MockVehicle):
         return M.MAV_RESULT_ACCEPTED
 
     def _h_set_mode(self, m: Any) -> None:
+        # Copter acks the SET_MODE *message* with COMMAND_ACK.command = 11 (its message id)
         if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            self._mode_result(int(m.custom_mode))
+            result = self._mode_result(int(m.custom_mode))
+        else:
+            result = M.MAV_RESULT_UNSUPPORTED
+        self._ack(m, M.MAVLINK_MSG_ID_SET_MODE, result)
 
     def _cmd_arm_disarm(self, p: tuple, frame: Any, m: Any) -> Any:
         force = _ival(p[1]) == _FORCE_MAGIC
@@ -1283,14 +1332,10 @@ class ArduPilotVehicle(MockVehicle):
 
     def _h_request_data_stream(self, m: Any) -> None:
         rate = m.req_message_rate if m.start_stop else 0
-        ids = []
-        if m.req_stream_id == M.MAV_DATA_STREAM_ALL:
-            for names in _AP_STREAMS.values():
-                ids.extend(names)
-        else:
-            ids.extend(_AP_STREAMS.get(m.req_stream_id, ()))
-        for name in ids:
-            self._set_interval(TELEMETRY_MESSAGES[name], 1.0 / rate if rate > 0 else 0.0)
+        streams = list(_AP_STREAMS) if m.req_stream_id == M.MAV_DATA_STREAM_ALL else [m.req_stream_id]
+        for st in streams:
+            if st in _AP_STREAMS:
+                self._set_stream_group(st, rate)
 
     # ---- set-points and timeouts
     def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
@@ -1304,7 +1349,7 @@ class ArduPilotVehicle(MockVehicle):
 
     def _logic(self) -> None:
         c = self._ctl
-        if c[0] in ("vel", "posvel") and self.t_s - c[-1] > self.cfg.guided_timeout_s:
+        if (c[0] == "vel" or c[0] == "posvel") and self.t_s - c[-1] > self.cfg.guided_timeout_s:
             # GUID_TIMEOUT: velocity / acceleration target dropped, brake to a stop and hover
             if c[0] == "vel":
                 self._ctl = ("brake",)
@@ -1393,7 +1438,7 @@ class PX4Vehicle(MockVehicle):
                 "HOME_POSITION": 0.5, "SYSTEM_TIME": 1.0}
 
     def _define_params(self) -> None:
-        I32, F = M.MAV_PARAM_TYPE_INT32, M.MAV_PARAM_TYPE_REAL32
+        I32 = M.MAV_PARAM_TYPE_INT32
         self._add_param("MAV_SYS_ID", I32, lambda: self.sysid, lambda v: None, 1, 255)
         self._cfg_param("COM_OF_LOSS_T", "offboard_loss_timeout_s", lo=0.0, hi=60.0)
         self._cfg_param("COM_OBL_RC_ACT", "offboard_loss_action", ptype=I32, lo=0, hi=7)
@@ -1548,9 +1593,13 @@ class PX4Vehicle(MockVehicle):
         return self._mode_from_numbers(_ival(p[1]), _ival(p[2]))
 
     def _h_set_mode(self, m: Any) -> None:
+        # PX4 turns SET_MODE into a DO_SET_MODE vehicle command, which commander acks
         if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             cm = int(m.custom_mode)
-            self._mode_from_numbers((cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+            result = self._mode_from_numbers((cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+        else:
+            result = M.MAV_RESULT_UNSUPPORTED
+        self._ack(m, M.MAV_CMD_DO_SET_MODE, result)
 
     def _cmd_arm_disarm(self, p: tuple, frame: Any, m: Any) -> Any:
         force = _ival(p[1]) == _FORCE_MAGIC

@@ -102,10 +102,12 @@ def test_unknown_mode_fails_and_heartbeat_reports_each_mode_number():
         assert ap_set_mode(c, name) == M.MAV_RESULT_ACCEPTED
         hb = c.wait("HEARTBEAT", timeout_s=1.5)
         assert hb.custom_mode == number, name
-    # SET_MODE message (older clients) works too
+    # SET_MODE message (older clients) works too, acked as Copter does with command = 11 (SET_MODE's id)
     c.send(c.mav.set_mode_encode(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4))
-    c.step(0.02)
+    assert c.ack(M.MAVLINK_MSG_ID_SET_MODE) == M.MAV_RESULT_ACCEPTED
     assert fleet.vehicles[0].mode == "GUIDED"
+    c.send(c.mav.set_mode_encode(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 77))
+    assert c.ack(M.MAVLINK_MSG_ID_SET_MODE) == M.MAV_RESULT_FAILED
 
 
 def test_takeoff_only_in_guided_and_armed():
@@ -189,7 +191,7 @@ def test_body_frame_velocity_rotates_with_yaw_and_offset_position():
         c.step(0.1)
     assert v.ve == pytest.approx(2.0, abs=0.05) and abs(v.vn) < 0.05
     # LOCAL_OFFSET_NED position: 10 m north of the current position
-    n0, e0 = v.pn, v.pe
+    n0 = v.pn
     c.send(c.mav.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_OFFSET_NED, 0x0DF8, 10, 0, 0,
                                                       0, 0, 0, 0, 0, 0, 0, 0))
     c.step(0.1, 200)
@@ -292,3 +294,30 @@ def test_setting_the_current_mode_again_keeps_the_target():
     assert ap_set_mode(c, "GUIDED") == M.MAV_RESULT_ACCEPTED  # MAVProxy re-sends modes freely
     c.step(0.1, 5)
     assert v._ctl[0] == "vel" and v.vn > 1.8
+
+
+def test_takeoff_just_before_disarm_delay_is_not_cut_short():
+    fleet, c = ready_vehicle("ardupilot")
+    v = fleet.vehicles[0]
+    assert ap_set_mode(c, "GUIDED") == M.MAV_RESULT_ACCEPTED
+    c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert c.ack(M.MAV_CMD_COMPONENT_ARM_DISARM) == M.MAV_RESULT_ACCEPTED
+    c.step(0.02, int(9.96 / 0.02))  # DISARM_DELAY is 10 s
+    c.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3)
+    assert c.ack(M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
+    c.step(0.1, 30)
+    assert v.armed and v.pd < -1.0
+
+
+def test_sr0_parameters_follow_and_set_stream_rates():
+    fleet, c = ready_vehicle("ardupilot")
+    c.send(c.mav.param_request_read_encode(1, 1, b"SR0_POSITION", -1))
+    assert c.wait("PARAM_VALUE", lambda m: m.param_id == "SR0_POSITION").param_value == 0
+    c.send(c.mav.request_data_stream_encode(1, 1, M.MAV_DATA_STREAM_POSITION, 4, 1))
+    c.send(c.mav.param_request_read_encode(1, 1, b"SR0_POSITION", -1))
+    assert c.wait("PARAM_VALUE", lambda m: m.param_id == "SR0_POSITION").param_value == 4
+    c.send(c.mav.param_set_encode(1, 1, b"SR0_EXTRA1", 10, M.MAV_PARAM_TYPE_INT16))
+    assert c.wait("PARAM_VALUE", lambda m: m.param_id == "SR0_EXTRA1").param_value == 10
+    c.log.clear()
+    c.step(0.1, 10)
+    assert 9 <= len(c.of_type("ATTITUDE")) <= 11 and 3 <= len(c.of_type("GLOBAL_POSITION_INT")) <= 5

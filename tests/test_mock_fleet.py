@@ -1,7 +1,6 @@
 """Fleet API: virtual clock, memory links, distinct homes and frames, kill/restart, noise, wind, config."""
 
 import json
-import math
 import time
 
 import pymap3d
@@ -39,6 +38,13 @@ def test_step_advances_clock_and_nothing_moves_without_it():
     assert first and link.read() == b""
     with pytest.raises(TypeError):
         Fleet(1, clock=WallClock()).step(0.1)
+    # a second, independent client of the same vehicle gets the same frames, and its own replies route back
+    gcs = fleet.memory_link(0, name="gcs")
+    assert gcs is not link and gcs is fleet.memory_link(0, name="gcs")
+    fleet.step(1.0)
+    assert link.read() == gcs.read() != b""
+    with pytest.raises(IndexError):
+        fleet.memory_link(1)
 
 
 def test_three_vehicles_distinct_sysids_homes_and_local_frames():
@@ -170,17 +176,94 @@ def test_config_validation_and_files(tmp_path):
 
 def test_virtual_clock_is_fast():
     """3 vehicles streaming GLOBAL_POSITION_INT at 20 Hz (what the bridge asks for), stepped at 20 Hz,
-    every frame encoded by the vehicles and decoded by the clients: >= 500x real time."""
+    every frame encoded by the vehicles and decoded by the clients: >= 500x real time.
+
+    The 2-core machine is shared (another engineer's work runs on the sibling hyperthread), so raw speed
+    swings by 2x from minute to minute.  Each round therefore also times pymavlink itself (encode + parse
+    of GLOBAL_POSITION_INT) and scales the result to the reference speed measured on this machine when
+    idle (4.6 us + 7.9 us): a slower mock still fails, a busy machine does not.  Raw figures: bench/mock.py.
+    """
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
     fleet, clock = make_fleet(3, "ardupilot", telemetry_rates_hz={"GLOBAL_POSITION_INT": 20}, physics_dt_s=0.05)
     clients = [MemClient(fleet, i) for i in range(3)]
-    best = 0.0
+    enc = mavlink.MAVLink(None, 1, 1)
+    dec = mavlink.MAVLink(None, 255, 190)
+    reference_s = 4.6e-6 + 7.9e-6
+    best_raw = 0.0
+    best_ref_s = float("inf")
     n_msgs = 0
-    for _ in range(3):  # best of three: the machine is shared
-        t0 = time.perf_counter()
-        for _ in range(400):  # 20 s simulated
+    for _ in range(15):
+        t0 = time.process_time()
+        for _ in range(100):  # 5 s simulated
             fleet.step(0.05)
             for c in clients:
                 n_msgs += len(c.mav.parse_buffer(c.link.read()) or [])
-        best = max(best, 20.0 / (time.perf_counter() - t0))
-    assert n_msgs >= 3 * 3 * 20 * 20 * 0.99
-    assert best >= 500, best
+        raw = 5.0 / max(time.process_time() - t0, 1e-9)
+        t1 = time.process_time()
+        for k in range(300):
+            dec.parse_buffer(enc.global_position_int_encode(k, 1, 2, 3, 4, 5, 6, 7, 8).pack(enc))
+        best_ref_s = min(best_ref_s, (time.process_time() - t1) / 300)
+        best_raw = max(best_raw, raw)
+    assert n_msgs >= 15 * 3 * 20 * 5 * 0.99
+    # least-disturbed workload run, scaled by the least-disturbed reference run
+    normalized = best_raw * best_ref_s / reference_s
+    assert normalized >= 500, (normalized, best_raw, best_ref_s)
+
+
+def test_same_global_target_gives_different_local_positions():
+    """The multi-vehicle trap: one lat/lon target, two vehicles, two different LOCAL_POSITION_NED values."""
+    from mockutil import ap_set_mode
+    fleet, clock = make_fleet(2, "ardupilot")
+    cs = [MemClient(fleet, i) for i in range(2)]
+    cs[0].step(0.1, 25)
+    for c in cs:
+        ap_set_mode(c, "GUIDED")
+        c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        c.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5)
+    cs[0].step(0.1, 120)
+    lat, lon, _ = fleet.vehicles[0].home.to_geodetic(20.0, 20.0, 0.0)
+    for c in cs:
+        c.send(c.mav.set_position_target_global_int_encode(0, c.target, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0x0DF8,
+                                                           int(round(lat * 1e7)), int(round(lon * 1e7)), 5.0,
+                                                           0, 0, 0, 0, 0, 0, 0, 0))
+        c.send(c.mav.request_data_stream_encode(c.target, 1, M.MAV_DATA_STREAM_POSITION, 5, 1))
+    cs[0].step(0.1, 300)
+    for c in cs:
+        c.pump()
+    g = [c.of_type("GLOBAL_POSITION_INT")[-1] for c in cs]
+    loc = [c.of_type("LOCAL_POSITION_NED")[-1] for c in cs]
+    assert abs(g[0].lat - g[1].lat) <= 3 and abs(g[0].lon - g[1].lon) <= 3  # same place (within ~30 cm)
+    assert loc[0].x == pytest.approx(20.0, abs=0.3) and loc[0].y == pytest.approx(20.0, abs=0.3)
+    assert loc[1].x == pytest.approx(20.0, abs=0.3) and loc[1].y == pytest.approx(15.0, abs=0.3)  # home 5 m east
+
+
+def test_feed_arbitrary_bytes_never_raises():
+    from hypothesis import given, settings, strategies as st
+
+    fleet, c = ready_vehicle("ardupilot")
+    v = fleet.vehicles[0]
+    good = c.mav.heartbeat_encode(6, 8, 0, 0, 0).pack(c.mav)
+
+    @settings(max_examples=300, deadline=None, derandomize=True)
+    @given(st.lists(st.one_of(st.binary(max_size=300), st.just(good),
+                              st.builds(lambda b, i, x: b[:i] + bytes([x]) + b[i + 1:], st.just(good),
+                                        st.integers(0, len(good) - 1), st.integers(0, 255))), max_size=8))
+    def run(chunks):
+        for chunk in chunks:
+            v.feed(chunk, "fuzz")
+        v.advance_to(v.t_s + 0.01)
+    run()
+    assert v.counters["handler_errors"] == 0 and v.counters["parse_errors"] == 0
+    assert v.counters["bad_data"] > 0 and v.alive
+
+
+def test_boot_delay_silences_a_booting_autopilot():
+    fleet, clock = make_fleet(1, "ardupilot", boot_delay_s=1.0)
+    c = MemClient(fleet)
+    c.command_long(M.MAV_CMD_REQUEST_MESSAGE, 148)
+    c.step(0.1, 9)
+    assert not c.log and fleet.vehicles[0].counters["rx_dropped_booting"] > 0
+    c.wait("HEARTBEAT", timeout_s=0.5)
+    assert c.log[0][0] == pytest.approx(1.0, abs=0.11)  # first heartbeat about 1 s after start, like SITL
+    c.command_long(M.MAV_CMD_REQUEST_MESSAGE, 148)
+    assert c.ack(M.MAV_CMD_REQUEST_MESSAGE) == M.MAV_RESULT_ACCEPTED

@@ -51,7 +51,11 @@ class _Lines:
 
 
 def test_mavproxy_connects_changes_mode_arms_and_takes_off(tmp_path):
-    fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=4.0), config=MockConfig(ekf_ready_delay_s=2.0))
+    """MAVProxy driven line by line through its stdin (a pipe, no terminal)."""
+    fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=4.0),
+                  # at 4x, DISARM_DELAY (10 s) would be 2.5 s of wall time between "ARMED" and "takeoff":
+                  # too tight for a loaded CI machine
+                  config=MockConfig(ekf_ready_delay_s=2.0, disarm_delay_s=60.0))
     srv = UdpFleetServer(fleet, base_port=0).start()
     proc = subprocess.Popen(
         [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{srv.udp_ports[0]}",
@@ -84,6 +88,10 @@ def test_mavproxy_connects_changes_mode_arms_and_takes_off(tmp_path):
         wait_for(lambda: v.message_rates_hz().get("GLOBAL_POSITION_INT", 0) == 5.0, 5, "streams requested")
         assert v.message_rates_hz()["ATTITUDE"] == 5.0
         assert v.counters["commands"] >= 3 and v.counters["handler_errors"] == 0
+        # mission download (MAVProxy's wp module): Copter's mission holds home as item 0
+        cmd("wp list")
+        out.wait("Saved 1 waypoints", 10)
+        assert v.counters["mission_downloads"] >= 1
         cmd("mode land")
         out.wait("DO_SET_MODE: ACCEPTED")
         wait_for(lambda: v.mode == "LAND", 5, "LAND")
@@ -97,9 +105,47 @@ def test_mavproxy_connects_changes_mode_arms_and_takes_off(tmp_path):
         srv.stop()
 
 
+def test_mavproxy_non_interactive_flies_from_command_line(tmp_path):
+    """``mavproxy.py --non-interactive`` with only ``--cmd``: MAVProxy's ``repeat`` re-issues the commands
+    until each succeeds (a repeated ``mode guided`` is a no-op, ``arm throttle`` when armed is ACCEPTED,
+    ``takeoff`` once airborne FAILED, all as on Copter)."""
+    fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=4.0),
+                  # at 4x, DISARM_DELAY (10 s) would be 2.5 s of wall time between "ARMED" and "takeoff":
+                  # too tight for a loaded CI machine
+                  config=MockConfig(ekf_ready_delay_s=2.0, disarm_delay_s=60.0))
+    srv = UdpFleetServer(fleet, base_port=0).start()
+    cmds = "repeat add 1 mode guided; repeat add 1 arm throttle; repeat add 1 takeoff 5"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{srv.udp_ports[0]}",
+         "--non-interactive", "--state-basedir", str(tmp_path), "--default-modules=mode,arm,param,misc,cmdlong",
+         f"--cmd={cmds}"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+        cwd=str(tmp_path))
+    out = _Lines(proc.stdout)
+    v = fleet.vehicles[0]
+    try:
+        out.wait("Detected vehicle 1:1", 20)
+        # MAVProxy prints ACKs and heartbeat-derived state ("ARMED") in no fixed order
+        out.wait("DO_SET_MODE: ACCEPTED", 15, anywhere=True)
+        out.wait("ARMED", 15, anywhere=True)
+        out.wait("NAV_TAKEOFF: ACCEPTED", 15, anywhere=True)
+        wait_for(lambda: v.pd <= -4.8, 15, "vehicle to climb to 5 m")
+        assert v.mode == "GUIDED" and v.armed and v.counters["handler_errors"] == 0
+        assert v.counters["commands"] >= 3
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+        srv.stop()
+
+
 def test_mavsdk_px4_arm_takeoff_offboard_velocity():
     from mavsdk import ComponentType, Configuration, Mavsdk
-    from mavsdk.plugins.action import Action, ActionError
+    from mavsdk.plugins.action import Action
+    from mavsdk.plugins.mission_raw import MissionRaw
     from mavsdk.plugins.offboard import Offboard, VelocityNedYaw
     from mavsdk.plugins.telemetry import FlightMode, Telemetry
 
@@ -117,6 +163,10 @@ def test_mavsdk_px4_arm_takeoff_offboard_velocity():
         wait_for(lambda: (h := tel.health()).is_global_position_ok and h.is_home_position_ok and h.is_armable,
                  10, "MAVSDK health ok")
         assert tel.flight_mode() == FlightMode.HOLD
+        # mission download on connect must not hang: PX4 answers an empty mission
+        t0 = time.monotonic()
+        assert MissionRaw(system).download_mission() == []
+        assert time.monotonic() - t0 < 5.0 and v.counters["mission_downloads"] >= 1
         act.arm()
         wait_for(lambda: tel.armed(), 5, "armed in telemetry")
         act.takeoff()

@@ -10,7 +10,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from mockutil import M, UdpPeer, free_port_block, free_udp_port, wait_for
+from mockutil import M, UdpPeer, free_port_block, wait_for
 
 from sitl_mock import Fleet, MockConfig, UdpFleetServer, VirtualClock, WallClock, signing_key_from_text
 
@@ -76,6 +76,20 @@ def test_every_peer_that_talked_gets_telemetry(server):
     finally:
         a.close()
         b.close()
+
+
+def test_peer_table_is_bounded(server):
+    fleet, srv = server(1)
+    peers = [UdpPeer(srv.udp_ports[0]) for _ in range(40)]
+    try:
+        for p in peers:
+            p.send(p.mav.heartbeat_encode(6, 8, 0, 0, 0))
+        wait_for(lambda: srv.counters["peers_evicted"] >= 8, 5, "8 evictions")
+        assert len(srv._peers[0]) == 32 and srv.counters["peers_evicted"] == 8
+        assert peers[-1].wait("HEARTBEAT").get_srcSystem() == 1  # the newest peers are served
+    finally:
+        for p in peers:
+            p.close()
 
 
 def test_tcp_and_out_push(server):
@@ -241,13 +255,15 @@ def test_cli_signing_key_from_env_rejects_unsigned():
             signed.close()
             plain.close()
     finally:
-        assert _stop(p) == 0
+        p.send_signal(signal.SIGINT)  # Ctrl-C is a clean shutdown too
+        assert p.wait(10) == 0
+        assert "Traceback" not in p.stderr.read()
 
 
 def test_pymavlink_script_flies_ardupilot_guided_velocity():
     """A plain pymavlink client (mavutil) over UDP: GUIDED, arm, takeoff, velocity set-points, stop."""
     base = free_port_block(1)
-    p = _cli("--base-port", str(base), "--speedup", "4")
+    p = _cli("--base-port", str(base), "--speedup", "3")  # GUID_TIMEOUT 3 s = 1 s of wall time
     try:
         _ready_lines(p, 1)
         mav = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base}", source_system=255)
@@ -274,7 +290,7 @@ def test_pymavlink_script_flies_ardupilot_guided_velocity():
             wait_for(lambda: (m := mav.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=1))
                      and m.relative_alt > 4800, 20, "takeoff to 5 m")
             start = mav.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=2)
-            t_end = time.monotonic() + 2.5  # 10 s simulated
+            t_end = time.monotonic() + 10.0 / 3.0  # 10 s simulated
             while time.monotonic() < t_end:
                 mav.mav.set_position_target_local_ned_send(0, 1, 1, M.MAV_FRAME_LOCAL_NED, 0x0DC7,
                                                            0, 0, 0, 3.0, 0, 0, 0, 0, 0, 0, 0)
