@@ -30,6 +30,7 @@ velocity errors at t = 0), ``formation`` (the paper's law), ``stop``
 from __future__ import annotations
 
 import csv
+import gc
 import json
 import math
 import time
@@ -41,7 +42,7 @@ import numpy as np
 
 from .clock import Clock
 from .config import BridgeConfig, Scenario
-from .control import control_accel
+from .control import FormationLaw
 from .vehicle import NotReady, Vehicle, VehicleError
 
 __all__ = [
@@ -239,7 +240,7 @@ class Bridge:
         self.offsets = np.array([f.offset_m for f in fs], float)  # (n, 2): leader minus follower
         self.vbar = np.array(scenario.formation.leader_velocity_m_s, float)
         self.nb = scenario.formation.neighbour_indices()
-        self.gains = [(f.gains_x, f.gains_y) for f in fs]
+        self.law = FormationLaw.build([(f.gains_x, f.gains_y) for f in fs], self.offsets, self.nb)
         ic = {c.follower_id: c for c in scenario.simulation.initial_conditions}
         self.delta0 = np.array([ic[f.id].spacing_error_m if f.id in ic else (0.0, 0.0) for f in fs], float)
         self.z0 = np.array([ic[f.id].velocity_error_m_s if f.id in ic else (0.0, 0.0) for f in fs], float)
@@ -250,6 +251,7 @@ class Bridge:
         self.t_engage_s = math.nan
         self.tick_latency_s: list[float] = []
         self._descended: set[int] = set()
+        self._pairs = np.triu_indices(n + 1, 1)  # every pair of vehicles, for the separation guard
         self._slot_err = [math.inf] * len(self.offsets)
         for v in self.vehicles:
             v.idle_hook = self._keepalive_all
@@ -356,6 +358,21 @@ class Bridge:
     def _event(self, text: str) -> None:
         self.summary.events.append((round(self.clock.now(), 3), text))
 
+    def _views(self, now: float, fvel: np.ndarray, delays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What each follower knows of the leader's and its neighbours' velocities, and how old it is."""
+        n = self.n
+        v1v = np.empty((n, 2))
+        vjv = np.zeros((n, n, 2))
+        for i in range(n):
+            view = self.links.view(i + 1, 0, now)
+            v1v[i] = self.vbar if view is None else view[0]
+            delays[i, 0] = math.nan if view is None else view[1]
+            for j in self.nb[i]:
+                view = self.links.view(i + 1, j + 1, now)
+                vjv[i, j] = fvel[i] if view is None else view[0]
+                delays[i, 1] = math.nan if view is None else view[1]
+        return v1v, vjv
+
     def _pos(self, v: Vehicle) -> np.ndarray:
         """Horizontal position extrapolated to now with the reported velocity.
 
@@ -450,6 +467,11 @@ class Bridge:
         """Run-up, then the formation for ``duration_s`` (default: the scenario's); always ends safe."""
         duration_s = self.sc.simulation.duration_s if duration_s is None else duration_s
         self._open_csv()
+        # Fewer, cheaper garbage collections on the control path: what exists now is long-lived
+        # (freeze), and the loop itself makes little cyclic garbage (higher gen-0 threshold).
+        gc_thresholds = gc.get_threshold()
+        gc.freeze()
+        gc.set_threshold(50_000, gc_thresholds[1], gc_thresholds[2])
         try:
             self._loop(duration_s)
         except (FormationAborted, VehicleError) as exc:
@@ -458,6 +480,8 @@ class Bridge:
         else:
             self.hold_all("interrupted" if self.summary.outcome == "interrupted" else "run complete")
         finally:
+            gc.set_threshold(*gc_thresholds)
+            gc.unfreeze()
             self.summary.counters = {v.name: dict(v.counters) for v in self.vehicles}
             self.summary.links = self.links.stats()
             self._close_records()
@@ -515,7 +539,7 @@ class Bridge:
             # ---- separation (3-D) and geofence guards
             p3 = np.array([v.state.pos_ned_m for v in self.vehicles], float)
             diff = p3[:, None, :] - p3[None, :, :]
-            iu = np.triu_indices(n + 1, 1)
+            iu = self._pairs
             dist = np.sqrt((diff ** 2).sum(-1))[iu]
             k_min = int(np.argmin(dist))
             dmin = float(dist[k_min])
@@ -549,50 +573,42 @@ class Bridge:
             cmds = np.zeros((n, 2))
             us = np.zeros((n, 2))
             delays = np.full((n, 2), np.nan)
-            for i in range(n):
-                me = i + 1
-                v_i = vel[me]
-                d1 = pos[0] - pos[me] - self.offsets[i]
-                e_spacing[i] = d1
-                e_vel[i] = v_i - self.vbar
-                if phase != "formation":
+            fpos, fvel = pos[1:], vel[1:]
+            e_spacing[:] = pos[0] - fpos - self.offsets
+            e_vel[:] = fvel - self.vbar
+            if phase == "formation":
+                # what each follower knows of the leader and of its neighbours, through the links
+                if isinstance(self.links, PassThroughLinks):  # fast path: everyone sees the current states
+                    v1v = np.broadcast_to(vel[0], (n, 2))
+                    vjv = np.broadcast_to(fvel[None, :, :], (n, n, 2))
+                    delays[:] = 0.0
+                else:
+                    v1v, vjv = self._views(now, fvel, delays)
+                us = self.law.accel(pos[0], fpos, fvel, v1v, vjv)
+                T = cfg.velocity_time_constant_s
+                if T > 0:
+                    step = T * us
+                    norm = np.hypot(step[:, 0], step[:, 1])[:, None]
+                    lim = T * cfg.accel_max_m_s2
+                    step = np.where(norm > lim, step * (lim / np.maximum(norm, 1e-12)), step)
+                    cmds = fvel + step
+                else:
+                    cmds = fvel + us * period
+                for i in range(n):
+                    self._send(self.vehicles[i + 1], cmds[i])
+            else:
+                for i in range(n):
+                    me = i + 1
                     # moving slot: initial spacing error delta0 and velocity error z0 at t_engage
                     tz = min(3.0, cfg.runup_s)
                     t_rel = -math.inf if phase == "assemble" else now - self.t_engage_s
                     shift = self.z0[i] * max(t_rel, -tz)
                     slot = pos[0] - self.offsets[i] - self.delta0[i] + shift
                     v_slot = vel[0] + (self.z0[i] if t_rel > -tz else 0.0)
-                    cmd = v_slot + cfg.runup_gain_1_s * (slot - pos[me])
-                    cmds[i] = cmd
+                    cmds[i] = v_slot + cfg.runup_gain_1_s * (slot - pos[me])
                     slot_err = float(np.hypot(*(slot - pos[me])))
                     self._slot_err[i] = slot_err
                     self._send(self.vehicles[me], cmds[i], self._runup_altitude_m(i, slot_err))
-                    continue
-                else:
-                    leader_view = self.links.view(me, 0, now)
-                    v1 = leader_view[0] if leader_view is not None else self.vbar
-                    delays[i, 0] = leader_view[1] if leader_view is not None else math.nan
-                    dji, vj = [], []
-                    for j in self.nb[i]:
-                        dji.append(pos[j + 1] - pos[me] - (self.offsets[i] - self.offsets[j]))
-                        view = self.links.view(me, j + 1, now)
-                        vj.append(view[0] if view is not None else v_i)
-                        delays[i, 1] = view[1] if view is not None else math.nan
-                    u = np.array([
-                        control_accel(self.gains[i][ax], d1[ax], [d[ax] for d in dji], v1[ax],
-                                      [w[ax] for w in vj], v_i[ax])
-                        for ax in (0, 1)
-                    ])
-                    us[i] = u
-                    T = cfg.velocity_time_constant_s
-                    step = T * u
-                    lim = T * cfg.accel_max_m_s2
-                    norm = float(np.hypot(*step))
-                    if norm > lim > 0:
-                        step *= lim / norm
-                    cmd = v_i + step if T > 0 else v_i + u * period
-                cmds[i] = cmd
-                self._send(self.vehicles[me], cmd)
             self.tick_latency_s.append(time.perf_counter() - t_read)
             self.summary.ticks += 1
             if phase == "formation":

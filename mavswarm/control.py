@@ -38,6 +38,7 @@ __all__ = [
     "error_matrices",
     "printed_error_matrices",
     "control_accel",
+    "FormationLaw",
     "simulate_error_dynamics",
     "simulate_formation",
     "FormationTrajectory",
@@ -170,6 +171,71 @@ def control_accel(
             np.asarray(v_j, dtype=float) - v_i
         )
     return u
+
+
+@dataclass(frozen=True)
+class FormationLaw:
+    """The paper's law for all followers and both axes at once (what the bridge evaluates each tick).
+
+    Parameters
+    ----------
+    gains_xy : sequence of (FollowerGains, FollowerGains)
+        Per follower, gains on x and y.
+    offsets_m : ndarray (n, 2)
+        Target leader-minus-follower spacings.
+    neighbours : sequence of sequences of int
+        Per follower, the follower indices it listens to.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    a_hat: np.ndarray
+    b_hat: np.ndarray
+    adjacency: np.ndarray  # (n, n): 1 where follower i listens to follower j
+    offsets_m: np.ndarray
+
+    @classmethod
+    def build(cls, gains_xy, offsets_m, neighbours) -> "FormationLaw":
+        """Arrays from per-follower gains."""
+        n = len(gains_xy)
+        nb = _neighbours(n, neighbours)
+        adj = np.zeros((n, n))
+        for i, row in enumerate(nb):
+            adj[i, row] = 1.0
+        arr = lambda name: np.array([[getattr(g[ax], name) for ax in (0, 1)] for g in gains_xy], float)  # noqa: E731
+        return cls(arr("a"), arr("b"), arr("a_hat"), arr("b_hat"), adj, np.asarray(offsets_m, float).reshape(n, 2))
+
+    def accel(
+        self,
+        leader_pos_m: np.ndarray,
+        pos_m: np.ndarray,
+        vel_m_s: np.ndarray,
+        leader_vel_view_m_s: np.ndarray,
+        neighbour_vel_view_m_s: np.ndarray,
+    ) -> np.ndarray:
+        """u for every follower on both axes, shape (n, 2).
+
+        Parameters
+        ----------
+        leader_pos_m : (2,)
+            The leader's position (sensed, undelayed).
+        pos_m, vel_m_s : (n, 2)
+            The followers' positions and own velocities.
+        leader_vel_view_m_s : (n, 2)
+            :math:`v_1(t - \\tau_{1,i})` as each follower received it.
+        neighbour_vel_view_m_s : (n, n, 2)
+            ``[i, j]``: :math:`v_j(t - \\tau_{j,i})` as follower i received it
+            (ignored where follower i does not listen to j).
+        """
+        adj = self.adjacency
+        deg = adj.sum(axis=1)[:, None]
+        d1 = leader_pos_m[None, :] - pos_m - self.offsets_m
+        # delta_j,i = x_j - x_i - (xbar_1,i - xbar_1,j) = (x_j + xbar_1,j) - (x_i + xbar_1,i)
+        q = pos_m + self.offsets_m
+        sum_dji = adj @ q - deg * q
+        sum_dv = (adj[:, :, None] * neighbour_vel_view_m_s).sum(axis=1) - deg * vel_m_s
+        return (self.a * d1 + self.b * (leader_vel_view_m_s - vel_m_s)
+                + self.a_hat * sum_dji + self.b_hat * sum_dv)
 
 
 # --------------------------------------------------------------------------- #

@@ -152,3 +152,27 @@ def test_paper_initial_conditions_keep_the_uavs_apart(paper):
     dmin = min(np.hypot(*(p[:, a] - p[:, b]).T).min() for a, b in ((0, 1), (0, 2), (1, 2)))
     assert dmin > paper.formation.follower_spacing_m() - 1e-3
     assert np.abs(ex[:2]).max() > 1.0 and np.abs(ey[2:]).max() > 0.5  # genuinely off target
+
+
+def test_vectorised_law_equals_the_scalar_law(rng):
+    """FormationLaw (what the bridge evaluates) against control_accel, 4 followers, sparse neighbours."""
+    from mavswarm.control import FormationLaw
+
+    n = 4
+    nb = [[1], [0, 2], [1, 3], [2]]
+    gains = [(FollowerGains(*rng.uniform(0.2, 3, 4)), FollowerGains(*rng.uniform(0.2, 3, 4))) for _ in range(n)]
+    offs = rng.normal(scale=4, size=(n, 2))
+    law = FormationLaw.build(gains, offs, nb)
+    for _ in range(10):
+        p1 = rng.normal(size=2)
+        pos = rng.normal(scale=5, size=(n, 2))
+        vel = rng.normal(size=(n, 2))
+        v1v = rng.normal(size=(n, 2))
+        vjv = rng.normal(size=(n, n, 2))
+        u = law.accel(p1, pos, vel, v1v, vjv)
+        for i in range(n):
+            for ax in (0, 1):
+                d1 = p1[ax] - pos[i, ax] - offs[i, ax]
+                dji = [pos[j, ax] - pos[i, ax] - (offs[i, ax] - offs[j, ax]) for j in nb[i]]
+                ref = control_accel(gains[i][ax], d1, dji, v1v[i, ax], [vjv[i, j, ax] for j in nb[i]], vel[i, ax])
+                assert u[i, ax] == pytest.approx(float(ref), abs=1e-12)
