@@ -407,7 +407,7 @@ def test_duration_and_text_summary(tmp_path):
 @pytest.mark.interop
 def test_mavproxy_session_through_the_proxy(session, tmp_path):
     """MAVProxy as the GCS: it sees the vehicle and its arm command gets acknowledged, 50 ms each way."""
-    pytest.importorskip("MAVProxy")
+    import MAVProxy  # noqa: F401 - installed by the test extra; a missing client is a failure, not a skip
     px, gcs, veh = session("shim:\n  mode: constant\n  constant_delay_s: 0.05\n")
     gcs.close()  # MAVProxy replaces the pymavlink GCS
     state = tmp_path / "mavproxy"
