@@ -183,6 +183,7 @@ class RunSummary:
         }
 
 
+MAX_EXTRAPOLATION_S = 0.25
 STAGGER_M = 3.0
 JOIN_RADIUS_M = 1.0
 ASSEMBLE_TIMEOUT_S = 120.0
@@ -373,15 +374,10 @@ class Bridge:
                 delays[i, 1] = math.nan if view is None else view[1]
         return v1v, vjv
 
-    def _pos(self, v: Vehicle) -> np.ndarray:
-        """Horizontal position extrapolated to now with the reported velocity.
-
-        Telemetry from different vehicles arrives at different instants; at
-        7 m/s a 25 ms difference is 0.18 m of apparent spacing error. The
-        extrapolation is bounded to 0.25 s (older data is a lost link anyway).
-        """
-        age = min(max(v.seconds_since_position(), 0.0), 0.25)
-        return np.array(v.state.pos_ned_m[:2], float) + age * np.array(v.state.vel_ned_m_s[:2], float)
+    # Positions are extrapolated to the tick time with the reported velocity: telemetry from
+    # different vehicles arrives at different instants, and at 7 m/s a 25 ms difference is
+    # 0.18 m of apparent spacing error. Bounded by MAX_EXTRAPOLATION_S (older data is a
+    # lost link anyway).
 
     def _runup_altitude_m(self, i: int, slot_error_m: float) -> float:
         """Follower ``i`` (0-based) joins at a staggered altitude and descends at its slot.
@@ -401,21 +397,20 @@ class Bridge:
             return alt
         return alt + STAGGER_M * (i + 1)
 
-    def _assembled(self, pos: np.ndarray) -> bool:
+    def _assembled(self) -> bool:
         """Every follower descended and within ``JOIN_RADIUS_M`` of its slot, at the formation altitude."""
         alt = self.sc.formation.altitude_m
         return len(self._descended) == self.n and all(
             self._slot_err[i] < JOIN_RADIUS_M and abs(self.vehicles[i + 1].state.relative_alt_m - alt) < 0.5
             for i in range(self.n))
 
-    def _vel(self, v: Vehicle) -> np.ndarray:
-        return np.array(v.state.vel_ned_m_s[:2], float)
-
     def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None) -> None:
-        sp = float(np.hypot(*vel_xy))
+        vn, ve = float(vel_xy[0]), float(vel_xy[1])
+        sp = math.hypot(vn, ve)
         if sp > self.cfg.speed_max_m_s:
-            vel_xy = vel_xy * (self.cfg.speed_max_m_s / sp)
-        v.send_velocity_ned(float(vel_xy[0]), float(vel_xy[1]), self._vd(v, altitude_m))
+            k = self.cfg.speed_max_m_s / sp
+            vn, ve = vn * k, ve * k
+        v.send_velocity_ned(vn, ve, self._vd(v, altitude_m))
 
     def hold_all(self, reason: str) -> None:
         """Command every reachable vehicle to stop and hold (zero velocity, then BRAKE/LOITER)."""
@@ -534,10 +529,14 @@ class Bridge:
                 next_tick += period
                 self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
                 continue
-            pos = np.array([self._pos(v) for v in self.vehicles])  # (n+1, 2)
-            vel = np.array([self._vel(v) for v in self.vehicles])
+            # states, each position extrapolated to now with its velocity (see _extrapolation)
+            states = [v.state for v in self.vehicles]
+            p3 = np.array([st.pos_ned_m for st in states], float)  # (n+1, 3)
+            v3 = np.array([st.vel_ned_m_s for st in states], float)
+            age = np.clip(now - np.array([st.t_rx_s for st in states], float), 0.0, MAX_EXTRAPOLATION_S)
+            vel = v3[:, :2]
+            pos = p3[:, :2] + age[:, None] * vel  # (n+1, 2)
             # ---- separation (3-D) and geofence guards
-            p3 = np.array([v.state.pos_ned_m for v in self.vehicles], float)
             diff = p3[:, None, :] - p3[None, :, :]
             iu = self._pairs
             dist = np.sqrt((diff ** 2).sum(-1))[iu]
@@ -555,7 +554,7 @@ class Bridge:
             self.links.publish(now, vel, pos)
             if math.isinf(self.t_engage_s):
                 phase = "assemble"
-                if self._assembled(pos):
+                if self._assembled():
                     self.t_engage_s = now + cfg.runup_s
                     t_end = self.t_engage_s + duration_s
                     self._event(f"assembled at hover; running up for {cfg.runup_s:g} s")
