@@ -60,6 +60,13 @@ def run(count: int, seconds: float) -> dict:
     from mavswarm.vehicle import Vehicle, open_transport
 
     mock = start_mock(count, "ardupilot", 1.0)
+    pinned = False
+    if hasattr(os, "sched_setaffinity") and (os.cpu_count() or 1) >= 2:
+        # the bridge on one core, the mock vehicles on the other: measure the bridge, not the
+        # scheduler handing our core to the mock each time a set-point wakes it
+        os.sched_setaffinity(mock.proc.pid, {1})
+        os.sched_setaffinity(0, {0})
+        pinned = True
     try:
         sc = load_scenario_text(yaml.safe_dump(scenario(count, mock.connections)), f"bench-{count}")
         clock = WallClock()
@@ -81,10 +88,13 @@ def run(count: int, seconds: float) -> dict:
             "tick_latency_ms_max": float(lat.max()),
             "bridge_cpu_share": cpu / wall,
             "outcome": summary.outcome,
+            "cores_pinned": pinned,
             "target_p99_ms": 2.0 if count <= 3 else 5.0,
         }
     finally:
         mock.stop()
+        if pinned:
+            os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
 
 
 def main() -> None:
