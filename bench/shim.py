@@ -140,6 +140,12 @@ def fidelity(n_packets: int, rate_hz: float = 50.0, n_links: int = 3, max_delay_
         listen = _free_port()
         proxy = _start_proxy(model, listen, rx.getsockname()[1], "--log-csv", str(log),
                              *(["--realtime"] if realtime else []))
+        pinned = False
+        if hasattr(os, "sched_setaffinity") and (os.cpu_count() or 1) >= 2:
+            # the proxy on one core, the measuring side on the other (as netem would run in the kernel)
+            os.sched_setaffinity(proxy.pid, {1})
+            os.sched_setaffinity(0, {0})
+            pinned = True
         old_policy = None
         if realtime:  # the measuring side too, so the bench does not add its own scheduling noise
             try:
@@ -152,6 +158,8 @@ def fidelity(n_packets: int, rate_hz: float = 50.0, n_links: int = 3, max_delay_
         finally:
             if old_policy is not None:
                 os.sched_setscheduler(0, *old_policy)
+            if pinned:
+                os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
             summary = _stop_proxy(proxy)
         req = {}
         with open(log) as fh:
@@ -177,7 +185,7 @@ def fidelity(n_packets: int, rate_hz: float = 50.0, n_links: int = 3, max_delay_
         rx.close()
     absd = np.abs(errs)
     return {
-        "proxy_realtime": realtime, "links": n_links, "rate_hz_per_link": rate_hz, "packets_sent": len(tx), "packets_received": len(rx_t),
+        "proxy_realtime": realtime, "cores_pinned": pinned, "links": n_links, "rate_hz_per_link": rate_hz, "packets_sent": len(tx), "packets_received": len(rx_t),
         "matched": int(errs.size), "mode": f"uniform (0, {max_delay_s * 1e3:g} ms)",
         "abs_applied_minus_requested": _pct(absd),
         "applied_minus_requested_min_ms": float(errs.min() * 1e3),
