@@ -50,6 +50,7 @@ __all__ = [
     "PassThroughLinks",
     "DelayedLinks",
     "make_links",
+    "link_lines",
     "RunSummary",
     "Bridge",
     "FormationAborted",
@@ -144,6 +145,22 @@ def make_links(scenario: Scenario, clock: Clock | None = None) -> NeighbourLinks
     index = {vid: k for k, vid in enumerate(ids)}
     lines = formation_delay_lines(scenario.shim, scenario, clock)
     return DelayedLinks({(index[s], index[d]): line for (s, d), line in lines.items()}, ids)
+
+
+def link_lines(links: dict) -> list[str]:
+    """One line per delayed link of a run summary: delays, observed reliability, Lemma 1 beside it."""
+    out = []
+    for name, s in links.items():
+        if isinstance(s, dict) and s.get("count"):
+            lem = s.get("lemma1") or {}
+            line = (f"  link {name}: {s['count']} states, mean delay {s['mean_delay_s'] * 1e3:.2f} ms, within "
+                    f"{s['tau_max_s'] * 1e3:.1f} ms: {s['observed_reliability']:.4f} ± "
+                    f"{s['observed_reliability_stderr']:.4f}")
+            if lem:
+                line += (f" (Lemma 1 at {lem['distance_m']:.2f} m: approx {lem['approx']:.4f}, "
+                         f"exact {lem['exact']:.4f})")
+            out.append(line)
+    return out
 
 
 @dataclass

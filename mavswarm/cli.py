@@ -109,7 +109,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from .bridge import Bridge, FormationAborted, make_links
+    from .bridge import Bridge, FormationAborted, link_lines, make_links
     from .clock import WallClock
     from .vehicle import TlogWriter, Vehicle, VehicleError, load_signing_key, open_transport
 
@@ -163,6 +163,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         d = summary.to_dict()
         print(f"mavswarm fly: {summary.outcome}; settling {d['settling_time_s']} s, worst spacing error "
               f"{d['worst_spacing_error_m']} m, min separation {d['min_separation_m']} m", flush=True)
+        for line in link_lines(d["links"]):
+            print(line, flush=True)
         if stop["signal"]:
             return 128 + stop["signal"]
         return EXIT_OK if summary.converged else EXIT_FAILED

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bridge import Bridge, make_links
+from .bridge import Bridge, link_lines, make_links
 from .clock import WallClock
 from .config import BridgeConfig, Endpoint, VehiclesConfig, load_scenario
 from .vehicle import TlogWriter, Vehicle, VehicleError, open_transport
@@ -167,13 +167,8 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"mavswarm demo: {summary.outcome}; settling {_n(d['settling_time_s'])} s, worst spacing error "
               f"{_n(d['worst_spacing_error_m'])} m, final {_n(d['final_spacing_error_m'])} m / "
               f"{_n(d['final_velocity_error_m_s'])} m/s, min separation {_n(d['min_separation_m'])} m")
-        for name, s in d["links"].items():
-            if isinstance(s, dict) and s.get("count"):
-                lem = s.get("lemma1") or {}
-                print(f"  link {name}: {s['count']} states, mean delay {s['mean_delay_s'] * 1e3:.2f} ms, within "
-                      f"{s['tau_max_s'] * 1e3:.1f} ms: {s['observed_reliability']:.4f} ± "
-                      f"{s['observed_reliability_stderr']:.4f} (Lemma 1 at {lem.get('distance_m', 0):.2f} m: "
-                      f"approx {lem.get('approx', float('nan')):.4f}, exact {lem.get('exact', float('nan')):.4f})")
+        for line in link_lines(d["links"]):
+            print(line)
         if not args.no_figures and ticks["t"]:
             _figures(sc, ticks, out)
         print(f"mavswarm demo: logs in {out}")
