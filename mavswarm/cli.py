@@ -127,7 +127,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     log_dir = Path(args.log_dir) / time.strftime("fly-%Y%m%d-%H%M%S")
     log_dir.mkdir(parents=True, exist_ok=True)
     clock = WallClock(args.speedup)
-    tlog = TlogWriter(str(log_dir / "flight.tlog"), epoch_s=time.time())
+    tlog = TlogWriter(str(log_dir / "flight.tlog"), epoch_s=time.time() - clock.now())  # Unix time in the log
     stop = {"signal": 0}
 
     def on_signal(signum, _frame):

@@ -161,6 +161,7 @@ def test_udp_closed_loop_with_the_cli(personality, tmp_path):
     mock = start_mock(3, personality, speedup)
     try:
         cfg = write_udp_config(tmp_path, mock.connections, personality)
+        t_start = time.time()
         r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(cfg), "--speedup", str(speedup),
                             "--duration", "30", "--log-dir", str(tmp_path / "runs")],
                            capture_output=True, text=True, timeout=120)
@@ -172,6 +173,10 @@ def test_udp_closed_loop_with_the_cli(personality, tmp_path):
         assert rel < 0.10, rel
         assert_converged_within_30_s(E)
         assert json.loads((run / "summary.json").read_text())["converged"] is True
+        # the tlog carries Unix time stamps (what mavlogdump shows), starting when the run started
+        m = mavutil.mavlink_connection(str(run / "flight.tlog"))
+        first = m.recv_match()
+        assert first is not None and abs(first._timestamp - t_start) < 30, (first._timestamp, t_start)
     finally:
         mock.stop()
 
