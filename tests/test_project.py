@@ -33,7 +33,8 @@ def test_readme_quick_start_installs_and_runs_the_main_job():
 
 
 PURE_MODULES = ["mavswarm.control", "mavswarm.stability", "mavswarm.reliability", "mavswarm.config",
-                "mavswarm.analysis"]
+                "mavswarm.analysis", "mavswarm.clock", "mavswarm.vehicle", "mavswarm.bridge", "mavswarm.plan",
+                "mavswarm.demo", "mavswarm.figures"]
 
 
 @pytest.mark.parametrize("modname", PURE_MODULES)
@@ -58,3 +59,11 @@ def test_sitl_mock_never_imports_mavswarm():
     for py in (REPO / "sitl_mock").rglob("*.py"):
         src = py.read_text()
         assert not re.search(r"^\s*(from|import)\s+mavswarm", src, re.M), py
+
+
+def test_no_sleeping_in_the_logic():
+    """ARCHITECTURE.md: time is injected; only the clock module may really sleep."""
+    for py in (REPO / "mavswarm").glob("*.py"):
+        if py.name == "clock.py":
+            continue
+        assert "time.sleep(" not in py.read_text(), f"{py.name} sleeps: wait through the injected clock"
