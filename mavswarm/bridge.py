@@ -525,6 +525,10 @@ class Bridge:
                 return
             self._poll_all()
             t_read = time.perf_counter()  # instrumentation only: processing latency in wall time
+            # ---- reboot guard: a vehicle that restarted is on the ground, disarmed, in its boot mode
+            rebooted = [v.name for v in self.vehicles if v.reboots]
+            if rebooted:
+                raise FormationAborted(f"{', '.join(rebooted)} rebooted mid-flight (time_boot_ms went back)")
             # ---- lost-link guard
             stale = [i for i, v in enumerate(self.vehicles) if v.seconds_since_position() > cfg.lost_link_timeout_s]
             for i in list(lost_since):

@@ -377,6 +377,7 @@ class Vehicle:
         self.extended_landed_state = 0
         #: Called on every iteration of a wait (e.g. to keep other vehicles' set-points streaming).
         self.idle_hook: Callable[[], None] | None = None
+        self.reboots = 0  # autopilot reboots seen (time_boot_ms went back)
         self.last_setpoint: tuple[float, float, float] | None = None
         self.last_setpoint_s = -math.inf
 
@@ -452,6 +453,10 @@ class Vehicle:
         t = m.get_type()
         if t == "GLOBAL_POSITION_INT":
             s = self.state
+            if s.have_position and m.time_boot_ms + 2000 < s.time_boot_ms:
+                # the autopilot's clock went back: it rebooted (same system id, new boot)
+                self.reboots += 1
+                self.counters["reboots"] = self.reboots
             s.t_rx_s = now
             s.time_boot_ms = m.time_boot_ms
             s.lat_deg = m.lat * 1e-7

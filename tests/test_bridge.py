@@ -249,3 +249,28 @@ def test_leader_legs_are_followed(tmp_path):
     ref = ft.spacing_error_m[idx]
     rel = np.sqrt(((E[..., :2] - ref) ** 2).sum(axis=(1, 2)).mean()) / np.linalg.norm(E[0, :, :2])
     assert rel < 0.10, rel
+
+
+def test_a_follower_that_reboots_mid_flight_aborts_the_run(tmp_path):
+    """A restarted autopilot (new boot, same sysid) cannot rejoin a formation in flight: the others hold."""
+    sc = mock_scenario(lost_link_timeout_s=1.0, lost_link_abort_s=10.0)
+    fleet, clock, bridge, _ = in_memory("px4", sc, tmp_path)  # PX4 streams after boot without being asked
+    bridge.setup()
+    done = {"x": False}
+
+    def reboot_at(dt):
+        if not done["x"] and clock.now() > bridge.t_engage_s + 5.0:
+            fleet.restart(1)
+            done["x"] = True
+    clock.on_advance(reboot_at)
+    summary = bridge.run(30.0)
+    assert summary.outcome.startswith("aborted: follower2 rebooted mid-flight"), summary.outcome
+    t_reboot = bridge.t_engage_s + 5.0
+    t_abort = next(t for t, e in summary.events if e.startswith("hold: follower2 rebooted"))
+    # silent while it boots (the lost-link guard holds the others after 1 s), recognised as a reboot
+    # by its first new position, long before the 10 s lost-link abort
+    assert 0.0 < t_abort - t_reboot < 3.0
+    t_lost = next(t for t, e in summary.events if e == "follower2: no telemetry for 1 s")
+    assert t_reboot < t_lost < t_abort
+    assert bridge.vehicles[0].mode == "AUTO.LOITER" and bridge.vehicles[2].mode == "AUTO.LOITER"
+    assert summary.counters["follower2"]["reboots"] == 1
