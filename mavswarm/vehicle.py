@@ -416,9 +416,10 @@ class Vehicle:
         a false start byte (0xFD/0xFE inside garbage or a damaged frame) can
         then swallow up to 280 bytes of good frames, and on a periodic stream
         it can lock onto the same false start again and again. Here a rejected
-        frame is rescanned from the byte after its start marker, and a MAVLink 2
-        header with unknown incompatibility flags is rejected at once instead of
-        waiting for its length.
+        frame is rescanned from the byte after its start marker, and a header
+        that cannot be real (unknown incompatibility flags, a message id the
+        dialect does not have — it could not be decoded anyway) is rejected at
+        once instead of waiting for its length.
         """
         mav = self.mav
         out = []
@@ -427,11 +428,23 @@ class Vehicle:
             while True:
                 idx = mav.buf_index
                 buf = mav.buf
-                if len(buf) - idx >= 3 and buf[idx] == 0xFD and buf[idx + 2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
-                    mav.buf_index = idx + 1  # not a real MAVLink 2 header
-                    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-                    out.append(mavlink.MAVLink_bad_data(bytearray(buf[idx:idx + 1]), "invalid incompat_flags"))
-                    continue
+                avail = len(buf) - idx
+                if avail >= 1 and buf[idx] in (0xFD, 0xFE):
+                    # A start marker inside garbage looks like a frame whose length may be up to 280
+                    # bytes; reject impossible headers at once instead of waiting for that length.
+                    why = None
+                    if buf[idx] == 0xFD and avail >= 3 and buf[idx + 2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
+                        why = "invalid incompat_flags"
+                    elif buf[idx] == 0xFD and avail >= 10 and (
+                            buf[idx + 7] | buf[idx + 8] << 8 | buf[idx + 9] << 16) not in mavlink.mavlink_map:
+                        why = "unknown message id"
+                    elif buf[idx] == 0xFE and avail >= 6 and buf[idx + 5] not in mavlink.mavlink_map:
+                        why = "unknown message id"
+                    if why is not None:
+                        mav.buf_index = idx + 1
+                        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+                        out.append(mavlink.MAVLink_bad_data(bytearray(buf[idx:idx + 1]), why))
+                        continue
                 m = mav.parse_char(b"")
                 if m is None:
                     break
