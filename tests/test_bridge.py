@@ -106,17 +106,22 @@ def test_in_memory_closed_loop_converges_and_matches_the_reference(personality, 
     assert {"GLOBAL_POSITION_INT", "SET_POSITION_TARGET_LOCAL_NED", "HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK"} <= kinds
 
 
+def at_formation_time(clock, bridge, t_s, action):
+    """Run ``action`` once, on the virtual clock, ``t_s`` after the formation engages (failure injection)."""
+    done = []
+
+    def hook(_dt):
+        if not done and clock.now() > bridge.t_engage_s + t_s:
+            done.append(True)
+            action()
+    clock.on_advance(hook)
+
+
 def test_lost_link_guard_holds_the_others_then_aborts(tmp_path):
     sc = mock_scenario(lost_link_timeout_s=1.0, lost_link_abort_s=3.0)
     fleet, clock, bridge, _ = in_memory("ardupilot", sc, tmp_path)
     bridge.setup()
-    killed = {"done": False}
-
-    def kill_at(dt):
-        if not killed["done"] and clock.now() > bridge.t_engage_s + 5.0:
-            fleet.kill(2)
-            killed["done"] = True
-    clock.on_advance(kill_at)
+    at_formation_time(clock, bridge, 5.0, lambda: fleet.kill(2))
     summary = bridge.run(30.0)
     assert summary.outcome.startswith("aborted: lost link to follower3"), summary.outcome
     events = [e for _, e in summary.events]
@@ -256,13 +261,7 @@ def test_a_follower_that_reboots_mid_flight_aborts_the_run(tmp_path):
     sc = mock_scenario(lost_link_timeout_s=1.0, lost_link_abort_s=10.0)
     fleet, clock, bridge, _ = in_memory("px4", sc, tmp_path)  # PX4 streams after boot without being asked
     bridge.setup()
-    done = {"x": False}
-
-    def reboot_at(dt):
-        if not done["x"] and clock.now() > bridge.t_engage_s + 5.0:
-            fleet.restart(1)
-            done["x"] = True
-    clock.on_advance(reboot_at)
+    at_formation_time(clock, bridge, 5.0, lambda: fleet.restart(1))
     summary = bridge.run(30.0)
     assert summary.outcome.startswith("aborted: follower2 rebooted mid-flight"), summary.outcome
     t_reboot = bridge.t_engage_s + 5.0
