@@ -176,6 +176,7 @@ class RunSummary:
     min_separation_m: float = math.inf
     formation_duration_s: float = 0.0
     ticks: int = 0
+    stale_holds: int = 0  # times a follower held its velocity on stale information
     events: list[tuple[float, str]] = field(default_factory=list)
     links: dict = field(default_factory=dict)
     counters: dict = field(default_factory=dict)
@@ -194,6 +195,7 @@ class RunSummary:
             "min_separation_m": num(self.min_separation_m),
             "formation_duration_s": self.formation_duration_s,
             "ticks": self.ticks,
+            "stale_holds": self.stale_holds,
             "events": [{"t_s": t, "event": e} for t, e in self.events],
             "links": self.links,
             "counters": self.counters,
@@ -269,6 +271,7 @@ class Bridge:
         self.t_engage_s = math.nan
         self.tick_latency_s: list[float] = []
         self._descended: set[int] = set()
+        self._stale: set[int] = set()  # followers holding on stale information
         self._pairs = np.triu_indices(n + 1, 1)  # every pair of vehicles, for the separation guard
         self._slot_err = [math.inf] * len(self.offsets)
         for v in self.vehicles:
@@ -375,6 +378,20 @@ class Bridge:
 
     def _event(self, text: str) -> None:
         self.summary.events.append((round(self.clock.now(), 3), text))
+
+    def _report_stale(self, stale_rows: np.ndarray, delays: np.ndarray, now: float) -> None:
+        """Events when a follower starts and stops holding on stale information."""
+        for i in range(self.n):
+            name = self.vehicles[i + 1].name
+            if stale_rows[i] and i not in self._stale:
+                self._stale.add(i)
+                age = np.nan_to_num(delays[i], nan=np.inf).max()
+                self.summary.stale_holds += 1
+                self._event(f"{name}: information {'never received' if math.isinf(age) else f'{age:.2f} s old'}"
+                            f" (> {self.cfg.stale_info_s:g} s): holding its velocity")
+            elif not stale_rows[i] and i in self._stale:
+                self._stale.discard(i)
+                self._event(f"{name}: information fresh again")
 
     def _views(self, now: float, fvel: np.ndarray, delays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """What each follower knows of the leader's and its neighbours' velocities, and how old it is."""
@@ -605,6 +622,11 @@ class Bridge:
                 else:
                     v1v, vjv = self._views(now, fvel, delays)
                 us = self.law.accel(pos[0], fpos, fvel, v1v, vjv)
+                # stale-information guard: a follower acting on information older than
+                # stale_info_s (a delay spike, a link outage) holds its velocity instead
+                stale_rows = np.nan_to_num(delays, nan=np.inf).max(axis=1) > cfg.stale_info_s
+                self._report_stale(stale_rows, delays, now)
+                us[stale_rows] = 0.0
                 T = cfg.velocity_time_constant_s
                 if T > 0:
                     step = T * us

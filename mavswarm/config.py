@@ -398,6 +398,7 @@ class BridgeConfig:
     lost_link_timeout_s: float = 1.0
     lost_link_abort_s: float = 5.0
     lost_link_action: str = "hold"  # hold (then resume) | abort
+    stale_info_s: float = 1.0  # a follower whose neighbour/leader information is older holds its velocity
     geofence_radius_m: float = 1000.0
     on_exit: str = "hold"  # hold | land
     runup_s: float = 20.0
@@ -700,6 +701,7 @@ def _bridge(node: Node) -> BridgeConfig:
         lost_link_timeout_s=node.get_float("lost_link_timeout_s", d.lost_link_timeout_s, gt=0.0),
         lost_link_abort_s=node.get_float("lost_link_abort_s", d.lost_link_abort_s, gt=0.0),
         lost_link_action=node.get_str("lost_link_action", d.lost_link_action, choices=("hold", "abort")),
+        stale_info_s=node.get_float("stale_info_s", d.stale_info_s, gt=0.0),
         geofence_radius_m=node.get_float("geofence_radius_m", d.geofence_radius_m, gt=0.0),
         on_exit=node.get_str("on_exit", d.on_exit, choices=("hold", "land")),
         runup_s=node.get_float("runup_s", d.runup_s, ge=0.0, le=600.0),

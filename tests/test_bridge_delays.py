@@ -93,3 +93,76 @@ def test_constant_delay_beyond_what_the_run_tolerates_is_visible_in_the_log(tmp_
     rows = [r for r in csv.DictReader(open(tmp_path / "ticks.csv")) if r["phase"] == "formation"]
     ld = np.array([float(r["follower3_leader_delay_s"]) for r in rows])
     assert 0.3 <= np.median(ld) <= 0.3 + 0.05
+
+
+class _SpikeModel:
+    """A delay model for fault injection: 5 ms, except ``spike_s`` between ``t0`` and ``t1``."""
+
+    mode = "spike"
+    has_sinr = False
+
+    def __init__(self, t0, t1, spike_s):
+        self.t0, self.t1, self.spike_s = t0, t1, spike_s
+
+    def sampler(self, rng, link=None):
+        from mavswarm.shim import Draw
+
+        model = self
+
+        class S:
+            def draw(self, now_s, distance_m):
+                return Draw(model.spike_s if model.t0 <= now_s < model.t1 else 0.005)
+        return S()
+
+    def describe(self):
+        return {"mode": self.mode}
+
+
+def test_a_delay_spike_far_beyond_the_requirement_is_ridden_out_safely(tmp_path):
+    """3 s delays on every link for 3 s mid-formation: followers hold on stale information, then recover."""
+    from mavswarm.shim import DelayLine
+
+    sc = scenario_with_shim({"mode": "uniform", "seed": 1})
+    fleet, clock, bridge, tlog = in_memory("ardupilot", sc, tmp_path)
+    bridge.setup()
+    models = {}
+
+    def make_links():
+        # the engagement time is known once assembly ends: place the spike relative to it
+        t_eng = bridge.t_engage_s
+        model = _SpikeModel(t_eng + 5.0, t_eng + 8.0, 3.0)
+        models["m"] = model
+        lines = {(s, d): DelayLine(model, clock, rng=1, tau_max_s=0.0182, preserve_order=False, link=f"{s}->{d}")
+                 for s, d in ((0, 1), (0, 2), (2, 1), (1, 2))}
+        return DelayedLinks(lines, [1, 2, 3])
+
+    class Late:  # build the lines at engagement, pass-through before (assembly and run-up)
+        def __init__(self):
+            self.inner = None
+            from mavswarm.bridge import PassThroughLinks
+            self.pt = PassThroughLinks()
+
+        def publish(self, t, vel, pos):
+            if self.inner is None and clock.now() >= bridge.t_engage_s - 1.0:
+                self.inner = make_links()
+            (self.inner or self.pt).publish(t, vel, pos)
+
+        def view(self, dst, src, t):
+            return (self.inner or self.pt).view(dst, src, t)
+
+        def stats(self):
+            return self.inner.stats() if self.inner else {}
+
+    bridge.links = Late()
+    summary = bridge.run(30.0)
+    tlog.close()
+    assert summary.outcome == "converged", summary.events
+    assert summary.min_separation_m > sc.bridge.min_separation_m
+    holds = [(t, e) for t, e in summary.events if "holding its velocity" in e]
+    fresh = [(t, e) for t, e in summary.events if "fresh again" in e]
+    assert {e.split(":")[0] for _, e in holds} == {"follower2", "follower3"}
+    t_eng = bridge.t_engage_s
+    for t, _ in holds:  # the guard fires within stale_info_s (+ a tick) of the spike's start
+        assert t_eng + 5.0 + 1.0 <= t <= t_eng + 5.0 + 1.0 + 0.1
+    assert len(fresh) == 2 and all(t > t_eng + 8.0 for t, _ in fresh)
+    assert summary.stale_holds == 2
