@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import subprocess
 import time
 from typing import Any, Callable
 
@@ -152,6 +153,16 @@ def free_tcp_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+def stop_process(proc: Any, timeout_s: float = 5.0) -> None:
+    """Terminate a client subprocess, killing it if it does not exit within ``timeout_s``."""
+    proc.terminate()
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout_s)
 
 
 def wait_for(cond: Callable[[], Any], timeout_s: float, what: str, poll_s: float = 0.01) -> Any:

@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from mockutil import free_udp_port, wait_for
+from mockutil import free_udp_port, stop_process, wait_for
 
 from sitl_mock import Fleet, MockConfig, UdpFleetServer, WallClock
 
@@ -96,12 +96,7 @@ def test_mavproxy_connects_changes_mode_arms_and_takes_off(tmp_path):
         out.wait("DO_SET_MODE: ACCEPTED")
         wait_for(lambda: v.mode == "LAND", 5, "LAND")
     finally:
-        proc.terminate()  # MAVProxy's own "exit" takes many seconds to tear its threads down
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        stop_process(proc)  # MAVProxy's own "exit" takes many seconds to tear its threads down
         srv.stop()
 
 
@@ -133,12 +128,7 @@ def test_mavproxy_non_interactive_flies_from_command_line(tmp_path):
         assert v.mode == "GUIDED" and v.armed and v.counters["handler_errors"] == 0
         assert v.counters["commands"] >= 3
     finally:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        stop_process(proc)
         srv.stop()
 
 

@@ -29,27 +29,10 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavswarm.shim_proxy import split_frames
+from mockutil import free_udp_port, stop_process, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 LAT0, LON0 = 47.397742, 8.545594
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
-def wait_for(cond, timeout_s: float, what: str, step_s: float = 0.01):
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        v = cond()
-        if v:
-            return v
-        time.sleep(step_s)  # test harness only: polling a condition
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 class Proxy:
@@ -426,12 +409,7 @@ def test_mavproxy_session_through_the_proxy(session, tmp_path):
                  "the arm command at the vehicle")
         wait_for(lambda: any("ACCEPTED" in x for x in lines), 10, "MAVProxy to show the COMMAND_ACK")
     finally:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        stop_process(proc)
     veh.close()
     px.stop()
     pk = px.packets()
