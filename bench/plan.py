@@ -6,8 +6,11 @@
   MAVLink encode/decode through in-memory links, the wireless delay shim)
   — target <= 0.5 s wall; the set-up (take-off, assembly) and the 20 s
   run-up are reported separately since the target names the 60 s flight;
-* a Monte Carlo of N dry runs (default 1000; 30 s formation each) on W
-  processes — target <= 60 s on 2 cores.
+* a Monte Carlo of N dry runs (default 1000; formation up to 30 s, ending
+  5 s after the errors settle within tolerance) on W processes, each worker
+  forking its runs from one shared take-off, assembly and run-up — target
+  <= 60 s on 2 cores; the chunk's shared prefix, the per-run (child) wall time
+  and the simulated seconds per run are reported.
 """
 
 from __future__ import annotations
@@ -37,7 +40,8 @@ def main() -> None:
     full = dry_run(sc, seed=1, duration_s=60.0, runup_s=20.0)
     t_full = time.perf_counter() - t0
 
-    settings = PlanSettings(dry_run_s=30.0, runup_s=20.0, monte_carlo_runs=args.runs, workers=args.workers, seed=3)
+    settings = PlanSettings(dry_run_s=30.0, runup_s=20.0, monte_carlo_runs=args.runs, monte_carlo_hold_s=5.0,
+                            workers=args.workers, seed=3)
     t0 = time.perf_counter()
     rep = run_plan(sc, settings, figures=False)
     t_plan = time.perf_counter() - t0
@@ -56,6 +60,12 @@ def main() -> None:
         "monte_carlo": {
             "runs": mc["runs"], "workers": args.workers, "wall_s": t_plan,
             "wall_s_per_run_per_worker": t_plan * args.workers / max(mc["runs"], 1),
+            "wall_s_monte_carlo_only": mc["wall_s"],
+            "wall_s_per_run_mean": mc["wall_s_total"] / max(mc["runs"], 1),
+            "sim_s_per_run_mean": sum(r.sim_s for r in rep.monte_carlo) / max(mc["runs"], 1),
+            "formation_s_per_run_mean": sum(r.summary["formation_duration_s"] for r in rep.monte_carlo)
+            / max(mc["runs"], 1),
+            "settling_time_s_median": mc["settling_time_s_median"], "settling_time_s_p95": mc["settling_time_s_p95"],
             "convergence_rate": mc["convergence_rate"], "outcomes": mc["outcomes"],
             "target_wall_s": 60.0,
         },

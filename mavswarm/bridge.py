@@ -57,6 +57,38 @@ __all__ = [
 ]
 
 
+def slot_shift(delta0_m: np.ndarray, z0_m_s: np.ndarray, t_rel_s: float, runup_s: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Shift of a follower's run-up slot from its nominal place, and the shift's rate, at ``t_rel_s``
+    from engagement, so that it starts the formation at spacing error ``delta0_m`` and velocity
+    error ``z0_m_s`` (spacing error = leader - follower - offset, velocity error = follower -
+    leader, as in the paper; so the slot sits at -delta0 and moves at +z0).
+
+    Until ``IC_LEAD_S`` (at most the run-up) before engagement the slot is the
+    nominal one: take-off, assembly and most of the run-up do not depend on the
+    initial conditions, which lets a Monte Carlo share them
+    (:func:`mavswarm.plan.run_plan`). Then one quintic carries the slot from
+    rest to (-delta0, +z0) at t = 0 with zero relative acceleration at both ends,
+    which the autopilot's velocity loop can follow. With no run-up the slot
+    carries delta0 from the start (and no velocity error).
+    """
+    delta0 = np.asarray(delta0_m, float)
+    z0 = np.asarray(z0_m_s, float)
+    if runup_s <= 0.0:
+        return -delta0, np.zeros(2)
+    tl = min(IC_LEAD_S, runup_s)
+    if t_rel_s <= -tl:
+        return np.zeros(2), np.zeros(2)
+    if t_rel_s >= 0.0:
+        return -delta0 + z0 * t_rel_s, z0.copy()
+    x = (t_rel_s + tl) / tl
+    hp = x ** 3 * (10.0 - 15.0 * x + 6.0 * x * x)  # 0 -> 1, flat at both ends
+    dhp = 30.0 * x * x * (1.0 - x) ** 2
+    hv = x ** 3 * (-4.0 + 7.0 * x - 3.0 * x * x)  # 0 -> 0, slope 0 -> 1, flat curvature at both ends
+    dhv = x * x * (-12.0 + 28.0 * x - 15.0 * x * x)
+    return -delta0 * hp + z0 * tl * hv, -delta0 * dhp / tl + z0 * dhv
+
+
 def phase_of(now_s: float, t_engage_s: float) -> str:
     """'run-up' before the formation engages, else 'formation'."""
     if math.isinf(t_engage_s):
@@ -123,9 +155,10 @@ class DelayedLinks:
         self.ids = list(names)
 
     def publish(self, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
+        pos, vel = pos_m.tolist(), vel_m_s.tolist()  # plain floats: a handful of scalars per line
         for (src, dst), line in self.lines.items():
-            d = float(np.hypot(*(pos_m[src] - pos_m[dst])))
-            line.push((t_s, np.array(vel_m_s[src], float)), t_s, d)
+            a, b = pos[src], pos[dst]
+            line.push((t_s, vel[src]), t_s, math.hypot(a[0] - b[0], a[1] - b[1]))
 
     def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
         got = self.lines[(src, dst)].latest(t_s)
@@ -207,6 +240,7 @@ STAGGER_M = 3.0
 JOIN_RADIUS_M = 1.0
 ASSEMBLE_TIMEOUT_S = 120.0
 SPACING_TOL_M = 0.2
+IC_LEAD_S = 6.0  # the initial conditions enter the run-up this long before engagement (see Bridge._slot_shift)
 VELOCITY_TOL_M_S = 0.1
 
 
@@ -261,9 +295,11 @@ class Bridge:
         self.vbar = np.array(scenario.formation.leader_velocity_m_s, float)
         self.nb = scenario.formation.neighbour_indices()
         self.law = FormationLaw.build([(f.gains_x, f.gains_y) for f in fs], self.offsets, self.nb)
-        ic = {c.follower_id: c for c in scenario.simulation.initial_conditions}
-        self.delta0 = np.array([ic[f.id].spacing_error_m if f.id in ic else (0.0, 0.0) for f in fs], float)
-        self.z0 = np.array([ic[f.id].velocity_error_m_s if f.id in ic else (0.0, 0.0) for f in fs], float)
+        self.set_initial_conditions(scenario.simulation.initial_conditions)
+        #: Called once, with the bridge, at the first run-up tick from :meth:`branch_time_s` on:
+        #: whatever happened before is the same for every initial condition, link delay and seed.
+        self.on_branch: Callable[[Bridge], None] | None = None
+        self._settle_hold_s: float | None = None
         self.summary = RunSummary()
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self._csv_file = None
@@ -276,6 +312,18 @@ class Bridge:
         self._slot_err = [math.inf] * len(self.offsets)
         for v in self.vehicles:
             v.idle_hook = self._keepalive_all
+
+    def set_initial_conditions(self, conditions: Sequence[Any]) -> None:
+        """Spacing and velocity errors (``InitialCondition`` per follower id) the run-up sets up."""
+        fs = self.sc.formation.followers
+        ic = {c.follower_id: c for c in conditions}
+        self.delta0 = np.array([ic[f.id].spacing_error_m if f.id in ic else (0.0, 0.0) for f in fs], float)
+        self.z0 = np.array([ic[f.id].velocity_error_m_s if f.id in ic else (0.0, 0.0) for f in fs], float)
+
+    def branch_time_s(self) -> float:
+        """From this time on the run depends on the initial conditions (see :func:`slot_shift`;
+        the run-up's velocity feed-forward looks one velocity time constant ahead)."""
+        return self.t_engage_s - min(IC_LEAD_S, self.cfg.runup_s) - self.cfg.velocity_time_constant_s
 
     def _keepalive_all(self) -> None:
         """While any vehicle waits for a command, keep every vehicle's set-points streaming."""
@@ -334,6 +382,8 @@ class Bridge:
             if self.stop_requested():
                 raise FormationAborted("interrupted during takeoff")
             self.clock.sleep(period)
+        for v in self.vehicles:  # health monitoring only from here on: spare the link
+            v.set_monitor_rates(self.cfg.monitor_rate_hz, self.cfg.monitor_rate_hz)
         self._event("all at altitude")
 
     def _stream_zero(self, v: Vehicle, duration_s: float) -> None:
@@ -374,7 +424,7 @@ class Bridge:
         err = v.state.relative_alt_m - target
         if math.isnan(err):
             return 0.0
-        return float(np.clip(self.cfg.altitude_gain_1_s * err, -2.0, 2.0))
+        return min(max(self.cfg.altitude_gain_1_s * err, -2.0), 2.0)
 
     def _event(self, text: str) -> None:
         self.summary.events.append((round(self.clock.now(), 3), text))
@@ -430,6 +480,10 @@ class Bridge:
             self._descended.add(i)
             return alt
         return alt + STAGGER_M * (i + 1)
+
+    def _slot_shift(self, i: int, t_rel: float) -> tuple[np.ndarray, np.ndarray]:
+        """Follower ``i``'s moving slot relative to its nominal one, ``t_rel`` s from engagement, and its rate."""
+        return slot_shift(self.delta0[i], self.z0[i], t_rel, self.cfg.runup_s)
 
     def _assembled(self) -> bool:
         """Every follower descended and within ``JOIN_RADIUS_M`` of its slot, at the formation altitude."""
@@ -492,9 +546,15 @@ class Bridge:
             (self.log_dir / "summary.json").write_text(json.dumps(self.summary.to_dict(), indent=2))
 
     # ------------------------------------------------------------------ the loop
-    def run(self, duration_s: float | None = None) -> RunSummary:
-        """Run-up, then the formation for ``duration_s`` (default: the scenario's); always ends safe."""
+    def run(self, duration_s: float | None = None, settle_hold_s: float | None = None) -> RunSummary:
+        """Run-up, then the formation for ``duration_s`` (default: the scenario's); always ends safe.
+
+        With ``settle_hold_s`` the formation ends early, converged, once every
+        spacing and velocity error has stayed within tolerance for that long
+        (a Monte Carlo's early stop; the settling time is then exact).
+        """
         duration_s = self.sc.simulation.duration_s if duration_s is None else duration_s
+        self._settle_hold_s = settle_hold_s
         self._open_csv()
         # Fewer, cheaper garbage collections on the control path: what exists now is long-lived
         # (freeze), and the loop itself makes little cyclic garbage (higher gen-0 threshold).
@@ -601,6 +661,9 @@ class Bridge:
                     raise FormationAborted(f"followers did not reach their slots within {ASSEMBLE_TIMEOUT_S:g} s")
             else:
                 phase = "runup" if now < self.t_engage_s else "formation"
+            if self.on_branch is not None and phase == "runup" and now >= self.branch_time_s():
+                branch, self.on_branch = self.on_branch, None
+                branch(self)
             # leader: hover while assembling, then its target velocity (the current leg's after t = 0)
             if phase == "assemble":
                 self.vbar = np.zeros(2)
@@ -624,7 +687,7 @@ class Bridge:
                 us = self.law.accel(pos[0], fpos, fvel, v1v, vjv)
                 # stale-information guard: a follower acting on information older than
                 # stale_info_s (a delay spike, a link outage) holds its velocity instead
-                stale_rows = np.nan_to_num(delays, nan=np.inf).max(axis=1) > cfg.stale_info_s
+                stale_rows = ~(delays <= cfg.stale_info_s).all(axis=1)  # NaN: nothing received yet
                 self._report_stale(stale_rows, delays, now)
                 us[stale_rows] = 0.0
                 T = cfg.velocity_time_constant_s
@@ -639,14 +702,14 @@ class Bridge:
                 for i in range(n):
                     self._send(self.vehicles[i + 1], cmds[i])
             else:
+                t_rel = -math.inf if phase == "assemble" else now - self.t_engage_s
                 for i in range(n):
                     me = i + 1
-                    # moving slot: initial spacing error delta0 and velocity error z0 at t_engage
-                    tz = min(3.0, cfg.runup_s)
-                    t_rel = -math.inf if phase == "assemble" else now - self.t_engage_s
-                    shift = self.z0[i] * max(t_rel, -tz)
-                    slot = pos[0] - self.offsets[i] - self.delta0[i] + shift
-                    v_slot = vel[0] + (self.z0[i] if t_rel > -tz else 0.0)
+                    dslot, _ = self._slot_shift(i, t_rel)
+                    # the slot's velocity one velocity time constant ahead: the autopilot's lag
+                    _, dv = self._slot_shift(i, t_rel + cfg.velocity_time_constant_s)
+                    slot = pos[0] - self.offsets[i] + dslot
+                    v_slot = vel[0] + dv
                     cmds[i] = v_slot + cfg.runup_gain_1_s * (slot - pos[me])
                     slot_err = float(np.hypot(*(slot - pos[me])))
                     self._slot_err[i] = slot_err
@@ -665,6 +728,8 @@ class Bridge:
                 self.summary.final_spacing_error_m = err_s
                 self.summary.final_velocity_error_m_s = err_v
                 self.summary.formation_duration_s = now - self.t_engage_s
+                hold = self._settle_hold_s
+                settled = hold is not None and now - max(last_bad, self.t_engage_s) >= hold
             if self.on_tick is not None and phase == "formation":
                 self.on_tick(now - self.t_engage_s, pos.copy(), np.concatenate([e_spacing, e_vel], axis=1))
             if self._csv is not None:
@@ -684,6 +749,9 @@ class Bridge:
                     f"t={now - self.t_engage_s:5.1f} s  spacing err max {float(np.abs(e_spacing).max()):.3f} m  "
                     f"velocity err max {float(np.abs(e_vel).max()):.3f} m/s  min sep {dmin:.2f} m"
                 )
+            if phase == "formation" and settled:
+                self._event(f"within tolerance for {self._settle_hold_s:g} s: stopping early")
+                break
             next_tick += period
             self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
         self.summary.converged = (

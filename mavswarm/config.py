@@ -390,6 +390,7 @@ class BridgeConfig:
 
     rate_hz: float = 20.0
     telemetry_rate_hz: float | None = None  # GLOBAL_POSITION_INT rate; None: twice rate_hz (at least 10 Hz)
+    monitor_rate_hz: float = 1.0  # GPS_RAW_INT, SYS_STATUS, EXTENDED_SYS_STATE, EKF_STATUS_REPORT once airborne
     velocity_time_constant_s: float = 0.6
     speed_max_m_s: float = 10.0
     accel_max_m_s2: float = 1.6
@@ -693,6 +694,7 @@ def _bridge(node: Node) -> BridgeConfig:
         rate_hz=node.get_float("rate_hz", d.rate_hz, gt=0.0, le=400.0),
         telemetry_rate_hz=(None if node.child("telemetry_rate_hz", None).value is None
                            else node.get_float("telemetry_rate_hz", gt=0.0, le=400.0)),
+        monitor_rate_hz=node.get_float("monitor_rate_hz", d.monitor_rate_hz, ge=0.1, le=50.0),
         velocity_time_constant_s=node.get_float("velocity_time_constant_s", d.velocity_time_constant_s, ge=0.0, le=10.0),
         speed_max_m_s=node.get_float("speed_max_m_s", d.speed_max_m_s, gt=0.0, le=100.0),
         accel_max_m_s2=node.get_float("accel_max_m_s2", d.accel_max_m_s2, gt=0.0, le=50.0),

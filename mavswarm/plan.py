@@ -18,6 +18,8 @@ optional ``plan:`` section::
       personality: ardupilot     # of the mock vehicles: ardupilot | px4
       density_per_m2: null       # interferer density of the dry runs (default: the largest planned)
       monte_carlo_runs: 100
+      monte_carlo_s: null        # longest formation of a Monte Carlo run (default: dry_run_s)
+      monte_carlo_hold_s: 5      # ... which ends early, converged, once within tolerance this long (0: never)
       initial_spacing_error_m: 0.5      # Monte Carlo: uniform in [-a, a] per axis and follower
       initial_velocity_error_m_s: 0.5
       min_convergence_rate: 0.95
@@ -61,6 +63,8 @@ class PlanSettings:
     personality: str = "ardupilot"
     density_per_m2: float | None = None
     monte_carlo_runs: int = 100
+    monte_carlo_s: float | None = None  # None: dry_run_s
+    monte_carlo_hold_s: float = 5.0
     initial_spacing_error_m: float = 0.5
     initial_velocity_error_m_s: float = 0.5
     min_convergence_rate: float = 0.95
@@ -75,6 +79,7 @@ def parse_plan_section(node: Node) -> PlanSettings:
     d = PlanSettings()
     dens = node.child("density_per_m2", None)
     workers = node.child("workers", None)
+    mcs = node.child("monte_carlo_s", None)
     out = PlanSettings(
         bound=node.get_str("bound", d.bound, choices=BOUNDS),
         dry_run_s=node.get_float("dry_run_s", d.dry_run_s, gt=0.0, le=3600.0),
@@ -82,6 +87,8 @@ def parse_plan_section(node: Node) -> PlanSettings:
         personality=node.get_str("personality", d.personality, choices=("ardupilot", "px4")),
         density_per_m2=None if dens.value is None else dens.as_float(ge=0.0, le=100.0),
         monte_carlo_runs=node.get_int("monte_carlo_runs", d.monte_carlo_runs, ge=0, le=1_000_000),
+        monte_carlo_s=None if mcs.value is None else mcs.as_float(gt=0.0, le=3600.0),
+        monte_carlo_hold_s=node.get_float("monte_carlo_hold_s", d.monte_carlo_hold_s, ge=0.0, le=3600.0),
         initial_spacing_error_m=node.get_float("initial_spacing_error_m", d.initial_spacing_error_m, ge=0.0, le=100.0),
         initial_velocity_error_m_s=node.get_float("initial_velocity_error_m_s", d.initial_velocity_error_m_s,
                                                   ge=0.0, le=20.0),
@@ -158,6 +165,90 @@ def _shim_for(scenario: Scenario, mode: str | None, density: float, seed: int):
     return parse_shim_section(Node(section, scenario.source, "shim"), scenario, base_dir=Path("/"))
 
 
+@dataclass(frozen=True)
+class _Job:
+    """What varies between the dry runs of a Monte Carlo: the initial conditions (in
+    ``scenario``), the seed of the shim and of the mock's noise, and the interferer density."""
+
+    scenario: Scenario
+    seed: int
+    density_per_m2: float
+    shim_mode: str | None = None
+
+
+class _Served(BaseException):
+    """The shared prefix of a forked Monte Carlo chunk has served all its jobs."""
+
+
+class _World:
+    """In-process sitl_mock vehicles, their MAVLink links and a bridge on one virtual clock.
+
+    Everything before the bridge's branch point (take-off, assembly, the run-up
+    until the initial conditions start to matter) depends only on the scenario
+    without its initial conditions, the personality and ``prefix_seed``: the
+    neighbour links are a pass-through until then (no state crosses a link before
+    the formation engages). At the branch point :meth:`branch_to` puts in one
+    job's initial conditions, its delay shim and its noise seed.
+    """
+
+    def __init__(self, scenario: Scenario, runup_s: float, personality: str, prefix_seed: int,
+                 record: bool = False) -> None:
+        from sitl_mock import Fleet, MockConfig
+        from sitl_mock import VirtualClock as MockClock
+
+        from .bridge import Bridge
+        from .clock import VirtualClock
+        from .vehicle import MemoryTransport, Vehicle
+
+        self.t0 = time.perf_counter()
+        # on the virtual clock telemetry and control ticks are phase-locked: position at the control rate suffices
+        self.sc = dataclasses.replace(scenario, bridge=dataclasses.replace(
+            scenario.bridge, runup_s=runup_s,
+            telemetry_rate_hz=scenario.bridge.telemetry_rate_hz or scenario.bridge.rate_hz))
+        n = len(self.sc.formation.followers)
+        # the mock integrates in two sub-steps per control tick (its velocity lag is integrated exactly)
+        mock_cfg = MockConfig(physics_dt_s=min(0.5 / self.sc.bridge.rate_hz, MockConfig().physics_dt_s * 1.25))
+        self.fleet = Fleet(count=n + 1, personality=personality, clock=MockClock(), seed=prefix_seed,
+                           config=mock_cfg)
+        self.clock = VirtualClock()
+        self.clock.on_advance(self.fleet.step)
+        names = ["leader"] + [f"follower{f.id}" for f in self.sc.formation.followers]
+        vehicles = [Vehicle(names[i], MemoryTransport(self.fleet.memory_link(i), f"mem{i}"), self.clock, i + 1)
+                    for i in range(n + 1)]
+        self.trajectory: dict[str, list] | None = {"t_s": [], "pos": [], "err": []} if record else None
+        tr = self.trajectory
+        self.bridge = Bridge(self.sc, vehicles, self.clock, on_tick=None if tr is None else
+                             (lambda t, pos, err: (tr["t_s"].append(t), tr["pos"].append(pos), tr["err"].append(err))))
+        self.job: _Job | None = None
+        self.child_fd: int | None = None  # set in a forked child: where its result goes
+
+    def branch_to(self, job: _Job) -> None:
+        from .bridge import make_links
+
+        self.job = job
+        self.bridge.set_initial_conditions(job.scenario.simulation.initial_conditions)
+        shim = _shim_for(self.sc, job.shim_mode, job.density_per_m2, job.seed)
+        self.bridge.links = make_links(dataclasses.replace(self.sc, shim=shim), self.clock)
+        self.fleet.reseed(job.seed)
+
+    def fly(self, duration_s: float, settle_hold_s: float | None = None) -> DryRunResult:
+        bridge = self.bridge
+        try:
+            bridge.setup()
+            summary = bridge.run(duration_s, settle_hold_s)
+        except Exception as exc:  # noqa: BLE001 - a dry run that cannot even start is a finding, not a crash
+            bridge.summary.outcome = f"aborted: {exc}"
+            summary = bridge.summary
+        traj = None
+        tr = self.trajectory
+        if tr is not None and tr["t_s"]:
+            traj = {k: np.array(v) for k, v in tr.items()}
+            traj["t_engage_s"] = bridge.t_engage_s
+        job = self.job
+        return DryRunResult(job.seed if job else -1, job.density_per_m2 if job else math.nan, summary.to_dict(),
+                            time.perf_counter() - self.t0, self.clock.now(), traj)
+
+
 def dry_run(
     scenario: Scenario,
     seed: int = 0,
@@ -167,6 +258,8 @@ def dry_run(
     personality: str = "ardupilot",
     shim_mode: str | None = None,
     record: bool = False,
+    prefix_seed: int | None = None,
+    settle_hold_s: float | None = None,
 ) -> DryRunResult:
     """Fly the scenario on three (or more) in-process sitl_mock vehicles on the virtual clock.
 
@@ -179,7 +272,8 @@ def dry_run(
     ----------
     scenario : Scenario
     seed : int
-        Seeds the shim's generators (and the mock's noise).
+        Seeds the shim's generators and the mock's noise from the branch point on
+        (``IC_LEAD_S`` before engagement, see :class:`_World`).
     density_per_m2 : float, optional
         Interferer density of the wireless model (default: the scenario's largest).
     duration_s, runup_s : float
@@ -189,56 +283,92 @@ def dry_run(
         Force a shim mode (e.g. ``"uniform"`` for the paper's Fig. 2).
     record : bool
         Keep the trajectory (positions and errors per tick) in the result.
+    prefix_seed : int, optional
+        The mock's noise seed until the branch point (default ``seed``). A Monte
+        Carlo run is exactly ``dry_run(..., prefix_seed=plan.seed, settle_hold_s=plan.monte_carlo_hold_s)``.
+    settle_hold_s : float, optional
+        End the formation early, converged, once within tolerance this long.
     """
-    from sitl_mock import Fleet
-    from sitl_mock import VirtualClock as MockClock
-
-    from .bridge import Bridge, make_links
-    from .clock import VirtualClock
-    from .vehicle import MemoryTransport, Vehicle
-
-    t0 = time.perf_counter()
     dens = max(scenario.wireless.interferer_densities_per_m2) if density_per_m2 is None else density_per_m2
-    # on the virtual clock telemetry and control ticks are phase-locked: position at the control rate suffices
-    sc = dataclasses.replace(scenario, bridge=dataclasses.replace(
-        scenario.bridge, runup_s=runup_s, telemetry_rate_hz=scenario.bridge.telemetry_rate_hz or scenario.bridge.rate_hz))
-    shim = _shim_for(sc, shim_mode, dens, seed)
-    n = len(sc.formation.followers)
-    fleet = Fleet(count=n + 1, personality=personality, clock=MockClock(), seed=seed)
-    clock = VirtualClock()
-    clock.on_advance(fleet.step)
-    names = ["leader"] + [f"follower{f.id}" for f in sc.formation.followers]
-    vehicles = [Vehicle(names[i], MemoryTransport(fleet.memory_link(i), f"mem{i}"), clock, i + 1)
-                for i in range(n + 1)]
-    links = make_links(dataclasses.replace(sc, shim=shim), clock)
-    trajectory: dict[str, list] | None = {"t_s": [], "pos": [], "err": []} if record else None
-    bridge = Bridge(sc, vehicles, clock, links=links, on_tick=None if trajectory is None else
-                    (lambda t, pos, err: (trajectory["t_s"].append(t), trajectory["pos"].append(pos),
-                                          trajectory["err"].append(err))))
+    world = _World(scenario, runup_s, personality, seed if prefix_seed is None else prefix_seed, record)
+    job = _Job(scenario, int(seed), float(dens), shim_mode)
+    if runup_s > 0:
+        world.bridge.on_branch = lambda _bridge: world.branch_to(job)
+    else:  # no run-up, no branch point: the job from the start
+        world.branch_to(job)
+    return world.fly(duration_s, settle_hold_s)
+
+
+def _mc_chunk(args: tuple) -> list[DryRunResult]:
+    """Dry runs of a Monte Carlo chunk, bit for bit ``dry_run(job..., prefix_seed=prefix_seed)`` each.
+
+    Where ``os.fork`` exists the shared prefix (take-off, assembly, most of the
+    run-up) is flown once and each job forks from the branch point: the child
+    takes the job and flies on, the parent waits for its pickled result and
+    forks the next. Elsewhere every job flies from the start.
+    """
+    base, jobs, duration_s, runup_s, personality, prefix_seed, hold_s = args
+    if runup_s <= 0 or not hasattr(os, "fork"):
+        return [dry_run(j.scenario, j.seed, j.density_per_m2, duration_s, runup_s, personality,
+                        prefix_seed=prefix_seed, settle_hold_s=hold_s) for j in jobs]
+    import pickle
+
+    world = _World(base, runup_s, personality, prefix_seed)
+    results: list[DryRunResult] = []
+
+    def serve(_bridge: Any) -> None:
+        import gc
+
+        gc.collect()
+        gc.freeze()  # the children's collections then leave the shared pages alone (fewer copy-on-write faults)
+        for job in jobs:
+            r, w = os.pipe()
+            pid = os.fork()
+            if pid == 0:  # the child flies this job from here
+                os.close(r)
+                world.child_fd, world.t0 = w, time.perf_counter()
+                world.branch_to(job)
+                return
+            os.close(w)
+            with os.fdopen(r, "rb") as f:
+                data = f.read()
+            _, status = os.waitpid(pid, 0)
+            if data:
+                results.append(pickle.loads(data))
+            else:
+                results.append(DryRunResult(job.seed, job.density_per_m2, dict(_bridge.summary.to_dict(), outcome=(
+                    f"aborted: dry-run process died (wait status {status})"), converged=False), 0.0, 0.0))
+        raise _Served
+
+    world.bridge.on_branch = serve
     try:
-        bridge.setup()
-        summary = bridge.run(duration_s)
-    except Exception as exc:  # noqa: BLE001 - a dry run that cannot even start is a finding, not a crash
-        bridge.summary.outcome = f"aborted: {exc}"
-        summary = bridge.summary
-    traj = None
-    if trajectory is not None and trajectory["t_s"]:
-        traj = {k: np.array(v) for k, v in trajectory.items()}
-        traj["t_engage_s"] = bridge.t_engage_s
-    return DryRunResult(seed, dens, summary.to_dict(), time.perf_counter() - t0, clock.now(), traj)
+        res = world.fly(duration_s, hold_s)
+    except _Served:
+        return results
+    except BaseException:
+        if world.child_fd is not None:
+            os._exit(70)
+        raise
+    if world.child_fd is not None:
+        try:
+            with os.fdopen(world.child_fd, "wb") as f:
+                f.write(pickle.dumps(res))
+        finally:
+            os._exit(0)
+    # the shared prefix ended before the branch point (e.g. the assembly failed): so would every job
+    return [dataclasses.replace(res, seed=j.seed, density_per_m2=j.density_per_m2) for j in jobs]
 
 
-def _mc_job(args: tuple) -> DryRunResult:
-    scenario, seed, density, duration_s, runup_s, personality = args
-    return dry_run(scenario, seed, density, duration_s, runup_s, personality)
+def _initial_separation_m(scenario: Scenario, delta: np.ndarray, z: np.ndarray) -> float:
+    """Smallest distance between two UAVs over the run-up's approach to the initial conditions
+    (the slots of :func:`mavswarm.bridge.slot_shift`, relative to the leader)."""
+    from .bridge import IC_LEAD_S, slot_shift
 
-
-def _initial_separation_m(scenario: Scenario, delta: np.ndarray, z: np.ndarray, lookback_s: float = 3.0) -> float:
-    """Smallest distance between two UAVs at engagement and over the ``lookback_s`` before it
-    (the run-up puts the followers there at constant velocity errors)."""
     offs = np.array([f.offset_m for f in scenario.formation.followers])
-    t = np.linspace(-lookback_s, 0.0, 16)[:, None, None]
-    pos = np.concatenate([np.zeros((t.shape[0], 1, 2)), -offs - delta + z * t], axis=1)
+    runup = scenario.bridge.runup_s
+    ts = np.linspace(-min(IC_LEAD_S, runup), 0.0, 25) if runup > 0 else np.zeros(1)
+    pos = np.array([[np.zeros(2)] + [-offs[i] + slot_shift(delta[i], z[i], t, runup)[0] for i in range(len(offs))]
+                    for t in ts])  # (T, n+1, 2)
     diff = pos[:, :, None, :] - pos[:, None, :, :]
     d = np.sqrt((diff ** 2).sum(-1))
     iu = np.triu_indices(pos.shape[1], 1)
@@ -278,6 +408,7 @@ class PlanReport:
     dry: DryRunResult | None = None
     fig2_run: DryRunResult | None = None
     monte_carlo: list[DryRunResult] = field(default_factory=list)
+    monte_carlo_wall_s: float = math.nan
     reasons: list[str] = field(default_factory=list)
     checks: list[tuple[str, bool, str]] = field(default_factory=list)  # (name, passed, detail)
 
@@ -314,6 +445,7 @@ class PlanReport:
             "fraction_within_tau_max": ok / tot if tot else None,
             "messages": tot,
             "wall_s_total": float(sum(r.wall_s for r in runs)),
+            "wall_s": self.monte_carlo_wall_s,
         }
 
     def to_dict(self) -> dict:
@@ -427,30 +559,33 @@ def run_plan(
     nmc = settings.monte_carlo_runs
     if nmc > 0:
         rng = np.random.default_rng(settings.seed)
-        jobs = []
         dens_mc = [settings.density_per_m2] if settings.density_per_m2 is not None else list(dens)
-        for k in range(nmc):
-            sck = _random_initial_conditions(scenario, rng, settings.initial_spacing_error_m,
-                                             settings.initial_velocity_error_m_s)
-            jobs.append((sck, settings.seed + 1 + k, float(dens_mc[k % len(dens_mc)]), settings.dry_run_s,
-                         settings.runup_s, settings.personality))
-        workers = settings.workers or os.cpu_count() or 1
-        say(f"monte carlo: {nmc} dry runs on {workers} processes")
+        base = dataclasses.replace(scenario, bridge=dataclasses.replace(scenario.bridge, runup_s=settings.runup_s))
+        jobs = [_Job(_random_initial_conditions(base, rng, settings.initial_spacing_error_m,
+                                                settings.initial_velocity_error_m_s),
+                     settings.seed + 1 + k, float(dens_mc[k % len(dens_mc)])) for k in range(nmc)]
+        workers = max(1, min(settings.workers or os.cpu_count() or 1, nmc))
+        # chunks: each flies the shared prefix once; a few per worker keep the progress lines coming
+        size = max(1, math.ceil(nmc / (workers * 4)))
+        horizon = settings.dry_run_s if settings.monte_carlo_s is None else settings.monte_carlo_s
+        hold = settings.monte_carlo_hold_s or None
+        chunks = [(base, jobs[k:k + size], horizon, settings.runup_s, settings.personality, settings.seed, hold)
+                  for k in range(0, nmc, size)]
+        say(f"monte carlo: {nmc} dry runs (formation up to {horizon:g} s"
+            f"{f', ending {hold:g} s after settling' if hold else ''}) on {workers} processes")
         t0 = time.perf_counter()
-        done = 0
-        if workers == 1:
-            for j in jobs:
-                rep.monte_carlo.append(_mc_job(j))
-                done += 1
-                if done % max(1, nmc // 10) == 0:
-                    say(f"monte carlo: {done}/{nmc} ({time.perf_counter() - t0:.1f} s)")
-        else:
-            with cf.ProcessPoolExecutor(max_workers=workers) as ex:
-                for r in ex.map(_mc_job, jobs, chunksize=max(1, nmc // (workers * 8))):
-                    rep.monte_carlo.append(r)
-                    done += 1
-                    if done % max(1, nmc // 10) == 0:
-                        say(f"monte carlo: {done}/{nmc} ({time.perf_counter() - t0:.1f} s)")
+        step = max(1, nmc // 10)
+        pool = cf.ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
+        try:
+            for rs in (pool.map(_mc_chunk, chunks) if pool is not None else map(_mc_chunk, chunks)):
+                before = len(rep.monte_carlo)
+                rep.monte_carlo.extend(rs)
+                if len(rep.monte_carlo) // step > before // step:
+                    say(f"monte carlo: {len(rep.monte_carlo)}/{nmc} ({time.perf_counter() - t0:.1f} s)")
+        finally:
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)
+        rep.monte_carlo_wall_s = time.perf_counter() - t0
         st = rep.mc_stats()
         okm = st["convergence_rate"] >= settings.min_convergence_rate
         rep.checks.append(("Monte Carlo convergence rate", okm,

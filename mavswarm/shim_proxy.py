@@ -168,10 +168,10 @@ class _GpiDecoder:
 
 
 def _distance_m(a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
-    import pymap3d
+    from .geo import NedFrame
 
-    e, n, u = pymap3d.geodetic2enu(b[0], b[1], b[2], a[0], a[1], a[2])
-    return math.sqrt(e * e + n * n + u * u)
+    n, e, d = NedFrame(*a).ned_m(*b)
+    return math.sqrt(n * n + e * e + d * d)
 
 
 class ShimProxy:

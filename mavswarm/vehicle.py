@@ -8,7 +8,7 @@ waits go through the injected clock (``clock.sleep``), which on a virtual
 clock steps the simulation.
 
 Positions are reported in one common local NED frame: GLOBAL_POSITION_INT is
-converted with pymap3d relative to a shared reference (the leader's first
+converted (WGS-84, :class:`mavswarm.geo.NedFrame`) relative to a shared reference (the leader's first
 fix, or a configured origin). LOCAL_POSITION_NED is *not* used for that —
 every autopilot has its own local origin.
 
@@ -25,11 +25,11 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, BinaryIO
 
-import pymap3d
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .clock import Clock
+from .geo import NedFrame
 
 __all__ = [
     "VehicleError",
@@ -355,7 +355,7 @@ class Vehicle:
             sg.timestamp = max(0, int((time.time() - 1420070400.0) * 1e5))
             sg.allow_unsigned_callback = lambda _mav, msg_id: msg_id == mavlink.MAVLINK_MSG_ID_RADIO_STATUS
         self.state = VehicleState()
-        self.origin: tuple[float, float, float] | None = None
+        self._frame: NedFrame | None = None
         self.counters: dict[str, int] = {
             "rx_packets": 0, "rx_bad": 0, "rx_bad_signature": 0, "rx_other_system": 0, "tx_packets": 0,
         }
@@ -382,6 +382,15 @@ class Vehicle:
         self.last_setpoint_s = -math.inf
 
     # ------------------------------------------------------------ receive
+    @property
+    def origin(self) -> tuple[float, float, float] | None:
+        """The shared local frame's origin (lat_deg, lon_deg, alt_m); positions are NED metres from it."""
+        return None if self._frame is None else self._frame.origin
+
+    @origin.setter
+    def origin(self, value: tuple[float, float, float] | None) -> None:
+        self._frame = None if value is None else NedFrame(*value)
+
     def poll(self) -> int:
         """Read and handle everything waiting; return the number of messages handled."""
         data = self.transport.recv()
@@ -477,8 +486,8 @@ class Vehicle:
             s.alt_m = m.alt * 1e-3
             s.relative_alt_m = m.relative_alt * 1e-3
             s.vel_ned_m_s = (m.vx * 1e-2, m.vy * 1e-2, m.vz * 1e-2)
-            if self.origin is not None:
-                s.pos_ned_m = tuple(pymap3d.geodetic2ned(s.lat_deg, s.lon_deg, s.alt_m, *self.origin))
+            if self._frame is not None:
+                s.pos_ned_m = self._frame.ned_m(s.lat_deg, s.lon_deg, s.alt_m)
             s.have_position = True
         elif t == "HEARTBEAT":
             if m.get_srcComponent() != 1 and m.type == mavlink.MAV_TYPE_GCS:
@@ -588,20 +597,29 @@ class Vehicle:
                                        timeout_s=1.0, retries=2) == mavlink.MAV_RESULT_ACCEPTED
         except (CommandDenied, CommandTimeout):
             pos_ok = False
-        wanted = [
-            (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 200_000),
-            (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 500_000),
-            (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 500_000),
-        ]
-        if self.dialect == "ardupilot":
-            wanted.append((mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 500_000))
-        for msg_id, interval in wanted:
-            self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, wait=False)
+        self.set_monitor_rates(gps_hz=5.0, status_hz=2.0)
         self.counters["legacy_stream_request"] = 0
         if not pos_ok and self.dialect == "ardupilot":
             self.counters["legacy_stream_request"] = 1
             self.mav.request_data_stream_send(self.target_system or 1, self.target_component,
                                               mavlink.MAV_DATA_STREAM_POSITION, int(position_rate_hz), 1)
+
+    def set_monitor_rates(self, gps_hz: float, status_hz: float) -> None:
+        """Rates of the monitoring telemetry (GPS_RAW_INT; SYS_STATUS, EXTENDED_SYS_STATE and,
+        on ArduPilot, EKF_STATUS_REPORT), by SET_MESSAGE_INTERVAL without waiting for the ACKs.
+
+        Readiness checks want them fast; in flight they only watch health, and a
+        cellular link has better uses for the bandwidth.
+        """
+        wanted = [
+            (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, gps_hz),
+            (mavlink.MAVLINK_MSG_ID_SYS_STATUS, status_hz),
+            (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, status_hz),
+        ]
+        if self.dialect == "ardupilot":
+            wanted.append((mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, status_hz))
+        for msg_id, hz in wanted:
+            self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, int(round(1e6 / hz)), wait=False)
 
     def command_long(
         self, command: int, p1: float = 0, p2: float = 0, p3: float = 0, p4: float = 0,

@@ -234,6 +234,16 @@ class Fleet:
                 for sink in sinks:
                     sink(frames)
 
+    def reseed(self, seed: int) -> None:
+        """Restart every vehicle's noise generator from ``seed`` (as if the fleet had been made with it).
+
+        Lets a caller branch many runs from one shared state (e.g. a Monte
+        Carlo forking from one airborne formation) with independent noise.
+        """
+        self.seed = int(seed)
+        for v in self.vehicles:
+            v.reseed(self.seed)
+
     # -------------------------------------------------------------- failures
     def kill(self, i: int) -> None:
         """Failure injection: vehicle ``i`` stops sending and receiving (state frozen)."""

@@ -6,7 +6,7 @@ module does the same exact transformation (WGS-84 geodetic -> ECEF ->
 tangent-plane NED at the origin, and back with Bowring's closed-form
 inverse) in a few microseconds of plain float arithmetic.  It agrees with
 pymap3d to well below a millimetre over tens of kilometres (checked in
-``tests/test_mock_geo.py``), so a bridge that uses pymap3d sees exactly the
+``tests/test_mock_fleet.py``), so a bridge that converts positions exactly sees the
 positions the mock flies.
 """
 

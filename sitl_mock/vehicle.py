@@ -172,7 +172,7 @@ class MockVehicle:
             self.mav.signing.link_id = 0
             self.mav.signing.timestamp = self._signing_timestamp()
         self._parsers.clear()
-        self.rng = random.Random(self.seed * 1000003 + self.index)
+        self.reseed(self.seed)
         self.pn = self.pe = self.pd = 0.0
         self.vn = self.ve = self.vd = 0.0
         self.an = self.ae = self.ad = 0.0
@@ -620,6 +620,11 @@ class MockVehicle:
         self.armed = False
         self._ctl = ("idle",)
         self.has_flown = False
+
+    def reseed(self, seed: int) -> None:
+        """Restart the noise generator (GPS and velocity noise) from ``seed``."""
+        self.seed = int(seed)
+        self.rng = random.Random(self.seed * 1000003 + self.index)
 
     # ------------------------------------------------------------ messages
     def _noisy_position(self) -> tuple[float, float, float]:

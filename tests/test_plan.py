@@ -133,3 +133,42 @@ def test_cli_plan_exit_codes(tmp_path):
 def test_repo_plan_file_loads():
     sc, st = load_plan(REPO / "configs" / "plan-paper.yaml")
     assert st.bound == "time_varying" and st.monte_carlo_runs == 40 and sc.name == "paper-triangle"
+
+
+@pytest.mark.parametrize("personality", ["ardupilot", "px4"])
+def test_the_run_up_delivers_the_configured_initial_conditions(personality):
+    """At engagement each follower is at its configured spacing error and near its velocity error."""
+    import numpy as np
+
+    sc = scenario(paper_dict())
+    r = dry_run(sc, seed=1, duration_s=0.5, runup_s=20.0, personality=personality, record=True)
+    err = r.trajectory["err"][0]  # (followers, [dx, dy, zx, zy]) at the first formation tick
+    want = np.array([list(c.spacing_error_m) + list(c.velocity_error_m_s) for c in sc.simulation.initial_conditions])
+    assert np.abs(err[:, :2] - want[:, :2]).max() < 0.1
+    assert np.abs(err[:, 2:] - want[:, 2:]).max() < 0.12
+
+
+def test_forked_monte_carlo_runs_are_exactly_runs_flown_from_the_start():
+    """The fork from the shared prefix is an optimisation only: every result is bit for bit the cold run's."""
+    import numpy as np
+
+    from mavswarm.plan import _Job, _mc_chunk, _random_initial_conditions
+
+    sc = scenario(paper_dict())
+    rng = np.random.default_rng(5)
+    jobs = [_Job(_random_initial_conditions(sc, rng, 0.5, 0.5), 11 + k, lam)
+            for k, lam in enumerate((0.05, 0.1, 0.01))]
+    forked = _mc_chunk((sc, jobs, 12.0, 12.0, "ardupilot", 2, 3.0))
+    assert len(forked) == 3
+    for job, got in zip(jobs, forked):
+        cold = dry_run(job.scenario, job.seed, job.density_per_m2, 12.0, 12.0, prefix_seed=2, settle_hold_s=3.0)
+        assert got.summary == cold.summary and got.sim_s == cold.sim_s
+        assert (got.seed, got.density_per_m2) == (job.seed, job.density_per_m2)
+        # the early stop: converged, and the formation ended 3 s after it settled, before the 12 s horizon
+        s = got.summary
+        assert s["converged"] and s["formation_duration_s"] < 12.0
+        assert s["formation_duration_s"] == pytest.approx(s["settling_time_s"] + 3.0, abs=0.06)
+        assert any("stopping early" in e["event"] for e in s["events"])
+    # the initial conditions, seeds and densities did take effect
+    assert len({r.summary["worst_spacing_error_m"] for r in forked}) == 3
+    assert len({json.dumps(r.summary["links"], sort_keys=True) for r in forked}) == 3

@@ -169,3 +169,20 @@ def test_readiness_waits_for_the_prearm_health_bit():
     pipe.inbox += enc.sys_status_encode(pre, pre, pre, 500, 12000, 0, 90, 0, 0, 0, 0, 0, 0).pack(enc)
     v.poll()
     assert v.readiness() == ""
+
+
+def test_local_frame_matches_pymap3d_to_a_tenth_of_a_millimetre():
+    """The bridge's geodetic -> NED conversion against pymap3d, the reference implementation."""
+    import numpy as np
+    import pymap3d
+
+    from mavswarm.geo import NedFrame
+
+    rng = np.random.default_rng(7)
+    for lat0, lon0, h0 in [(-35.363261, 149.165230, 584.0), (47.397742, 8.545594, 488.0), (78.2, -15.6, 10.0)]:
+        frame = NedFrame(lat0, lon0, h0)
+        for dn, de, dh in rng.uniform(-5000, 5000, (50, 3)):
+            lat, lon, h = pymap3d.ned2geodetic(dn, de, dh * 0.05, lat0, lon0, h0)
+            want = pymap3d.geodetic2ned(lat, lon, h, lat0, lon0, h0)
+            assert np.allclose(frame.ned_m(lat, lon, h), want, atol=1e-4, rtol=0)
+            assert np.allclose(want, (dn, de, dh * 0.05), atol=1e-3)
