@@ -57,8 +57,8 @@ __all__ = [
 ]
 
 
-def slot_shift(delta0_m: np.ndarray, z0_m_s: np.ndarray, t_rel_s: float, runup_s: float
-               ) -> tuple[np.ndarray, np.ndarray]:
+def slot_shift(delta0_m: Sequence[float], z0_m_s: Sequence[float], t_rel_s: float, runup_s: float
+               ) -> tuple[tuple[float, float], tuple[float, float]]:
     """Shift of a follower's run-up slot from its nominal place, and the shift's rate, at ``t_rel_s``
     from engagement, so that it starts the formation at spacing error ``delta0_m`` and velocity
     error ``z0_m_s`` (spacing error = leader - follower - offset, velocity error = follower -
@@ -72,21 +72,21 @@ def slot_shift(delta0_m: np.ndarray, z0_m_s: np.ndarray, t_rel_s: float, runup_s
     which the autopilot's velocity loop can follow. With no run-up the slot
     carries delta0 from the start (and no velocity error).
     """
-    delta0 = np.asarray(delta0_m, float)
-    z0 = np.asarray(z0_m_s, float)
+    dx, dy = float(delta0_m[0]), float(delta0_m[1])
+    zx, zy = float(z0_m_s[0]), float(z0_m_s[1])
     if runup_s <= 0.0:
-        return -delta0, np.zeros(2)
+        return (-dx, -dy), (0.0, 0.0)
     tl = min(IC_LEAD_S, runup_s)
     if t_rel_s <= -tl:
-        return np.zeros(2), np.zeros(2)
+        return (0.0, 0.0), (0.0, 0.0)
     if t_rel_s >= 0.0:
-        return -delta0 + z0 * t_rel_s, z0.copy()
+        return (-dx + zx * t_rel_s, -dy + zy * t_rel_s), (zx, zy)
     x = (t_rel_s + tl) / tl
     hp = x ** 3 * (10.0 - 15.0 * x + 6.0 * x * x)  # 0 -> 1, flat at both ends
-    dhp = 30.0 * x * x * (1.0 - x) ** 2
-    hv = x ** 3 * (-4.0 + 7.0 * x - 3.0 * x * x)  # 0 -> 0, slope 0 -> 1, flat curvature at both ends
+    dhp = 30.0 * x * x * (1.0 - x) ** 2 / tl
+    hv = tl * x ** 3 * (-4.0 + 7.0 * x - 3.0 * x * x)  # 0 -> 0, slope 0 -> 1, flat curvature at both ends
     dhv = x * x * (-12.0 + 28.0 * x - 15.0 * x * x)
-    return -delta0 * hp + z0 * tl * hv, -delta0 * dhp / tl + z0 * dhv
+    return (-dx * hp + zx * hv, -dy * hp + zy * hv), (-dx * dhp + zx * dhv, -dy * dhp + zy * dhv)
 
 
 def phase_of(now_s: float, t_engage_s: float) -> str:
@@ -292,6 +292,7 @@ class Bridge:
         self.n = n
         fs = scenario.formation.followers
         self.offsets = np.array([f.offset_m for f in fs], float)  # (n, 2): leader minus follower
+        self._offsets = self.offsets.tolist()
         self.vbar = np.array(scenario.formation.leader_velocity_m_s, float)
         self.nb = scenario.formation.neighbour_indices()
         self.law = FormationLaw.build([(f.gains_x, f.gains_y) for f in fs], self.offsets, self.nb)
@@ -319,6 +320,7 @@ class Bridge:
         ic = {c.follower_id: c for c in conditions}
         self.delta0 = np.array([ic[f.id].spacing_error_m if f.id in ic else (0.0, 0.0) for f in fs], float)
         self.z0 = np.array([ic[f.id].velocity_error_m_s if f.id in ic else (0.0, 0.0) for f in fs], float)
+        self._ics = (self.delta0.tolist(), self.z0.tolist())
 
     def branch_time_s(self) -> float:
         """From this time on the run depends on the initial conditions (see :func:`slot_shift`;
@@ -480,10 +482,6 @@ class Bridge:
             self._descended.add(i)
             return alt
         return alt + STAGGER_M * (i + 1)
-
-    def _slot_shift(self, i: int, t_rel: float) -> tuple[np.ndarray, np.ndarray]:
-        """Follower ``i``'s moving slot relative to its nominal one, ``t_rel`` s from engagement, and its rate."""
-        return slot_shift(self.delta0[i], self.z0[i], t_rel, self.cfg.runup_s)
 
     def _assembled(self) -> bool:
         """Every follower descended and within ``JOIN_RADIUS_M`` of its slot, at the formation altitude."""
@@ -703,15 +701,18 @@ class Bridge:
                     self._send(self.vehicles[i + 1], cmds[i])
             else:
                 t_rel = -math.inf if phase == "assemble" else now - self.t_engage_s
+                d0, z0 = self._ics
+                P, V, off = pos.tolist(), vel.tolist(), self._offsets
+                k = cfg.runup_gain_1_s
                 for i in range(n):
                     me = i + 1
-                    dslot, _ = self._slot_shift(i, t_rel)
+                    (sx, sy), _ = slot_shift(d0[i], z0[i], t_rel, cfg.runup_s)
                     # the slot's velocity one velocity time constant ahead: the autopilot's lag
-                    _, dv = self._slot_shift(i, t_rel + cfg.velocity_time_constant_s)
-                    slot = pos[0] - self.offsets[i] + dslot
-                    v_slot = vel[0] + dv
-                    cmds[i] = v_slot + cfg.runup_gain_1_s * (slot - pos[me])
-                    slot_err = float(np.hypot(*(slot - pos[me])))
+                    _, (wx, wy) = slot_shift(d0[i], z0[i], t_rel + cfg.velocity_time_constant_s, cfg.runup_s)
+                    ex = P[0][0] - off[i][0] + sx - P[me][0]  # slot - position
+                    ey = P[0][1] - off[i][1] + sy - P[me][1]
+                    cmds[i] = (V[0][0] + wx + k * ex, V[0][1] + wy + k * ey)
+                    slot_err = math.hypot(ex, ey)
                     self._slot_err[i] = slot_err
                     self._send(self.vehicles[me], cmds[i], self._runup_altitude_m(i, slot_err))
             self.tick_latency_s.append(time.perf_counter() - t_read)

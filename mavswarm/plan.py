@@ -558,33 +558,42 @@ def run_plan(
     # the Monte Carlo
     nmc = settings.monte_carlo_runs
     if nmc > 0:
+        t0 = time.perf_counter()
         rng = np.random.default_rng(settings.seed)
         dens_mc = [settings.density_per_m2] if settings.density_per_m2 is not None else list(dens)
         base = dataclasses.replace(scenario, bridge=dataclasses.replace(scenario.bridge, runup_s=settings.runup_s))
-        jobs = [_Job(_random_initial_conditions(base, rng, settings.initial_spacing_error_m,
-                                                settings.initial_velocity_error_m_s),
-                     settings.seed + 1 + k, float(dens_mc[k % len(dens_mc)])) for k in range(nmc)]
         workers = max(1, min(settings.workers or os.cpu_count() or 1, nmc))
-        # chunks: each flies the shared prefix once; a few per worker keep the progress lines coming
-        size = max(1, math.ceil(nmc / (workers * 4)))
+        # chunks: each flies the shared prefix once; three per worker keep the progress lines coming
+        size = max(1, math.ceil(nmc / (workers * 3)))
         horizon = settings.dry_run_s if settings.monte_carlo_s is None else settings.monte_carlo_s
         hold = settings.monte_carlo_hold_s or None
-        chunks = [(base, jobs[k:k + size], horizon, settings.runup_s, settings.personality, settings.seed, hold)
-                  for k in range(0, nmc, size)]
         say(f"monte carlo: {nmc} dry runs (formation up to {horizon:g} s"
             f"{f', ending {hold:g} s after settling' if hold else ''}) on {workers} processes")
-        t0 = time.perf_counter()
-        step = max(1, nmc // 10)
-        pool = cf.ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
-        try:
-            for rs in (pool.map(_mc_chunk, chunks) if pool is not None else map(_mc_chunk, chunks)):
-                before = len(rep.monte_carlo)
-                rep.monte_carlo.extend(rs)
-                if len(rep.monte_carlo) // step > before // step:
-                    say(f"monte carlo: {len(rep.monte_carlo)}/{nmc} ({time.perf_counter() - t0:.1f} s)")
-        finally:
-            if pool is not None:
-                pool.shutdown(cancel_futures=True)
+
+        def chunks():  # drawn in order (reproducible), handed out as soon as each is drawn
+            for k0 in range(0, nmc, size):
+                jobs = [_Job(_random_initial_conditions(base, rng, settings.initial_spacing_error_m,
+                                                        settings.initial_velocity_error_m_s),
+                             settings.seed + 1 + k, float(dens_mc[k % len(dens_mc)]))
+                        for k in range(k0, min(k0 + size, nmc))]
+                yield (base, jobs, horizon, settings.runup_s, settings.personality, settings.seed, hold)
+
+        def report(rs: list[DryRunResult]) -> None:
+            rep.monte_carlo.extend(rs)
+            say(f"monte carlo: {len(rep.monte_carlo)}/{nmc} ({time.perf_counter() - t0:.1f} s)")
+
+        if workers == 1:
+            for c in chunks():
+                report(_mc_chunk(c))
+        else:
+            with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+                try:
+                    futures = [pool.submit(_mc_chunk, c) for c in chunks()]
+                    for f in futures:  # in order: the report lists the runs as they were drawn
+                        report(f.result())
+                except BaseException:
+                    pool.shutdown(cancel_futures=True)
+                    raise
         rep.monte_carlo_wall_s = time.perf_counter() - t0
         st = rep.mc_stats()
         okm = st["convergence_rate"] >= settings.min_convergence_rate

@@ -379,20 +379,25 @@ class WirelessDelayModel(DelayModel):
 
 
 class _WirelessSampler(_Sampler):
-    BATCH = 2048
+    # network draws in batches (each is a Poisson field: dozens of random numbers), growing from
+    # FIRST_BATCH to BATCH so that a short-lived line (a Monte Carlo run) does not draw thousands it never uses
+    FIRST_BATCH = 128
+    BATCH = 4096
 
     def __init__(self, model: WirelessDelayModel, rng: np.random.Generator):
         self.model = model
         self.rng = rng
         self.alpha = model.params.path_loss_exponent
         self.buf: list[float] = []
+        self.batch = self.FIRST_BATCH
         self.held: float | None = None
         self.held_until_s = -math.inf
 
     def _next_unit_sinr(self) -> float:
         if not self.buf:
             m = self.model
-            self.buf = sample_sinr(self.rng, self.BATCH, 1.0, m.density_per_m2, m.params)[::-1].tolist()
+            self.buf = sample_sinr(self.rng, self.batch, 1.0, m.density_per_m2, m.params)[::-1].tolist()
+            self.batch = min(2 * self.batch, self.BATCH)
         return self.buf.pop()
 
     def draw(self, now_s, distance_m):

@@ -197,6 +197,7 @@ class MockVehicle:
         self._pending_reboot_s: float | None = None
         self._stream_interval_s: dict[int, float] = {}
         self._next_due_s: dict[int, float] = {}
+        self._soonest_due_s = -math.inf  # earliest _next_due_s (-inf: recompute)
         self._generators: dict[int, Callable[[], Any]] = {
             TELEMETRY_MESSAGES["HEARTBEAT"]: self._msg_heartbeat,
             TELEMETRY_MESSAGES["SYS_STATUS"]: self._msg_sys_status,
@@ -417,10 +418,14 @@ class MockVehicle:
             self._stream_interval_s[msgid] = 0.0
             self._next_due_s.pop(msgid, None)
         self._active = [(k, v, self._generators[k]) for k, v in self._stream_interval_s.items() if v > 0]
+        self._soonest_due_s = -math.inf
 
     def _run_streams(self) -> None:
         t = self.t_s + _EPS_S
+        if t < self._soonest_due_s:  # nothing due in this sub-step
+            return
         due = self._next_due_s
+        soonest = math.inf
         for msgid, interval, gen in self._active:
             d = due[msgid]
             if t >= d:
@@ -431,6 +436,9 @@ class MockVehicle:
                 if d < t:
                     d = self.t_s + interval
                 due[msgid] = d
+            if d < soonest:
+                soonest = d
+        self._soonest_due_s = soonest
 
     # -------------------------------------------------------------- time
     def advance_to(self, t_s: float) -> None:
