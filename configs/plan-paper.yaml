@@ -5,7 +5,8 @@ plan:
   dry_run_s: 30              # formation seconds per dry run (after the run-up)
   runup_s: 20
   personality: ardupilot
-  monte_carlo_runs: 40
+  monte_carlo_runs: 200        # each forks from one shared take-off, assembly and run-up
+  monte_carlo_hold_s: 5        # a run ends 5 s after its errors settled within tolerance
   initial_spacing_error_m: 0.5
   initial_velocity_error_m_s: 0.5
   min_convergence_rate: 0.95

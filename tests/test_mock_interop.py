@@ -32,6 +32,14 @@ class _Lines:
         for line in stream:
             self.q.put(line)
 
+    def seen(self, pattern, timeout_s):
+        """Whether a line containing ``pattern`` came (so far, or within ``timeout_s``)."""
+        try:
+            self.wait(pattern, timeout_s, anywhere=True)
+            return True
+        except AssertionError:
+            return False
+
     def wait(self, pattern, timeout_s=15.0, anywhere=False):
         """Wait for a line containing ``pattern`` after the previous match (or anywhere so far)."""
         if anywhere and any(pattern in line for line in self.all):
@@ -71,7 +79,12 @@ def test_mavproxy_connects_changes_mode_arms_and_takes_off(tmp_path):
     try:
         out.wait("Detected vehicle 1:1", 20)
         out.wait("online system 1")
-        out.wait("EKF3 IMU0 is using GPS", anywhere=True)  # our STATUSTEXT at estimator readiness, shown as "AP: ..."
+        # Copter announces estimator readiness once, by STATUSTEXT ("AP: ..." in MAVProxy). A MAVProxy slower
+        # to start than the 0.5 s the mock takes to get ready misses it: then reboot the vehicle, now that
+        # MAVProxy is online, and watch it come up again
+        if not out.seen("EKF3 IMU0 is using GPS", timeout_s=3.0):
+            fleet.restart(0)
+            out.wait("EKF3 IMU0 is using GPS")
         cmd("mode guided")
         out.wait("DO_SET_MODE: ACCEPTED")
         out.wait("Received", 15, anywhere=True)  # "Received 13 parameters": MAVProxy downloaded the parameter list

@@ -132,7 +132,7 @@ def test_cli_plan_exit_codes(tmp_path):
 
 def test_repo_plan_file_loads():
     sc, st = load_plan(REPO / "configs" / "plan-paper.yaml")
-    assert st.bound == "time_varying" and st.monte_carlo_runs == 40 and sc.name == "paper-triangle"
+    assert st.bound == "time_varying" and st.monte_carlo_runs == 200 and st.monte_carlo_hold_s == 5.0 and sc.name == "paper-triangle"
 
 
 @pytest.mark.parametrize("personality", ["ardupilot", "px4"])
