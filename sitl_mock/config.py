@@ -72,6 +72,10 @@ class MockConfig:
         Disarm this long after touchdown (PX4 COM_DISARM_LAND; ArduPilot 0).
     instance_offset_ned_m : tuple of float
         Home of instance ``i`` is the fleet home moved by ``i`` times this.
+    gps_glitch_reset_s : float
+        After a GPS jump (:meth:`MockVehicle.gps_jump`), how long the
+        estimator rejects the fix before it resets its position to it
+        (ArduPilot EKF3: about 10 s).
     gps_noise_m : float
         Standard deviation of white noise on reported horizontal position.
     velocity_noise_m_s : float
@@ -92,6 +96,13 @@ class MockConfig:
         counted (flood protection).
     peer_timeout_s : float
         A UDP peer silent for this long (wall clock) stops receiving telemetry.
+    faults : list of dict
+        Failure injection scheduled from the fleet's start, per vehicle index:
+        ``{kind: gps_jump, vehicle: 1, at_s: 60, offset_ned_m: [3, 0, 0],
+        reset_after_s: 0}``; ``{kind: burst_loss, vehicle: 2, mean_good_s: 10,
+        mean_bad_s: 0.8, min_bad_s: 0.3, max_bad_s: 2, seed: 1, uplink: true}``
+        (a Gilbert–Elliott channel); ``{kind: outage, vehicle: 2, at_s: 60,
+        duration_s: 1.5, period_s: 20, count: 3}``. See :mod:`sitl_mock.faults`.
     """
 
     velocity_tau_s: float = 0.6
@@ -114,6 +125,7 @@ class MockConfig:
     disarm_delay_s: float = 10.0
     land_disarm_delay_s: float = 2.0
     instance_offset_ned_m: tuple = (0.0, 5.0, 0.0)
+    gps_glitch_reset_s: float = 10.0
     gps_noise_m: float = 0.0
     velocity_noise_m_s: float = 0.0
     wind_ned_m_s: tuple = (0.0, 0.0, 0.0)
@@ -124,6 +136,7 @@ class MockConfig:
     telemetry_rates_hz: dict = field(default_factory=dict)
     rx_queue_limit_bytes: int = 65536
     peer_timeout_s: float = 10.0
+    faults: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.validate()
@@ -135,7 +148,7 @@ class MockConfig:
                     "takeoff_alt_m", "guided_timeout_s", "offboard_loss_timeout_s",
                     "offboard_min_rate_hz", "battery_capacity_mah", "physics_dt_s", "peer_timeout_s")
         non_negative = ("land_slow_alt_m", "rtl_alt_m", "boot_delay_s", "ekf_ready_delay_s", "disarm_delay_s",
-                        "land_disarm_delay_s", "gps_noise_m", "velocity_noise_m_s",
+                        "land_disarm_delay_s", "gps_noise_m", "gps_glitch_reset_s", "velocity_noise_m_s",
                         "wind_tracking_error", "hover_current_a")
         for name in positive + non_negative:
             v = getattr(self, name)
@@ -167,6 +180,14 @@ class MockConfig:
                 raise ConfigError(f"telemetry_rates_hz.{k}: unknown message; expected one of {', '.join(sorted(TELEMETRY_MESSAGES))}")
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or v > 1000:
                 raise ConfigError(f"telemetry_rates_hz.{k}: expected a rate 0..1000 Hz, got {v!r}")
+
+        from .faults import check_fault
+        if not isinstance(self.faults, (list, tuple)):
+            raise ConfigError(f"faults: expected a list of fault mappings, got {self.faults!r}")
+        try:
+            self.faults = [check_fault(k, f) for k, f in enumerate(self.faults)]
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
 
     def replace(self, **changes: Any) -> "MockConfig":
         """Return a copy with some fields changed (validated)."""

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import hashlib
+import math
 from typing import Any, Callable, Sequence
 
 from .clock import VirtualClock
 from .config import MockConfig
+from .faults import BurstLoss, LossModel, Outages
 from .geo import LocalFrame
 from .vehicle import MockVehicle, make_vehicle
 
@@ -94,7 +96,7 @@ class MemoryLink:
         v = self._fleet.vehicles[self.index]
         inbox, self._inbox, self._inbox_bytes = self._inbox, [], 0
         for chunk in inbox:
-            v.feed(chunk, ("mem", id(self)))
+            self._fleet.feed(self.index, chunk, ("mem", id(self)))
 
 
 class Fleet:
@@ -148,6 +150,10 @@ class Fleet:
         ]
         self._links: dict[int, MemoryLink] = {}
         self._sinks: list[list[Callable[[Sequence[bytes]], None]]] = [[] for _ in range(count)]
+        self._loss: dict[int, tuple[LossModel, bool]] = {}
+        self._scheduled: list[tuple[float, int, dict]] = []
+        for k, f in enumerate(self.config.faults):
+            self._schedule(k, dict(f), t0)
 
     # -------------------------------------------------------------- links
     def memory_link(self, i: int, name: str = "default") -> MemoryLink:
@@ -214,8 +220,11 @@ class Fleet:
 
     def update(self) -> float:
         """Run every vehicle up to ``clock.now()`` (any clock); return that time."""
-        self._pump()
         now = self.clock.now()
+        while self._scheduled and self._scheduled[0][0] <= now:
+            _, i, f = self._scheduled.pop(0)
+            self.gps_jump(i, f["offset_ned_m"], f.get("reset_after_s"))
+        self._pump()
         for v in self.vehicles:
             v.advance_to(now)
         self.flush()
@@ -227,12 +236,28 @@ class Fleet:
 
     def flush(self) -> None:
         """Deliver frames produced so far (e.g. replies generated while feeding) to all sinks."""
-        for v, sinks in zip(self.vehicles, self._sinks):
+        for i, (v, sinks) in enumerate(zip(self.vehicles, self._sinks)):
             if v.outbox:
                 frames = v.outbox
                 v.outbox = []
+                if i in self._loss:
+                    model, now = self._loss[i][0], self.clock.now()
+                    kept = [f for f in frames if not model.lost(now)]
+                    v.counters["link_lost_frames"] += len(frames) - len(kept)
+                    frames = kept
+                    if not frames:
+                        continue
                 for sink in sinks:
                     sink(frames)
+
+    def feed(self, i: int, data: bytes, channel: Any) -> None:
+        """Bytes from a client to vehicle ``i`` (through its uplink loss model, if any)."""
+        loss = self._loss.get(i)
+        v = self.vehicles[i]
+        if loss is not None and loss[1] and loss[0].lost(self.clock.now()):
+            v.counters["link_lost_chunks"] += 1
+            return
+        v.feed(data, channel)
 
     # -------------------------------------------------------------- failures
     def kill(self, i: int) -> None:
@@ -241,6 +266,45 @@ class Fleet:
         v = self.vehicles[i]
         v.alive = False
         v.outbox.clear()
+
+    def set_link_loss(self, i: int, model: LossModel | None, uplink: bool = True) -> None:
+        """Failure injection: vehicle ``i``'s link loses packets per ``model`` (None: a clean link again).
+
+        Every frame the vehicle sends asks ``model.lost(now)``; with ``uplink``
+        so does every chunk of bytes it receives (commands, set-points), on
+        every transport. Lost frames are counted (``link_lost_frames``,
+        ``link_lost_chunks``). See :mod:`sitl_mock.faults`.
+        """
+        self._check(i)
+        if model is None:
+            self._loss.pop(i, None)
+        else:
+            if not callable(getattr(model, "lost", None)):
+                raise TypeError("model: expected a loss model with lost(t_s) (sitl_mock.faults)")
+            self._loss[i] = (model, bool(uplink))
+
+    def gps_jump(self, i: int, offset_ned_m: Sequence[float], reset_after_s: float | None = None) -> None:
+        """Failure injection: vehicle ``i``'s GPS fix jumps by ``offset_ned_m`` (see :meth:`MockVehicle.gps_jump`)."""
+        self._check(i)
+        self.vehicles[i].gps_jump(tuple(offset_ned_m), reset_after_s)
+        self.flush()
+
+    def _schedule(self, k: int, f: dict, t0: float) -> None:
+        """A ``faults:`` entry of the config (validated there) as an action at its time."""
+        i = f["vehicle"]
+        if not 0 <= i < self.count:
+            raise ValueError(f"faults[{k}].vehicle: expected 0..{self.count - 1}, got {i}")
+        if f["kind"] == "gps_jump":
+            self._scheduled.append((t0 + f["at_s"], i, f))
+            self._scheduled.sort(key=lambda x: x[0])
+        elif f["kind"] == "burst_loss":
+            self.set_link_loss(i, BurstLoss(f["mean_good_s"], f["mean_bad_s"], min_bad_s=f.get("min_bad_s", 0.0),
+                                            max_bad_s=f.get("max_bad_s", math.inf),
+                                            seed=f.get("seed", self.seed * 7919 + i), start_s=t0),
+                               f.get("uplink", True))
+        else:  # outages
+            self.set_link_loss(i, Outages.periodic(t0 + f["at_s"], f["duration_s"], f.get("period_s", math.inf),
+                                                   f.get("count", 1)), f.get("uplink", True))
 
     def restart(self, i: int) -> None:
         """Reboot vehicle ``i``: same sysid, new boot (time_boot_ms from 0), on the ground, disarmed."""

@@ -210,7 +210,7 @@ class UdpFleetServer:
                 del peers[oldest]
                 self.counters["peers_evicted"] += 1
             peers[addr] = now_wall
-            v.feed(data, ("udp", addr))
+            self.fleet.feed(i, data, ("udp", addr))
 
     def _accept(self, i: int) -> None:
         try:
@@ -239,7 +239,7 @@ class UdpFleetServer:
             return
         v = self.fleet.vehicles[i]
         if v.alive:
-            v.feed(data, ("tcp", id(c)))
+            self.fleet.feed(i, data, ("tcp", id(c)))
 
     def serve_forever(self) -> None:
         """Run the loop until :meth:`stop` is called (opens sockets first if needed)."""

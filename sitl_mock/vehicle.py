@@ -195,6 +195,10 @@ class MockVehicle:
         self._ready_announced = False
         self._failsafe = False
         self._pending_reboot_s: float | None = None
+        # GPS jump injection (see gps_jump): offsets of the GPS fix and of the EKF output from the truth
+        self.gps_offset_ned_m = (0.0, 0.0, 0.0)
+        self.ekf_offset_ned_m = (0.0, 0.0, 0.0)
+        self._glitch_reset_at_s: float | None = None
         self._stream_interval_s: dict[int, float] = {}
         self._next_due_s: dict[int, float] = {}
         self._generators: dict[int, Callable[[], Any]] = {
@@ -590,6 +594,8 @@ class MockVehicle:
                     self.disarm("landed")
             elif self.t_s - max(self._landed_since_s, self._armed_at_s) >= self.cfg.disarm_delay_s - _EPS_S:
                 self.disarm("auto disarm")
+        if self._glitch_reset_at_s is not None and self.t_s >= self._glitch_reset_at_s - _EPS_S:
+            self._ekf_reset_to_gps()
         if self._pending_reboot_s is not None and self.t_s >= self._pending_reboot_s:
             self._pending_reboot_s = None
             self.boot(self.t_s)
@@ -622,12 +628,63 @@ class MockVehicle:
         self.has_flown = False
 
     # ------------------------------------------------------------ messages
-    def _noisy_position(self) -> tuple[float, float, float]:
+    def _noisy_position(self, offset: tuple[float, float, float] | None = None) -> tuple[float, float, float]:
+        """Reported position: the truth plus the EKF's offset (default) or another one, plus noise."""
+        on, oe, od = self.ekf_offset_ned_m if offset is None else offset
         s = self.cfg.gps_noise_m
         if s > 0.0:
             g = self.rng.gauss
-            return (self.pn + g(0.0, s), self.pe + g(0.0, s), self.pd + g(0.0, s * 1.5))
-        return (self.pn, self.pe, self.pd)
+            return (self.pn + on + g(0.0, s), self.pe + oe + g(0.0, s), self.pd + od + g(0.0, s * 1.5))
+        return (self.pn + on, self.pe + oe, self.pd + od)
+
+    # ------------------------------------------------------------ GPS jumps
+    @property
+    def gps_glitching(self) -> bool:
+        """True while the estimator rejects a GPS fix that jumped (EKF_GPS_GLITCHING)."""
+        return self._glitch_reset_at_s is not None
+
+    def gps_jump(self, offset_ned_m: tuple[float, float, float], reset_after_s: float | None = None) -> None:
+        """Failure injection: the GPS fix jumps by ``offset_ned_m`` (and stays there).
+
+        Like ArduPilot's EKF3 the estimator first rejects the jumped fix: its
+        output (GLOBAL_POSITION_INT, LOCAL_POSITION_NED) stays continuous,
+        EKF_STATUS_REPORT sets EKF_GPS_GLITCHING with a large position
+        variance and the autopilot says "GPS Glitch or Compass error". After
+        ``reset_after_s`` (default ``gps_glitch_reset_s``) it resets its
+        position to the GPS: the reported position steps by the offset and it
+        says "Glitch cleared". ``reset_after_s = 0`` resets at once (the step
+        appears in the next GLOBAL_POSITION_INT). A second jump that brings
+        the fix back to the estimate before the reset clears the glitch
+        without a step. Only the reported position moves; the vehicle does not.
+        """
+        dn, de, dd = (float(x) for x in offset_ned_m)
+        if not all(math.isfinite(x) for x in (dn, de, dd)):
+            raise ValueError(f"offset_ned_m: expected three finite numbers, got {offset_ned_m!r}")
+        wait = self.cfg.gps_glitch_reset_s if reset_after_s is None else float(reset_after_s)
+        if not (math.isfinite(wait) and wait >= 0.0):
+            raise ValueError(f"reset_after_s: expected a number >= 0, got {reset_after_s!r}")
+        g = self.gps_offset_ned_m
+        self.gps_offset_ned_m = (g[0] + dn, g[1] + de, g[2] + dd)
+        self.counters["gps_jumps"] += 1
+        if math.dist(self.gps_offset_ned_m, self.ekf_offset_ned_m) < 1e-6:
+            if self.gps_glitching:  # the fix came back to the estimate
+                self._glitch_reset_at_s = None
+                self.statustext(M.MAV_SEVERITY_CRITICAL, "Glitch cleared")
+            return
+        if wait == 0.0:
+            self._ekf_reset_to_gps()
+            return
+        if not self.gps_glitching:
+            self.statustext(M.MAV_SEVERITY_CRITICAL, "GPS Glitch or Compass error")
+        self._glitch_reset_at_s = self.t_s + wait
+
+    def _ekf_reset_to_gps(self) -> None:
+        was = self.gps_glitching
+        self._glitch_reset_at_s = None
+        self.ekf_offset_ned_m = self.gps_offset_ned_m
+        self.counters["ekf_position_resets"] += 1
+        if was:
+            self.statustext(M.MAV_SEVERITY_CRITICAL, "Glitch cleared")
 
     def _noisy_velocity(self) -> tuple[float, float, float]:
         s = self.cfg.velocity_noise_m_s
@@ -678,7 +735,7 @@ class MockVehicle:
         t_us = int((self.t_s - self.t_boot_s) * 1e6)
         if not self.ready:
             return self.mav.gps_raw_int_encode(t_us, M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 9999, 9999, 0, 65535, 0)
-        n, e, d = self._noisy_position()
+        n, e, d = self._noisy_position(self.gps_offset_ned_m)
         lat, lon, alt = self.home.to_geodetic(n, e, d)
         vn, ve, _ = self._noisy_velocity()
         gs = math.hypot(vn, ve)
@@ -710,7 +767,8 @@ class MockVehicle:
             n, e, d = self._noisy_position()
             vn, ve, vd = self._noisy_velocity()
         else:
-            n, e, d, vn, ve, vd = self.pn, self.pe, self.pd, self.vn, self.ve, self.vd
+            on, oe, od = self.ekf_offset_ned_m
+            n, e, d, vn, ve, vd = self.pn + on, self.pe + oe, self.pd + od, self.vn, self.ve, self.vd
         lat, lon, alt = self.home.to_geodetic(n, e, d)
         return self.mav.global_position_int_encode(int(since_boot_s * 1000.0) & 0xFFFFFFFF, round(lat * 1e7),
                                                    round(lon * 1e7),
@@ -759,6 +817,8 @@ class MockVehicle:
         if self.ready:
             flags = (M.EKF_ATTITUDE | M.EKF_VELOCITY_HORIZ | M.EKF_VELOCITY_VERT | M.EKF_POS_HORIZ_REL
                      | M.EKF_POS_HORIZ_ABS | M.EKF_POS_VERT_ABS | M.EKF_PRED_POS_HORIZ_REL | M.EKF_PRED_POS_HORIZ_ABS)
+            if self.gps_glitching:  # GPS rejected: the position innovations fail (variance ratio > 1)
+                return self.mav.ekf_status_report_encode(flags | M.EKF_GPS_GLITCHING, 0.3, 1.5, 0.1, 0.01, 0.0)
             return self.mav.ekf_status_report_encode(flags, 0.02, 0.02, 0.02, 0.01, 0.0)
         flags = M.EKF_ATTITUDE | M.EKF_VELOCITY_VERT | M.EKF_POS_VERT_ABS | M.EKF_CONST_POS_MODE
         return self.mav.ekf_status_report_encode(flags, 0.5, 1.0, 0.1, 0.05, 0.0)

@@ -1,0 +1,112 @@
+"""sitl_mock failure injection: GPS jumps (EKF3-like glitch handling), burst packet loss, the faults: config."""
+
+from __future__ import annotations
+
+import pytest
+
+from mockutil import M, MemClient, make_fleet, ready_vehicle
+
+from sitl_mock import ConfigError, Fleet, MockConfig, VirtualClock
+from sitl_mock.faults import BurstLoss, Outages
+
+
+def _positions(c, mtype="GLOBAL_POSITION_INT"):
+    return [(m.lat, m.lon) for _, m in c.log if m.get_type() == mtype]
+
+
+def streaming(personality="ardupilot", **cfg):
+    fleet, c = ready_vehicle(personality, **cfg)
+    for msg_id in (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_GPS_RAW_INT, M.MAVLINK_MSG_ID_EKF_STATUS_REPORT):
+        c.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 100_000)
+    c.step(0.1, 3)
+    c.log.clear()
+    return fleet, c
+
+
+def test_a_gps_jump_is_rejected_by_the_ekf_then_reset_to_like_ekf3():
+    fleet, c = streaming(gps_glitch_reset_s=4.0)
+    v = fleet.vehicles[0]
+    fleet.gps_jump(0, (0.0, 3.0, 0.0))  # 3 m east
+    c.step(0.1, 20)
+    gpi, raw = _positions(c), _positions(c, "GPS_RAW_INT")
+    # the fix jumped at once (about 3 m east: 3 / (111320 cos(lat)) deg), the EKF output did not move
+    assert raw[-1][1] - gpi[-1][1] == pytest.approx(3.0 / (111320 * 0.8153) * 1e7, rel=0.02)
+    assert len(set(gpi)) == 1
+    ekf = c.of_type("EKF_STATUS_REPORT")
+    assert ekf[0].flags & M.EKF_GPS_GLITCHING and ekf[0].pos_horiz_variance > 1.0
+    assert "GPS Glitch or Compass error" in [m.text for m in c.of_type("STATUSTEXT")]
+    c.log.clear()
+    c.step(0.1, 25)  # past the 4 s reset: the EKF takes the fix, its output steps 3 m, the flag clears
+    gpi = _positions(c)
+    assert gpi[-1][1] - gpi[0][1] == pytest.approx(3.0 / (111320 * 0.8153) * 1e7, rel=0.02)
+    assert not c.of_type("EKF_STATUS_REPORT")[-1].flags & M.EKF_GPS_GLITCHING
+    assert "Glitch cleared" in [m.text for m in c.of_type("STATUSTEXT")]
+    assert v.counters["ekf_position_resets"] == 1 and v.position_ned_m == (0.0, 0.0, 0.0)  # it never moved
+
+
+def test_a_glitch_that_comes_back_before_the_reset_leaves_no_step():
+    fleet, c = streaming()
+    fleet.gps_jump(0, (5.0, 0.0, 0.0))
+    c.step(0.1, 10)
+    assert fleet.vehicles[0].gps_glitching
+    fleet.gps_jump(0, (-5.0, 0.0, 0.0))
+    c.step(0.1, 10)
+    assert not fleet.vehicles[0].gps_glitching and len(set(_positions(c))) == 1
+    assert fleet.vehicles[0].counters["ekf_position_resets"] == 0
+    with pytest.raises(ValueError, match="offset_ned_m"):
+        fleet.gps_jump(0, (float("nan"), 0, 0))
+    with pytest.raises(ValueError, match="reset_after_s"):
+        fleet.gps_jump(0, (1, 0, 0), reset_after_s=-1)
+
+
+def test_burst_loss_is_a_reproducible_gilbert_elliott_channel_with_bounded_spells():
+    a = BurstLoss(2.0, 0.6, min_bad_s=0.3, max_bad_s=2.0, seed=5)
+    b = BurstLoss(2.0, 0.6, min_bad_s=0.3, max_bad_s=2.0, seed=5)
+    ts = [k * 0.01 for k in range(100_000)]
+    la = [a.lost(t) for t in ts]
+    assert la == [b.lost(t) for t in ts]
+    d = [t1 - t0 for t0, t1 in a.spells]
+    assert len(d) > 300 and min(d) >= 0.3 - 1e-9 and max(d) <= 2.0 + 1e-9
+    lost_fraction = sum(la) / len(la)
+    assert lost_fraction == pytest.approx(sum(d) / 1000.0, abs=0.01)  # lost exactly inside the spells
+    assert 0.1 < lost_fraction < 0.35  # 0.6 s mean (clipped) bad against 2 s good
+    with pytest.raises(ValueError, match="mean_bad_s"):
+        BurstLoss(1.0, 0.0)
+    with pytest.raises(ValueError, match="max_bad_s"):
+        BurstLoss(1.0, 1.0, min_bad_s=2.0, max_bad_s=1.0)
+
+
+def test_link_loss_drops_telemetry_and_commands_on_the_vehicle_link():
+    fleet, c = streaming()
+    fleet.set_link_loss(0, Outages([(fleet.clock.now(), fleet.clock.now() + 1.0)]))
+    c.command_long(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    c.step(0.1, 9)
+    assert c.log == [] and fleet.vehicles[0].counters["link_lost_frames"] > 20
+    assert fleet.vehicles[0].counters["link_lost_chunks"] == 1
+    c.step(0.1, 5)
+    assert c.of_type("GLOBAL_POSITION_INT") and not c.of_type("AUTOPILOT_VERSION")  # the request was lost
+    fleet.set_link_loss(0, None)
+    with pytest.raises(TypeError):
+        fleet.set_link_loss(0, object())
+
+
+def test_faults_in_the_config_are_validated_and_scheduled():
+    cfg = MockConfig(faults=[{"kind": "gps_jump", "vehicle": 1, "at_s": 3.0, "offset_ned_m": [0, 2, 0],
+                              "reset_after_s": 0},
+                             {"kind": "outage", "vehicle": 0, "at_s": 1.0, "duration_s": 0.5, "period_s": 2.0,
+                              "count": 3}])
+    fleet = Fleet(2, "ardupilot", VirtualClock(), config=cfg)
+    fleet.step(2.9)
+    assert fleet.vehicles[1].ekf_offset_ned_m == (0.0, 0.0, 0.0)
+    fleet.step(0.2)
+    assert fleet.vehicles[1].ekf_offset_ned_m == (0.0, 2.0, 0.0)
+    assert fleet._loss[0][0].spells == [(1.0, 1.5), (3.0, 3.5), (5.0, 5.5)]
+    for bad, msg in [({"kind": "meteor", "vehicle": 0}, "faults[0].kind: expected one of"),
+                     ({"kind": "gps_jump", "vehicle": 0, "at_s": 1}, "faults[0].offset_ned_m: required"),
+                     ({"kind": "outage", "vehicle": 0, "at_s": 1, "duration_s": 0}, "faults[0].duration_s"),
+                     ({"kind": "burst_loss", "vehicle": 0, "mean_good_s": 1, "mean_bad_s": 1, "colour": 1},
+                      "faults[0].colour: unknown key")]:
+        with pytest.raises(ConfigError, match=msg.replace("[", r"\[").replace("]", r"\]")):
+            MockConfig(faults=[bad])
+    with pytest.raises(ValueError, match=r"faults\[0\].vehicle"):
+        Fleet(1, config=MockConfig(faults=[{"kind": "outage", "vehicle": 3, "at_s": 1, "duration_s": 1}]))
