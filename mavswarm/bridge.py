@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .clock import Clock
 from .config import BridgeConfig, Scenario
@@ -276,6 +277,19 @@ class Bridge:
         self._slot_err = [math.inf] * len(self.offsets)
         for v in self.vehicles:
             v.idle_hook = self._keepalive_all
+            v.jump_threshold_m = self.cfg.position_jump_m
+        # who acts on whose position: the leader's is every follower's, a follower's its own and its listeners'
+        adj = self.law.adjacency > 0
+        self._uses = np.zeros((n, n + 1), bool)  # [i, k]: follower i (0-based) uses vehicle k's state
+        self._uses[:, 0] = True
+        self._uses[:, 1:] = adj | np.eye(n, dtype=bool)
+        self._index = {id(v): k for k, v in enumerate(self.vehicles)}
+        self._jumps_seen = [0] * (n + 1)
+        self._jump: dict[int, dict] = {}  # vehicle index -> the jump under confirmation
+        self._held: set[int] = set()  # vehicle indices holding their velocity on a jumped position
+        self._glitching = [False] * (n + 1)
+        self._reboots_seen = [0] * (n + 1)
+        self._stale_why: dict[int, str] = {}
 
     def _keepalive_all(self) -> None:
         """While any vehicle waits for a command, keep every vehicle's set-points streaming."""
@@ -379,17 +393,29 @@ class Bridge:
     def _event(self, text: str) -> None:
         self.summary.events.append((round(self.clock.now(), 3), text))
 
-    def _report_stale(self, stale_rows: np.ndarray, delays: np.ndarray, now: float) -> None:
-        """Events when a follower starts and stops holding on stale information."""
+    def _report_stale(self, stale_rows: np.ndarray, delays: np.ndarray, tele_age: np.ndarray, now: float) -> None:
+        """Events when a follower starts and stops holding on stale information.
+
+        Stale: the leader's or a neighbour's state through the links older than
+        ``stale_info_s``, or the telemetry of a vehicle it uses (itself, the
+        leader, its neighbours) older than ``MAX_EXTRAPOLATION_S``.
+        """
         for i in range(self.n):
             name = self.vehicles[i + 1].name
-            if stale_rows[i] and i not in self._stale:
+            k_old = int(np.argmax(tele_age[i]))
+            tele_stale = tele_age[i, k_old] > MAX_EXTRAPOLATION_S
+            if (stale_rows[i] or tele_stale) and i not in self._stale:
                 self._stale.add(i)
-                age = np.nan_to_num(delays[i], nan=np.inf).max()
                 self.summary.stale_holds += 1
-                self._event(f"{name}: information {'never received' if math.isinf(age) else f'{age:.2f} s old'}"
-                            f" (> {self.cfg.stale_info_s:g} s): holding its velocity")
-            elif not stale_rows[i] and i in self._stale:
+                if stale_rows[i]:
+                    age = np.nan_to_num(delays[i], nan=np.inf).max()
+                    why = (f"information {'never received' if math.isinf(age) else f'{age:.2f} s old'}"
+                           f" (> {self.cfg.stale_info_s:g} s)")
+                else:
+                    why = (f"telemetry of {self.vehicles[k_old].name} {tele_age[i, k_old]:.2f} s old"
+                           f" (> {MAX_EXTRAPOLATION_S:g} s, too old to extrapolate)")
+                self._event(f"{name}: {why}: holding its velocity")
+            elif not (stale_rows[i] or tele_stale) and i in self._stale:
                 self._stale.discard(i)
                 self._event(f"{name}: information fresh again")
 
@@ -407,6 +433,180 @@ class Bridge:
                 vjv[i, j] = fvel[i] if view is None else view[0]
                 delays[i, 1] = math.nan if view is None else view[1]
         return v1v, vjv
+
+    def _separation_guard(self, p3: np.ndarray, now: float) -> float:
+        """Smallest 3-D distance between two vehicles with a position; abort below ``min_separation_m``."""
+        iu = self._pairs
+        diff = p3[:, None, :] - p3[None, :, :]
+        dist = np.sqrt((diff ** 2).sum(-1))[iu]
+        dist = np.where(np.isnan(dist), np.inf, dist)  # a vehicle without a position yet (rebooting)
+        k_min = int(np.argmin(dist))
+        dmin = float(dist[k_min])
+        self.summary.min_separation_m = min(self.summary.min_separation_m, dmin)
+        if dmin < self.cfg.min_separation_m:
+            a, b = self.vehicles[iu[0][k_min]].name, self.vehicles[iu[1][k_min]].name
+            raise FormationAborted(f"minimum separation {dmin:.2f} m < {self.cfg.min_separation_m:g} m "
+                                   f"({a}-{b}, {phase_of(now, self.t_engage_s)})")
+        return dmin
+
+    def _rerequest_position(self, v: Vehicle, now: float) -> None:
+        """A vehicle that still beats but sends no position may have rebooted (ArduPilot then streams
+        nothing until asked): ask for GLOBAL_POSITION_INT again, at most once a second."""
+        last = getattr(v, "_position_rerequested_s", -math.inf)
+        if v.seconds_since_heartbeat() < 2.0 and now - last >= 1.0:
+            v._position_rerequested_s = now
+            rate = self.cfg.telemetry_rate_hz or max(2.0 * self.cfg.rate_hz, 10.0)
+            v.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                           int(1e6 / rate), wait=False)
+
+    def _position_jump_guard(self, now: float) -> None:
+        """GPS jumps: hold the users of a jumped position, then accept it or abort (``on_position_jump``).
+
+        A jump (:meth:`Vehicle._check_jump`) starts a confirmation window of
+        ``position_jump_confirm_s``; the jumped vehicle (if a follower) and every
+        follower that uses its position hold their velocity meanwhile. A step
+        back that cancels the jump (a glitch that reverted) ends the window at
+        once; further steps restart it. At its end the new position is accepted
+        (``accept``) or the run aborts (``abort``). EKF_STATUS_REPORT's
+        EKF_GPS_GLITCHING (ArduPilot rejecting its GPS) is reported as events.
+        """
+        cfg = self.cfg
+        for k, v in enumerate(self.vehicles):
+            if v.ekf_gps_glitching != self._glitching[k]:
+                self._glitching[k] = v.ekf_gps_glitching
+                self._event(f"{v.name}: EKF reports a GPS glitch (GPS rejected; its position may reset)"
+                            if v.ekf_gps_glitching else f"{v.name}: EKF GPS glitch cleared")
+            new = v.position_jumps[self._jumps_seen[k]:]
+            self._jumps_seen[k] = len(v.position_jumps)
+            for _t, step, dt in new:
+                j = self._jump.setdefault(k, {"offset": np.zeros(3), "t0": now})
+                j["offset"] += step
+                j["until"] = now + cfg.position_jump_confirm_s
+                size = float(np.linalg.norm(step))
+                if float(np.linalg.norm(j["offset"])) < cfg.position_jump_m:
+                    del self._jump[k]
+                    self._event(f"{v.name}: position stepped back {size:.2f} m: the jump reverted; controllers resume")
+                    continue
+                users = [self.vehicles[i + 1].name for i in np.flatnonzero(self._uses[:, k])]
+                self._event(f"{v.name}: position jumped {size:.2f} m in {dt * 1e3:.0f} ms, more than its velocity "
+                            f"explains (> {cfg.position_jump_m:g} m): {', '.join(users)} hold their velocity "
+                            f"for {cfg.position_jump_confirm_s:g} s")
+        for k, j in list(self._jump.items()):
+            if now >= j["until"]:
+                name, size = self.vehicles[k].name, float(np.linalg.norm(j["offset"]))
+                if cfg.on_position_jump == "abort":
+                    raise FormationAborted(f"{name}: position jumped {size:.2f} m and stayed "
+                                           f"(GPS jump or EKF reset; on_position_jump: abort)")
+                del self._jump[k]
+                self._event(f"{name}: new position accepted ({size:.2f} m off the old track, steady for "
+                            f"{cfg.position_jump_confirm_s:g} s); controllers resume")
+        self._held = {i + 1 for k in self._jump for i in np.flatnonzero(self._uses[:, k])}
+
+    def _on_reboot(self, rebooted: list[int]) -> float:
+        """A vehicle rebooted: abort (``on_reboot: abort``) or fly it back; return the pause in s."""
+        names = ", ".join(self.vehicles[k].name for k in rebooted)
+        if self.cfg.on_reboot == "abort":
+            raise FormationAborted(f"{names} rebooted mid-flight (time_boot_ms went back)")
+        if 0 in rebooted:
+            raise FormationAborted(f"{names} rebooted mid-flight; only a follower can rejoin (the leader "
+                                   f"carries the formation)")
+        t0 = self.clock.now()
+        for k in rebooted:
+            self._reboots_seen[k] = self.vehicles[k].reboots
+            self._event(f"{self.vehicles[k].name} rebooted mid-flight (time_boot_ms went back): the others hold; "
+                        f"bringing it back (within {self.cfg.rejoin_timeout_s:g} s)")
+            self._rejoin(k, t0 + self.cfg.rejoin_timeout_s)
+        pause = self.clock.now() - t0
+        if not math.isinf(self.t_engage_s):
+            self.t_engage_s += pause  # the pause is not formation time
+        self._event(f"formation resumed after a {pause:.1f} s pause")
+        return pause
+
+    def _rejoin(self, k: int, deadline: float) -> None:
+        """Fly rebooted follower ``k`` back to its slot while every other vehicle holds.
+
+        On its new boot the vehicle is on the ground, disarmed, in its boot
+        mode, streaming nothing or its defaults: request telemetry, wait for
+        readiness, set the mode, arm, take off to its staggered join altitude
+        (``STAGGER_M`` per follower above the formation), fly to its slot
+        (the leader's position minus the offset) above the others, descend.
+        Guards stay on: separation, the others' lost link, a second reboot,
+        the stop request and ``rejoin_timeout_s``.
+        """
+        cfg = self.cfg
+        v = self.vehicles[k]
+        i = k - 1
+        alt = self.sc.formation.altitude_m
+        join_alt = alt + STAGGER_M * (i + 1)
+        period = 1.0 / cfg.rate_hz
+        stage = ["waiting for its heartbeat"]
+        others = [u for j, u in enumerate(self.vehicles) if j != k]
+
+        def tick(drive: Callable[[], None] | None = None) -> None:
+            self._poll_all()
+            now = self.clock.now()
+            if self.stop_requested():
+                raise FormationAborted(f"interrupted while {v.name} rejoined")
+            if now > deadline:
+                raise FormationAborted(f"{v.name} rebooted and did not rejoin within {cfg.rejoin_timeout_s:g} s "
+                                       f"({stage[0]})")
+            if v.reboots > self._reboots_seen[k]:
+                raise FormationAborted(f"{v.name} rebooted again while rejoining")
+            lost = [u.name for u in others if u.seconds_since_position() > cfg.lost_link_abort_s]
+            if lost:
+                raise FormationAborted(f"lost link to {', '.join(lost)} while {v.name} rejoined")
+            self._separation_guard(np.array([u.state.pos_ned_m for u in self.vehicles], float), now)
+            for u in others:
+                u.send_velocity_ned(0.0, 0.0, self._vd(u))
+            if drive is not None:
+                drive()
+            self.clock.sleep(period)
+
+        def until(pred: Callable[[], bool], what: Callable[[], str], drive: Callable[[], None] | None = None) -> None:
+            while not pred():
+                stage[0] = what()
+                tick(drive)
+
+        until(lambda: v.seconds_since_heartbeat() < 2.0, lambda: "waiting for its heartbeat")
+        stage[0] = "requesting telemetry"
+        v.request_streams(cfg.telemetry_rate_hz or max(2.0 * cfg.rate_hz, 10.0))
+        until(lambda: v.readiness() == "", lambda: f"not ready: {v.readiness()}")
+        stage[0] = "arming"
+        if v.dialect == "px4":
+            t_stream = self.clock.now() + 1.2  # OFFBOARD needs set-points streaming first
+            until(lambda: self.clock.now() >= t_stream, lambda: "streaming set-points for OFFBOARD",
+                  lambda: v.send_velocity_ned(0.0, 0.0, 0.0))
+            v.set_mode("OFFBOARD")
+            v.arm()
+        else:
+            v.set_mode("GUIDED")
+            v.arm()
+            v.takeoff(join_alt)
+        self._event(f"{v.name}: ready and armed on its new boot; climbing to {join_alt:g} m")
+
+        def climb() -> None:
+            if v.dialect == "px4" or v.state.relative_alt_m > join_alt - 0.5:
+                v.send_velocity_ned(0.0, 0.0, self._vd(v, join_alt))
+
+        until(lambda: abs(v.state.relative_alt_m - join_alt) < 0.5, lambda: "climbing", climb)
+
+        def slot_error() -> np.ndarray:
+            lead = np.array(self.vehicles[0].state.pos_ned_m[:2], float)
+            return lead - self.offsets[i] - np.array(v.state.pos_ned_m[:2], float)
+
+        def to_slot(altitude_m: float) -> Callable[[], None]:
+            # proportional near the slot, and never faster than it can brake at half its acceleration (no overshoot)
+            def drive() -> None:
+                err = slot_error()
+                d = float(np.hypot(*err))
+                speed = min(cfg.speed_max_m_s, cfg.runup_gain_1_s * d, math.sqrt(cfg.accel_max_m_s2 * d))
+                self._send(v, err * (speed / max(d, 1e-9)), altitude_m)
+            return drive
+
+        until(lambda: float(np.hypot(*slot_error())) < JOIN_RADIUS_M, lambda: "flying to its slot", to_slot(join_alt))
+        until(lambda: abs(v.state.relative_alt_m - alt) < 0.3 and float(np.hypot(*slot_error())) < JOIN_RADIUS_M,
+              lambda: "descending into its slot", to_slot(alt))
+        self._event(f"{v.name} rejoined its slot")
 
     # Positions are extrapolated to the tick time with the reported velocity: telemetry from
     # different vehicles arrives at different instants, and at 7 m/s a 25 ms difference is
@@ -439,6 +639,11 @@ class Bridge:
             for i in range(self.n))
 
     def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None) -> None:
+        if self._held and self._index.get(id(v)) in self._held:
+            # acting on a jumped position: keep the velocity (it is not affected), no climb or descent
+            vn, ve = v.state.vel_ned_m_s[:2]
+            v.send_velocity_ned(float(vn), float(ve), 0.0)
+            return
         vn, ve = float(vel_xy[0]), float(vel_xy[1])
         sp = math.hypot(vn, ve)
         if sp > self.cfg.speed_max_m_s:
@@ -543,9 +748,14 @@ class Bridge:
             self._poll_all()
             t_read = time.perf_counter()  # instrumentation only: processing latency in wall time
             # ---- reboot guard: a vehicle that restarted is on the ground, disarmed, in its boot mode
-            rebooted = [v.name for v in self.vehicles if v.reboots]
+            rebooted = [k for k, v in enumerate(self.vehicles) if v.reboots > self._reboots_seen[k]]
             if rebooted:
-                raise FormationAborted(f"{', '.join(rebooted)} rebooted mid-flight (time_boot_ms went back)")
+                pause = self._on_reboot(rebooted)
+                t_end += pause
+                assemble_deadline += pause
+                lost_since.clear()
+                next_tick = self.clock.now()
+                continue
             # ---- lost-link guard
             stale = [i for i, v in enumerate(self.vehicles) if v.seconds_since_position() > cfg.lost_link_timeout_s]
             for i in list(lost_since):
@@ -555,6 +765,7 @@ class Bridge:
                 if i not in lost_since:
                     lost_since[i] = now
                     self._event(f"{self.vehicles[i].name}: no telemetry for {cfg.lost_link_timeout_s:g} s")
+                self._rerequest_position(self.vehicles[i], now)
             if stale:
                 oldest = min(lost_since[i] for i in stale)
                 if cfg.lost_link_action == "abort" or now - oldest >= cfg.lost_link_abort_s:
@@ -567,6 +778,7 @@ class Bridge:
                 next_tick += period
                 self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
                 continue
+            self._position_jump_guard(now)
             # states, each position extrapolated to now with its velocity (see _extrapolation)
             states = [v.state for v in self.vehicles]
             p3 = np.array([st.pos_ned_m for st in states], float)  # (n+1, 3)
@@ -575,16 +787,7 @@ class Bridge:
             vel = v3[:, :2]
             pos = p3[:, :2] + age[:, None] * vel  # (n+1, 2)
             # ---- separation (3-D) and geofence guards
-            diff = p3[:, None, :] - p3[None, :, :]
-            iu = self._pairs
-            dist = np.sqrt((diff ** 2).sum(-1))[iu]
-            k_min = int(np.argmin(dist))
-            dmin = float(dist[k_min])
-            self.summary.min_separation_m = min(self.summary.min_separation_m, dmin)
-            if dmin < cfg.min_separation_m:
-                a, b = self.vehicles[iu[0][k_min]].name, self.vehicles[iu[1][k_min]].name
-                raise FormationAborted(f"minimum separation {dmin:.2f} m < {cfg.min_separation_m:g} m "
-                                       f"({a}-{b}, {phase_of(now, self.t_engage_s)})")
+            dmin = self._separation_guard(p3, now)
             far = np.hypot(pos[:, 0], pos[:, 1]).max()
             if far > cfg.geofence_radius_m:
                 raise FormationAborted(f"geofence: {far:.0f} m from the origin > {cfg.geofence_radius_m:g} m")
@@ -625,7 +828,12 @@ class Bridge:
                 # stale-information guard: a follower acting on information older than
                 # stale_info_s (a delay spike, a link outage) holds its velocity instead
                 stale_rows = np.nan_to_num(delays, nan=np.inf).max(axis=1) > cfg.stale_info_s
-                self._report_stale(stale_rows, delays, now)
+                # ... and so does one acting on telemetry too old to extrapolate (a burst of lost packets)
+                tele_age = np.where(self._uses, (now - np.array([st.t_rx_s for st in states]))[None, :], 0.0)
+                self._report_stale(stale_rows, delays, tele_age, now)
+                stale_rows |= tele_age.max(axis=1) > MAX_EXTRAPOLATION_S
+                if self._held:
+                    stale_rows[[k - 1 for k in self._held]] = True
                 us[stale_rows] = 0.0
                 T = cfg.velocity_time_constant_s
                 if T > 0:

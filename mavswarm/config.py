@@ -399,6 +399,11 @@ class BridgeConfig:
     lost_link_abort_s: float = 5.0
     lost_link_action: str = "hold"  # hold (then resume) | abort
     stale_info_s: float = 1.0  # a follower whose neighbour/leader information is older holds its velocity
+    position_jump_m: float = 1.0  # a position step this much beyond what the velocity explains is a jump
+    position_jump_confirm_s: float = 2.0  # users of a jumped position hold this long before the decision
+    on_position_jump: str = "abort"  # abort | accept (after the confirmation window)
+    on_reboot: str = "abort"  # abort | rejoin (a rebooted follower is flown back; the others hold)
+    rejoin_timeout_s: float = 120.0  # a rejoin not done by then aborts the run
     geofence_radius_m: float = 1000.0
     on_exit: str = "hold"  # hold | land
     runup_s: float = 20.0
@@ -702,6 +707,11 @@ def _bridge(node: Node) -> BridgeConfig:
         lost_link_abort_s=node.get_float("lost_link_abort_s", d.lost_link_abort_s, gt=0.0),
         lost_link_action=node.get_str("lost_link_action", d.lost_link_action, choices=("hold", "abort")),
         stale_info_s=node.get_float("stale_info_s", d.stale_info_s, gt=0.0),
+        position_jump_m=node.get_float("position_jump_m", d.position_jump_m, gt=0.0),
+        position_jump_confirm_s=node.get_float("position_jump_confirm_s", d.position_jump_confirm_s, gt=0.0),
+        on_position_jump=node.get_str("on_position_jump", d.on_position_jump, choices=("abort", "accept")),
+        on_reboot=node.get_str("on_reboot", d.on_reboot, choices=("abort", "rejoin")),
+        rejoin_timeout_s=node.get_float("rejoin_timeout_s", d.rejoin_timeout_s, gt=0.0),
         geofence_radius_m=node.get_float("geofence_radius_m", d.geofence_radius_m, gt=0.0),
         on_exit=node.get_str("on_exit", d.on_exit, choices=("hold", "land")),
         runup_s=node.get_float("runup_s", d.runup_s, ge=0.0, le=600.0),

@@ -89,6 +89,9 @@ def load_signing_key(path: str | None = None, env: str | None = None) -> bytes |
             pass
     return hashlib.sha256(t.encode("utf-8")).digest()
 
+#: Acceleration a position step may be explained by, beyond the velocity (m/s²), when telemetry has gaps.
+JUMP_ACCEL_MARGIN_M_S2 = 5.0
+
 #: SET_POSITION_TARGET_* type_mask: velocity only (ignore position, acceleration, yaw, yaw rate).
 VELOCITY_TYPE_MASK = 0x0DC7
 
@@ -378,6 +381,12 @@ class Vehicle:
         #: Called on every iteration of a wait (e.g. to keep other vehicles' set-points streaming).
         self.idle_hook: Callable[[], None] | None = None
         self.reboots = 0  # autopilot reboots seen (time_boot_ms went back)
+        self._boot_ms: int | None = None  # time_boot_ms of the last GLOBAL_POSITION_INT, position or not
+        self.ekf_gps_glitching = False  # EKF_STATUS_REPORT says the EKF rejects the GPS (ArduPilot)
+        #: Position steps beyond this (m) that the velocity cannot explain are recorded (None: not checked).
+        self.jump_threshold_m: float | None = None
+        #: (receive time, step NED m, autopilot time step s) of every position jump seen
+        self.position_jumps: list[tuple[float, tuple[float, float, float], float]] = []
         self.last_setpoint: tuple[float, float, float] | None = None
         self.last_setpoint_s = -math.inf
 
@@ -466,10 +475,15 @@ class Vehicle:
         t = m.get_type()
         if t == "GLOBAL_POSITION_INT":
             s = self.state
-            if s.have_position and m.time_boot_ms + 2000 < s.time_boot_ms:
+            if self._boot_ms is not None and m.time_boot_ms + 2000 < self._boot_ms:
                 # the autopilot's clock went back: it rebooted (same system id, new boot)
                 self.reboots += 1
                 self.counters["reboots"] = self.reboots
+                self._forget_boot()
+            self._boot_ms = m.time_boot_ms
+            if m.lat == 0 and m.lon == 0:
+                return  # ArduPilot before its EKF has an origin: no position (not the Gulf of Guinea)
+            prev = (s.time_boot_ms, s.pos_ned_m, s.vel_ned_m_s) if s.have_position else None
             s.t_rx_s = now
             s.time_boot_ms = m.time_boot_ms
             s.lat_deg = m.lat * 1e-7
@@ -479,6 +493,8 @@ class Vehicle:
             s.vel_ned_m_s = (m.vx * 1e-2, m.vy * 1e-2, m.vz * 1e-2)
             if self.origin is not None:
                 s.pos_ned_m = tuple(pymap3d.geodetic2ned(s.lat_deg, s.lon_deg, s.alt_m, *self.origin))
+                if prev is not None and self.jump_threshold_m is not None:
+                    self._check_jump(now, prev)
             s.have_position = True
         elif t == "HEARTBEAT":
             if m.get_srcComponent() != 1 and m.type == mavlink.MAV_TYPE_GCS:
@@ -505,12 +521,43 @@ class Vehicle:
         elif t == "EKF_STATUS_REPORT":
             self.ekf_flags = m.flags
             self.ekf_seen = True
+            self.ekf_gps_glitching = bool(m.flags & mavlink.EKF_GPS_GLITCHING)
         elif t == "STATUSTEXT":
             text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
             self.statustext.append((now, text.rstrip("\x00")))
             del self.statustext[:-50]
         elif t == "EXTENDED_SYS_STATE":
             self.extended_landed_state = m.landed_state
+
+    def _check_jump(self, now: float, prev: tuple) -> None:
+        """A position step that the reported velocity cannot explain (GPS jump, EKF position reset).
+
+        The new position is compared with the previous one moved by the mean of
+        the two velocities over the autopilot's own time step (exact at
+        constant acceleration); what is left beyond ``jump_threshold_m`` plus
+        half of ``JUMP_ACCEL_MARGIN_M_S2`` × dt² is a jump.
+        """
+        t0_ms, p0, v0 = prev
+        s = self.state
+        dt = ((s.time_boot_ms - t0_ms) & 0xFFFFFFFF) * 1e-3
+        if not 0.0 < dt <= 60.0 or any(map(math.isnan, p0)):
+            return
+        v1 = s.vel_ned_m_s
+        step = [s.pos_ned_m[k] - p0[k] - 0.5 * (v0[k] + v1[k]) * dt for k in range(3)]
+        size = math.sqrt(sum(x * x for x in step))
+        if size > self.jump_threshold_m + 0.5 * JUMP_ACCEL_MARGIN_M_S2 * dt * dt:
+            self.position_jumps.append((now, tuple(step), dt))
+            self.counters["position_jumps"] = len(self.position_jumps)
+
+    def _forget_boot(self) -> None:
+        """After a reboot nothing cached from the old boot holds: readiness and position start again."""
+        self.state = VehicleState()
+        self.gps_fix_type = 0
+        self.ekf_flags = 0
+        self.ekf_seen = False
+        self.ekf_gps_glitching = False
+        self.sensors_present = self.sensors_enabled = self.sensors_health = 0
+        self.extended_landed_state = 0
 
     # ------------------------------------------------------------ waits
     def wait_for(self, predicate: Callable[[], bool], timeout_s: float, step_s: float = 0.02) -> bool:

@@ -256,10 +256,14 @@ def test_leader_legs_are_followed(tmp_path):
     assert rel < 0.10, rel
 
 
-def test_a_follower_that_reboots_mid_flight_aborts_the_run(tmp_path):
-    """A restarted autopilot (new boot, same sysid) cannot rejoin a formation in flight: the others hold."""
+@pytest.mark.parametrize("personality", ["px4", "ardupilot"])
+def test_a_follower_that_reboots_mid_flight_aborts_the_run(tmp_path, personality):
+    """By default (on_reboot: abort) a restarted autopilot (new boot, same sysid) aborts the run: the others hold.
+
+    PX4 streams after boot without being asked; ArduPilot streams nothing until the bridge, seeing
+    heartbeats but no position, asks for GLOBAL_POSITION_INT again."""
     sc = mock_scenario(lost_link_timeout_s=1.0, lost_link_abort_s=10.0)
-    fleet, clock, bridge, _ = in_memory("px4", sc, tmp_path)  # PX4 streams after boot without being asked
+    fleet, clock, bridge, _ = in_memory(personality, sc, tmp_path)
     bridge.setup()
     at_formation_time(clock, bridge, 5.0, lambda: fleet.restart(1))
     summary = bridge.run(30.0)
@@ -271,5 +275,6 @@ def test_a_follower_that_reboots_mid_flight_aborts_the_run(tmp_path):
     assert 0.0 < t_abort - t_reboot < 3.0
     t_lost = next(t for t, e in summary.events if e == "follower2: no telemetry for 1 s")
     assert t_reboot < t_lost < t_abort
-    assert bridge.vehicles[0].mode == "AUTO.LOITER" and bridge.vehicles[2].mode == "AUTO.LOITER"
+    hold = "AUTO.LOITER" if personality == "px4" else "BRAKE"
+    assert bridge.vehicles[0].mode == hold and bridge.vehicles[2].mode == hold
     assert summary.counters["follower2"]["reboots"] == 1
