@@ -350,6 +350,22 @@ class Bridge:
             self.clock.sleep(period)
         self._event("all at altitude")
 
+    def try_setup(self, takeoff: bool = True) -> str | None:
+        """:meth:`setup`, ending safe on failure: None when it worked, else the reason.
+
+        On a vehicle error or an abort (e.g. interrupted) every reachable
+        vehicle is told to hold, the summary says ``aborted: <reason>`` and
+        the records are written — what ``fly`` and ``demo`` need before they exit.
+        """
+        try:
+            self.setup(takeoff)
+        except (VehicleError, FormationAborted) as exc:
+            self.summary.outcome = f"aborted: {exc}"
+            self.hold_all(str(exc))
+            self._close_records()
+            return str(exc)
+        return None
+
     def _stream_zero(self, v: Vehicle, duration_s: float) -> None:
         end = self.clock.now() + duration_s
         while self.clock.now() < end:
@@ -365,6 +381,8 @@ class Bridge:
             if all(pred(v) for v in self.vehicles):
                 return
             now = self.clock.now()
+            if self.stop_requested():
+                raise FormationAborted(f"interrupted while waiting for {what}")
             if now >= next_report and self.on_second:
                 self.on_second("waiting for " + what + ": " + "; ".join(f"{v.name}: {why(v)}" for v in self.vehicles))
                 next_report = now + 5.0
@@ -660,6 +678,9 @@ class Bridge:
             except Exception:  # noqa: BLE001 - a dead transport must not stop the others
                 pass
         for v in self.vehicles:
+            if v.last_heartbeat_s == -math.inf:  # never heard from: no mode to change, no ACK to wait for
+                self._event(f"{v.name}: never heard from; nothing to command")
+                continue
             try:
                 if self.cfg.on_exit == "land":
                     v.land()

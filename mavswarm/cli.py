@@ -1,7 +1,11 @@
 """``mavswarm`` command line: a thin argparse layer over the library.
 
-Exit status: 0 success, 1 the job ran and failed (e.g. a formation did not
-converge), 2 bad input (arguments, configuration), 130 interrupted.
+Exit status (the table per command is in docs/user-guide.md, "Exit status"):
+0 success, 1 the job ran and failed (a formation that did not converge or was
+aborted by a guard, a NO-GO plan), 2 bad input (arguments, configuration, an
+endpoint that cannot be opened), 128 + N stopped by signal N (130 Ctrl-C,
+143 SIGTERM) where the command flies vehicles; ``shim`` ends on a signal as
+its normal way to stop (0).
 """
 
 from __future__ import annotations
@@ -109,9 +113,9 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from .bridge import Bridge, FormationAborted, link_lines, make_links
+    from .bridge import Bridge, link_lines, make_links
     from .clock import WallClock
-    from .vehicle import TlogWriter, Vehicle, VehicleError, load_signing_key, open_transport
+    from .vehicle import EndpointError, TlogWriter, Vehicle, load_signing_key, open_transport
 
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration must be > 0, got {args.duration:g}")
@@ -144,20 +148,21 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         if key is not None:
             print("mavswarm fly: MAVLink 2 signing on (unsigned or wrongly signed frames are rejected)", flush=True)
         eps = [sc.vehicles.leader, *sc.vehicles.followers]
-        for ep in eps:
-            vehicles.append(Vehicle(ep.role, open_transport(ep.connection), clock, ep.system_id,
-                                    sc.vehicles.dialect, tlog, signing_key=key))
+        for k, ep in enumerate(eps):
+            try:
+                transport = open_transport(ep.connection)
+            except EndpointError as exc:  # a bad or busy endpoint in the config: bad input, not a failed flight
+                where = "vehicles.leader" if k == 0 else f"vehicles.followers[{k - 1}]"
+                raise ConfigError(args.config, f"{where}.connection", str(exc)) from None
+            vehicles.append(Vehicle(ep.role, transport, clock, ep.system_id, sc.vehicles.dialect, tlog,
+                                    signing_key=key))
         bridge = Bridge(sc, vehicles, clock, links=make_links(sc, clock), log_dir=log_dir,
                         stop_requested=lambda: stop["signal"] != 0,
                         on_second=lambda line: print(line, flush=True))
         print(f"mavswarm fly: logs in {log_dir}", flush=True)
-        try:
-            bridge.setup()
-        except (VehicleError, FormationAborted) as exc:
-            bridge.summary.outcome = f"aborted: {exc}"
-            bridge.hold_all(str(exc))
-            bridge._close_records()
-            print(f"mavswarm fly: {exc}", file=sys.stderr)
+        failed = bridge.try_setup()
+        if failed is not None:
+            print(f"mavswarm fly: {failed}", file=sys.stderr)
             return EXIT_FAILED if not stop["signal"] else 128 + stop["signal"]
         summary = bridge.run(args.duration)
         d = summary.to_dict()

@@ -28,7 +28,7 @@ import numpy as np
 from .bridge import Bridge, link_lines, make_links
 from .clock import WallClock
 from .config import BridgeConfig, Endpoint, VehiclesConfig, load_scenario
-from .vehicle import TlogWriter, Vehicle, VehicleError, open_transport
+from .vehicle import TlogWriter, Vehicle, open_transport
 
 __all__ = ["run_demo", "start_mock", "MockProcess"]
 
@@ -157,11 +157,10 @@ def run_demo(args: argparse.Namespace) -> int:
         )
         print(f"mavswarm demo: delay shim = wireless model, λ = {args.density:g} UAV/m², "
               f"requirement {sc.stability.delay_requirement_s * 1e3:.1f} ms; logs in {out}", flush=True)
-        try:
-            bridge.setup()
-        except VehicleError as exc:
-            print(f"mavswarm demo: {exc}", file=sys.stderr)
-            return EXIT_FAILED
+        failed = bridge.try_setup()
+        if failed is not None:
+            print(f"mavswarm demo: {failed}", file=sys.stderr)
+            return EXIT_FAILED if not stop["signal"] else 128 + stop["signal"]
         summary = bridge.run(args.duration)
         d = summary.to_dict()
         print(f"mavswarm demo: {summary.outcome}; settling {_n(d['settling_time_s'])} s, worst spacing error "

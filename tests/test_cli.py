@@ -1,14 +1,19 @@
-"""`mavswarm analyze`: the table, the JSON, the options and bad input."""
+"""`mavswarm analyze`: the table, the JSON, the options and bad input; `fly` and `demo` exit statuses; the exit table."""
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from mavswarm.cli import main
+from mockutil import free_udp_port
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def run(*args, timeout=120):
@@ -69,3 +74,54 @@ def test_bad_input_is_one_clear_line_and_exit_2(args, fragment):
 def test_console_script_is_installed():
     r = subprocess.run(["mavswarm", "--version"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.startswith("mavswarm ")
+
+
+def _fly_config(tmp_path, leader_connection, heartbeat_timeout_s=10):
+    """configs/mock.yaml with the leader at ``leader_connection`` and a short heartbeat timeout."""
+    text = (REPO / "configs" / "mock.yaml").read_text()
+    text = text.replace("udpout:127.0.0.1:5760", leader_connection)
+    text = text.replace("heartbeat_timeout_s: 10", f"heartbeat_timeout_s: {heartbeat_timeout_s}")
+    text = text.replace("extends: paper-triangle.yaml", f"extends: {REPO / 'configs' / 'paper-triangle.yaml'}")
+    cfg = tmp_path / "fly.yaml"
+    cfg.write_text(text)
+    return cfg
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["fly", str(REPO / "configs" / "paper-triangle.yaml")], "vehicles: required to fly"),
+        (["fly", str(REPO / "configs" / "mock.yaml"), "--duration", "0"], "--duration must be > 0"),
+        (["fly", "BAD-ENDPOINT"], "vehicles.leader.connection: udpfoo:"),
+        (["demo", "--speedup", "0"], "--speedup must be > 0"),
+        (["demo", "--personality", "inav"], "invalid choice"),
+    ],
+)
+def test_fly_and_demo_bad_input_exit_2(args, fragment, tmp_path):
+    if args[1] == "BAD-ENDPOINT":
+        args = ["fly", str(_fly_config(tmp_path, "udpfoo:127.0.0.1:1"))]
+    r = run(*args, "--log-dir", str(tmp_path / "runs")) if args[0] == "fly" else run(*args)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert fragment in r.stderr and "Traceback" not in r.stderr
+
+
+def test_fly_exit_1_when_no_vehicle_answers(tmp_path):
+    cfg = _fly_config(tmp_path, f"udpout:127.0.0.1:{free_udp_port()}", heartbeat_timeout_s=0.5)
+    r = run("fly", str(cfg), "--log-dir", str(tmp_path / "runs"))
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    assert "leader" in r.stderr and "no heartbeat within 0.5 s" in r.stderr and "Traceback" not in r.stderr
+    summary = json.loads(next((tmp_path / "runs").iterdir()).joinpath("summary.json").read_text())
+    assert summary["outcome"].startswith("aborted: leader")
+
+
+def test_the_exit_status_table_names_tests_that_exist():
+    """docs/user-guide.md's exit table: every command, and every test it cites is a real test."""
+    text = (REPO / "docs" / "user-guide.md").read_text()
+    table = text.split("### Exit status", 1)[1].split("\n\n|", 1)[1].split("\n\n", 1)[0]
+    rows = {ln.split("|")[1].strip(" `"): ln for ln in table.splitlines()[2:]}
+    assert set(rows) == {"fly", "plan", "demo", "analyze", "shim", "sitl-mock"}
+    sources = "".join(p.read_text() for p in (REPO / "tests").glob("test_*.py"))
+    cited = set(re.findall(r"`(test_\w+)`", table))
+    assert len(cited) >= 12
+    for name in cited:
+        assert f"def {name}(" in sources, name

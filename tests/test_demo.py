@@ -63,3 +63,12 @@ def test_demo_sigint_stops_everything(tmp_path):
         assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
     run = next(tmp_path.iterdir())
     assert json.loads((run / "summary.json").read_text())["outcome"] == "interrupted"
+
+
+def test_demo_exit_1_when_the_formation_has_no_time_to_converge(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "demo", "--log-dir", str(tmp_path), "--no-figures",
+                        "--duration", "1", "--speedup", "20"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "mavswarm demo: not converged" in r.stdout and "Traceback" not in r.stderr
+    run = next(tmp_path.iterdir())
+    assert json.loads((run / "summary.json").read_text())["outcome"] == "not converged"
