@@ -229,6 +229,10 @@ def test_cli_port_in_use_bad_option_bad_config(tmp_path):
     cfg.write_text("velocity_tau_s: -1\n")
     line = _one_line_exit2(_cli("--config", str(cfg)))
     assert "bad.yaml" in line and "velocity_tau_s" in line
+    cfg.write_text("faults:\n  - {kind: gps_jump, vehicle: 0, at_s: 1}\n")
+    assert "faults[0].offset_ned_m: required for gps_jump" in _one_line_exit2(_cli("--config", str(cfg)))
+    cfg.write_text("faults:\n  - {kind: outage, vehicle: 5, at_s: 1, duration_s: 1}\n")
+    assert "faults[0].vehicle: expected 0..0" in _one_line_exit2(_cli("--config", str(cfg)))
     line = _one_line_exit2(_cli("--signing-key-file", str(tmp_path / "missing.key")))
     assert "missing.key" in line
 
