@@ -51,8 +51,19 @@ def _mutate(path, value):
     return yaml.safe_dump(d)
 
 
+def _with_bridge(**keys):
+    d = _paper_dict()
+    d["bridge"] = keys
+    return yaml.safe_dump(d)
+
+
 BAD = [
     # (description, YAML text, fragments that must all appear in the message)
+    ("on_reboot", _with_bridge(on_reboot="retry"), ["bridge.on_reboot", "expected one of abort, rejoin", "'retry'"]),
+    ("on_position_jump", _with_bridge(on_position_jump="ignore"),
+     ["bridge.on_position_jump", "expected one of abort, accept"]),
+    ("zero jump", _with_bridge(position_jump_m=0), ["bridge.position_jump_m", "> 0"]),
+    ("rejoin timeout", _with_bridge(rejoin_timeout_s="soon"), ["bridge.rejoin_timeout_s", "expected a number"]),
     ("not YAML", "formation: [1, 2\n", ["bad.yaml", "invalid YAML", "line"]),
     ("empty", "", ["empty"]),
     ("top level list", "- 1\n- 2\n", ["expected a mapping at the top level"]),
@@ -167,3 +178,13 @@ def test_cli_prints_one_line_and_exits_2(tmp_path, desc, text, fragments):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("mavswarm: config error: ")
     assert r.stdout == ""
+
+
+def test_fault_reactions_default_to_the_safe_choice_and_parse():
+    d = load_scenario().bridge
+    assert (d.on_reboot, d.on_position_jump, d.position_jump_m, d.position_jump_confirm_s, d.rejoin_timeout_s) == \
+        ("abort", "abort", 1.0, 2.0, 120.0)
+    b = load_scenario_text(_with_bridge(on_reboot="rejoin", on_position_jump="accept", position_jump_m=2.5,
+                                        position_jump_confirm_s=3, rejoin_timeout_s=60)).bridge
+    assert (b.on_reboot, b.on_position_jump, b.position_jump_m, b.position_jump_confirm_s, b.rejoin_timeout_s) == \
+        ("rejoin", "accept", 2.5, 3.0, 60.0)
