@@ -24,7 +24,10 @@ climb-rate term.
 ``runup`` (the leader accelerates to its target velocity; the followers
 track moving slots that put them at the configured initial spacing and
 velocity errors at t = 0), ``formation`` (the paper's law), ``stop``
-(hold or land). Guards: minimum separation, lost link, geofence.
+(hold or land). Guards: minimum separation, lost link, geofence, stale
+information (delayed links, telemetry too old to extrapolate), position jumps
+(``on_position_jump``), reboots (``on_reboot``: abort, or rejoin a follower
+while the others hold). See docs/bridge.md, "Guards".
 """
 
 from __future__ import annotations
@@ -289,7 +292,7 @@ class Bridge:
         self._held: set[int] = set()  # vehicle indices holding their velocity on a jumped position
         self._glitching = [False] * (n + 1)
         self._reboots_seen = [0] * (n + 1)
-        self._stale_why: dict[int, str] = {}
+        self._rerequested_s: dict[int, float] = {}  # vehicle index -> when its position was last asked for
 
     def _keepalive_all(self) -> None:
         """While any vehicle waits for a command, keep every vehicle's set-points streaming."""
@@ -470,9 +473,9 @@ class Bridge:
     def _rerequest_position(self, v: Vehicle, now: float) -> None:
         """A vehicle that still beats but sends no position may have rebooted (ArduPilot then streams
         nothing until asked): ask for GLOBAL_POSITION_INT again, at most once a second."""
-        last = getattr(v, "_position_rerequested_s", -math.inf)
-        if v.seconds_since_heartbeat() < 2.0 and now - last >= 1.0:
-            v._position_rerequested_s = now
+        k = self._index[id(v)]
+        if v.seconds_since_heartbeat() < 2.0 and now - self._rerequested_s.get(k, -math.inf) >= 1.0:
+            self._rerequested_s[k] = now
             rate = self.cfg.telemetry_rate_hz or max(2.0 * self.cfg.rate_hz, 10.0)
             v.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                            int(1e6 / rate), wait=False)
