@@ -3,7 +3,7 @@
     python bench/faults.py [--seeds 1 2 3]
 
 Gilbert–Elliott burst loss of 0.3–2.0 s bursts (mean good 4 s, mean bad
-0.8 s) on follower3's link, both ways, over a 40 s formation, per seed: the
+0.8 s) on follower3's link, both ways, for the first 30 s of a 40 s formation, per seed: the
 outcome, the bursts (and how many outlast the 1 s lost-link timeout), the
 lost-link and stale-information holds, and the smallest *true* separation of
 the mock vehicles. Reuses the test-suite's in-memory set-up (tests/test_bridge.py,
@@ -33,8 +33,9 @@ def burst_run(seed: int) -> dict:
         fleet, clock, bridge, tlog = in_memory("ardupilot", sc, Path(tmp))
         bridge.setup()
         true_sep = track_true_separation(fleet, clock)
+        # from about the engagement on (20 s run-up), for 30 s; the last ~10 s clean (convergence is judged at the end)
         channel = BurstLoss(mean_good_s=4.0, mean_bad_s=0.8, min_bad_s=0.3, max_bad_s=2.0, seed=seed,
-                            start_s=clock.now() + 25.0)  # from about the engagement on (20 s run-up)
+                            start_s=clock.now() + 25.0, end_s=clock.now() + 55.0)
         fleet.set_link_loss(2, channel)
         s = bridge.run(40.0)
         tlog.close()

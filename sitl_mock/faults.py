@@ -56,12 +56,14 @@ class BurstLoss(LossModel):
         A bad spell lasts at least / at most this long.
     seed : int
         Seed of the channel's own random stream.
-    start_s : float
-        The channel starts in the good state at this time.
+    start_s, end_s : float
+        The channel starts in the good state at ``start_s``; from ``end_s`` on
+        it stays good (a bad spell running then is cut short).
     """
 
     def __init__(self, mean_good_s: float, mean_bad_s: float, loss_good: float = 0.0, loss_bad: float = 1.0,
-                 min_bad_s: float = 0.0, max_bad_s: float = math.inf, seed: int = 0, start_s: float = 0.0) -> None:
+                 min_bad_s: float = 0.0, max_bad_s: float = math.inf, seed: int = 0, start_s: float = 0.0,
+                 end_s: float = math.inf) -> None:
         self.mean_good_s = _check("mean_good_s", mean_good_s, strict=True)
         self.mean_bad_s = _check("mean_bad_s", mean_bad_s, strict=True)
         self.loss_good = _check("loss_good", loss_good, hi=1.0)
@@ -70,13 +72,16 @@ class BurstLoss(LossModel):
         self.max_bad_s = _check("max_bad_s", max_bad_s)
         if self.max_bad_s < self.min_bad_s:
             raise ValueError(f"max_bad_s: expected >= min_bad_s ({self.min_bad_s:g}), got {max_bad_s!r}")
+        if not end_s > start_s:
+            raise ValueError(f"end_s: expected > start_s ({start_s:g}), got {end_s!r}")
+        self.end_s = float(end_s)
         self.rng = random.Random(seed)
         self.bad = False
         self.spells: list[tuple[float, float]] = []
         self._until = float(start_s) + self.rng.expovariate(1.0 / self.mean_good_s)
 
     def _advance(self, t_s: float) -> None:
-        while t_s >= self._until:
+        while t_s >= self._until and self._until < self.end_s:
             t0 = self._until
             if self.bad:
                 self.bad = False
@@ -84,11 +89,14 @@ class BurstLoss(LossModel):
             else:
                 self.bad = True
                 d = min(max(self.rng.expovariate(1.0 / self.mean_bad_s), self.min_bad_s), self.max_bad_s)
-                self._until = t0 + d
-                self.spells.append((t0, t0 + d))
+                self._until = min(t0 + d, self.end_s)
+                self.spells.append((t0, self._until))
 
     def lost(self, t_s: float) -> bool:
         self._advance(t_s)
+        if t_s >= self.end_s:
+            self.bad = False
+            return False
         p = self.loss_bad if self.bad else self.loss_good
         return p >= 1.0 or (p > 0.0 and self.rng.random() < p)
 

@@ -172,7 +172,7 @@ class MockVehicle:
             self.mav.signing.link_id = 0
             self.mav.signing.timestamp = self._signing_timestamp()
         self._parsers.clear()
-        self.rng = random.Random(self.seed * 1000003 + self.index)
+        self.reseed(self.seed)
         self.pn = self.pe = self.pd = 0.0
         self.vn = self.ve = self.vd = 0.0
         self.an = self.ae = self.ad = 0.0
@@ -201,6 +201,7 @@ class MockVehicle:
         self._glitch_reset_at_s: float | None = None
         self._stream_interval_s: dict[int, float] = {}
         self._next_due_s: dict[int, float] = {}
+        self._soonest_due_s = -math.inf  # earliest _next_due_s (-inf: recompute)
         self._generators: dict[int, Callable[[], Any]] = {
             TELEMETRY_MESSAGES["HEARTBEAT"]: self._msg_heartbeat,
             TELEMETRY_MESSAGES["SYS_STATUS"]: self._msg_sys_status,
@@ -421,10 +422,14 @@ class MockVehicle:
             self._stream_interval_s[msgid] = 0.0
             self._next_due_s.pop(msgid, None)
         self._active = [(k, v, self._generators[k]) for k, v in self._stream_interval_s.items() if v > 0]
+        self._soonest_due_s = -math.inf
 
     def _run_streams(self) -> None:
         t = self.t_s + _EPS_S
+        if t < self._soonest_due_s:  # nothing due in this sub-step
+            return
         due = self._next_due_s
+        soonest = math.inf
         for msgid, interval, gen in self._active:
             d = due[msgid]
             if t >= d:
@@ -435,6 +440,9 @@ class MockVehicle:
                 if d < t:
                     d = self.t_s + interval
                 due[msgid] = d
+            if d < soonest:
+                soonest = d
+        self._soonest_due_s = soonest
 
     # -------------------------------------------------------------- time
     def advance_to(self, t_s: float) -> None:
@@ -626,6 +634,11 @@ class MockVehicle:
         self.armed = False
         self._ctl = ("idle",)
         self.has_flown = False
+
+    def reseed(self, seed: int) -> None:
+        """Restart the noise generator (GPS and velocity noise) from ``seed``."""
+        self.seed = int(seed)
+        self.rng = random.Random(self.seed * 1000003 + self.index)
 
     # ------------------------------------------------------------ messages
     def _noisy_position(self, offset: tuple[float, float, float] | None = None) -> tuple[float, float, float]:

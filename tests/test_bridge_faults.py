@@ -88,7 +88,10 @@ def test_an_ardupilot_gps_glitch_is_reported_then_the_ekf_reset_is_caught(tmp_pa
     [t_glitch] = event_times(summary, "follower2: EKF reports a GPS glitch")
     [t_cleared] = event_times(summary, "follower2: EKF GPS glitch cleared")
     [t_jump] = event_times(summary, "follower2: position jumped 3.00 m")
-    assert t_glitch < t_jump and abs(t_jump - (t_glitch + 3.0)) < 0.6 and abs(t_cleared - t_jump) < 0.6
+    t_inject = bridge.t_engage_s + 5.0
+    late = 1.0 / bridge.cfg.monitor_rate_hz + 0.1  # EKF_STATUS_REPORT comes at the in-flight monitoring rate
+    assert t_inject < t_glitch < t_inject + late and t_inject + 3.0 < t_jump < t_inject + 3.2
+    assert t_jump <= t_cleared < t_jump + late
     assert any(text == "GPS Glitch or Compass error" for _, text in bridge.vehicles[1].statustext)
     assert true_sep["min_m"] > bridge.cfg.min_separation_m
 
@@ -114,7 +117,9 @@ def test_short_loss_bursts_hold_the_followers_that_depend_on_them_and_the_run_co
     bridge.setup()
     true_sep = track_true_separation(fleet, clock)
     t0 = clock.now() + 25.0  # the formation engages about 20 s (run-up) after setup
-    channel = BurstLoss(mean_good_s=3.0, mean_bad_s=0.5, min_bad_s=0.3, max_bad_s=0.9, seed=4, start_s=t0)
+    # bursts for 22 s, then a clean link for the last ~10 s of the formation (convergence is judged at the end)
+    channel = BurstLoss(mean_good_s=3.0, mean_bad_s=0.5, min_bad_s=0.3, max_bad_s=0.9, seed=4, start_s=t0,
+                        end_s=t0 + 22.0)
     fleet.set_link_loss(2, channel)
     summary = bridge.run(35.0)
     fleet.set_link_loss(2, None)

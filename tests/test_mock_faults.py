@@ -70,6 +70,10 @@ def test_burst_loss_is_a_reproducible_gilbert_elliott_channel_with_bounded_spell
     lost_fraction = sum(la) / len(la)
     assert lost_fraction == pytest.approx(sum(d) / 1000.0, abs=0.01)  # lost exactly inside the spells
     assert 0.1 < lost_fraction < 0.35  # 0.6 s mean (clipped) bad against 2 s good
+    c = BurstLoss(2.0, 0.6, seed=5, start_s=10.0, end_s=50.0)
+    lc = [c.lost(t) for t in ts]
+    assert not any(lc[:1000]) and any(lc[1000:5000]) and not any(lc[5000:])  # bad spells only in [10, 50)
+    assert c.spells[-1][1] <= 50.0
     with pytest.raises(ValueError, match="mean_bad_s"):
         BurstLoss(1.0, 0.0)
     with pytest.raises(ValueError, match="max_bad_s"):
