@@ -244,6 +244,7 @@ STAGGER_M = 3.0
 JOIN_RADIUS_M = 1.0
 ASSEMBLE_TIMEOUT_S = 120.0
 SPACING_TOL_M = 0.2
+HOLD_CONFIRM_S = 3.0  # how long hold_all waits for every vehicle's heartbeat to report the hold/land mode
 IC_LEAD_S = 6.0  # the initial conditions enter the run-up this long before engagement (see Bridge._slot_shift)
 VELOCITY_TOL_M_S = 0.1
 
@@ -732,17 +733,49 @@ class Bridge:
                 v.send_velocity_ned(0.0, 0.0, 0.0)
             except Exception:  # noqa: BLE001 - a dead transport must not stop the others
                 pass
+        # every vehicle is told at the same moment, then the heartbeats confirm (re-sent once a second):
+        # one slow or silent vehicle must not delay the others' stop
+        pending: dict[Vehicle, str] = {}
         for v in self.vehicles:
             if v.last_heartbeat_s == -math.inf:  # never heard from: no mode to change, no ACK to wait for
                 self._event(f"{v.name}: never heard from; nothing to command")
                 continue
-            try:
-                if self.cfg.on_exit == "land":
-                    v.land()
-                else:
-                    v.hold()
-            except (VehicleError, ValueError) as exc:
-                self._event(f"{v.name}: could not command hold/land: {exc}")
+            pending[v] = v.land_mode() if self.cfg.on_exit == "land" else v.hold_mode()
+        now = self.clock.now()
+        deadline, next_send = now + HOLD_CONFIRM_S, now
+        while pending:
+            resend = now >= next_send
+            for v, mode in list(pending.items()):
+                try:
+                    if resend:
+                        v.request_mode(mode)  # also forgets the previous DO_SET_MODE's ACK
+                        continue
+                    v.poll()
+                    v.keep_setpoint_alive()  # PX4 leaves OFFBOARD without them before the switch
+                    if v.mode == mode:
+                        del pending[v]
+                        continue
+                    res = v.mode_request_result()
+                    if res is not None and res not in (mavlink.MAV_RESULT_ACCEPTED,
+                                                       mavlink.MAV_RESULT_TEMPORARILY_REJECTED):
+                        why = v.last_statustext()
+                        self._event(f"{v.name}: could not command {mode}: refused "
+                                    f"({mavlink.enums['MAV_RESULT'][res].name}){': ' + why if why else ''}")
+                        del pending[v]
+                except (VehicleError, OSError) as exc:
+                    self._event(f"{v.name}: could not command {mode}: {exc}")
+                    del pending[v]
+            if resend:
+                next_send = now + 1.0
+            if not pending:
+                break
+            if now >= deadline:
+                for v, mode in pending.items():
+                    self._event(f"{v.name}: could not command {mode}: heartbeat still says {v.mode} "
+                                f"after {HOLD_CONFIRM_S:g} s")
+                break
+            self.clock.sleep(0.02)
+            now = self.clock.now()
 
     # ------------------------------------------------------------------ records
     def _open_csv(self) -> None:

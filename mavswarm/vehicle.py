@@ -705,20 +705,33 @@ class Vehicle:
         recent = [t for ts, t in self.statustext if now - ts <= within_s]
         return recent[-1] if recent else ""
 
-    def set_mode(self, name: str, timeout_s: float = 3.0) -> None:
-        """Change flight mode by name and wait until the heartbeat reports it."""
+    def _mode_params(self, name: str) -> tuple[float, float]:
         if self.dialect == "px4":
             if name not in PX4_MODES:
                 raise ValueError(f"unknown PX4 mode {name!r}")
-            main, sub = PX4_MODES[name]
-            self.command_long(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
-        else:
-            if name not in COPTER_MODES:
-                raise ValueError(f"unknown Copter mode {name!r}")
-            self.command_long(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                              COPTER_MODES[name])
+            return PX4_MODES[name]
+        if name not in COPTER_MODES:
+            raise ValueError(f"unknown Copter mode {name!r}")
+        return COPTER_MODES[name], 0
+
+    def set_mode(self, name: str, timeout_s: float = 3.0) -> None:
+        """Change flight mode by name and wait until the heartbeat reports it."""
+        main, sub = self._mode_params(name)
+        self.command_long(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
         if not self.wait_for(lambda: self.mode == name, timeout_s):
             raise CommandTimeout(f"{self.name}: mode {name} acknowledged but heartbeat still says {self.mode}")
+
+    def request_mode(self, name: str) -> None:
+        """Send the mode change once, without waiting: :meth:`mode_request_result` and :attr:`mode`
+        tell how it went (for commanding several vehicles at the same moment)."""
+        main, sub = self._mode_params(name)
+        self.command_long(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub,
+                          wait=False)
+
+    def mode_request_result(self) -> int | None:
+        """MAV_RESULT of the last DO_SET_MODE sent (None: no final COMMAND_ACK yet)."""
+        ack = self._acks.get(mavlink.MAV_CMD_DO_SET_MODE)
+        return None if ack is None or ack.result == mavlink.MAV_RESULT_IN_PROGRESS else ack.result
 
     def arm(self, timeout_s: float = 3.0) -> None:
         self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -728,12 +741,19 @@ class Vehicle:
     def takeoff(self, altitude_m: float) -> None:
         self.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, altitude_m)
 
+    def land_mode(self) -> str:
+        return "AUTO.LAND" if self.dialect == "px4" else "LAND"
+
+    def hold_mode(self) -> str:
+        """Brake and hold position: Copter BRAKE, PX4 AUTO.LOITER."""
+        return "AUTO.LOITER" if self.dialect == "px4" else "BRAKE"
+
     def land(self) -> None:
-        self.set_mode("AUTO.LAND" if self.dialect == "px4" else "LAND")
+        self.set_mode(self.land_mode())
 
     def hold(self) -> None:
-        """Brake and hold position (Copter BRAKE then LOITER-like; PX4 AUTO.LOITER)."""
-        self.set_mode("AUTO.LOITER" if self.dialect == "px4" else "BRAKE")
+        """Brake and hold position (Copter BRAKE; PX4 AUTO.LOITER)."""
+        self.set_mode(self.hold_mode())
 
     def send_velocity_ned(self, vn_m_s: float, ve_m_s: float, vd_m_s: float) -> None:
         """A velocity-only set-point in LOCAL_NED (type_mask 0x0DC7), the same for both dialects."""
