@@ -13,8 +13,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 from . import __version__
 from .config import ConfigError, load_scenario
@@ -109,7 +110,6 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
 def _cmd_fly(args: argparse.Namespace) -> int:
     import dataclasses
-    import signal
     import time
     from pathlib import Path
 
@@ -180,8 +180,6 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         for sig, h in old.items():
             signal.signal(sig, h)
 def _cmd_shim(args: argparse.Namespace) -> int:
-    import signal
-
     from .shim import load_shim_model
     from .shim_proxy import ProxyError, ShimProxy, format_summary, main_loop, parse_hostport, set_realtime
 
@@ -269,9 +267,13 @@ def _cmd_plan(args: argparse.Namespace) -> int:
             print(f"  [{'pass' if ok else 'FAIL'}] {name}: {detail}")
         mc = rep.mc_stats()
         if mc["runs"]:
-            print(f"  Monte Carlo: {mc['runs']} runs, {mc['convergence_rate']:.1%} converged, settling median "
-                  f"{mc['settling_time_s_median']} s, min separation {mc['min_separation_m_min']} m, "
-                  f"{mc['fraction_within_tau_max']:.4f} of {mc['messages']} messages within tau_max")
+            def num(x: Any, fmt: str) -> str:
+                return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
+            print(f"  Monte Carlo: {mc['runs']} runs in {num(mc['wall_s'], '.1f')} s, {mc['convergence_rate']:.1%} "
+                  f"converged, settling median {num(mc['settling_time_s_median'], '.2f')} s "
+                  f"(95 %: {num(mc['settling_time_s_p95'], '.2f')} s), min separation "
+                  f"{num(mc['min_separation_m_min'], '.2f')} m, {num(mc['fraction_within_tau_max'], '.4f')} of "
+                  f"{mc['messages']} messages within tau_max")
         print(f"  report: {out / 'report.md'}" + (f"; figures skipped: {'; '.join(written['skipped'])}"
                                                  if written["skipped"] else ""))
     return EXIT_OK if rep.go else EXIT_FAILED
@@ -382,8 +384,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
+    # SIGTERM ends any command cleanly (fly, demo and shim install their own handlers on top)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return func(args)
+    except _Terminated:
+        print("mavswarm: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except ConfigError as exc:
         print(f"mavswarm: config error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -398,6 +405,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:  # e.g. the log directory cannot be written
         print(f"mavswarm {args.command}: {exc.strerror or exc}: {getattr(exc, 'filename', '') or ''}", file=sys.stderr)
         return EXIT_USAGE
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+class _Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that ``finally`` blocks (worker pools, files) run."""
+
+
+def _raise_terminated(_signum: int, _frame: Any) -> None:
+    raise _Terminated
 
 
 if __name__ == "__main__":  # pragma: no cover

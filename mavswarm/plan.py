@@ -29,7 +29,6 @@ optional ``plan:`` section::
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import json
 import math
@@ -297,6 +296,14 @@ def dry_run(
     else:  # no run-up, no branch point: the job from the start
         world.branch_to(job)
     return world.fly(duration_s, settle_hold_s)
+
+
+def _mc_worker_init() -> None:
+    """Monte Carlo workers leave Ctrl-C to the plan (which then terminates them) and die on SIGTERM."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _mc_chunk(args: tuple) -> list[DryRunResult]:
@@ -586,14 +593,19 @@ def run_plan(
             for c in chunks():
                 report(_mc_chunk(c))
         else:
-            with cf.ProcessPoolExecutor(max_workers=workers) as pool:
-                try:
-                    futures = [pool.submit(_mc_chunk, c) for c in chunks()]
-                    for f in futures:  # in order: the report lists the runs as they were drawn
-                        report(f.result())
-                except BaseException:
-                    pool.shutdown(cancel_futures=True)
-                    raise
+            import multiprocessing as mp
+
+            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+            pool = ctx.Pool(workers, initializer=_mc_worker_init)
+            try:
+                for rs in pool.imap(_mc_chunk, chunks()):  # in order: the report lists the runs as drawn
+                    report(rs)
+                pool.close()
+            except BaseException:  # Ctrl-C, SIGTERM, an error: no worker outlives the plan
+                pool.terminate()
+                raise
+            finally:
+                pool.join()
         rep.monte_carlo_wall_s = time.perf_counter() - t0
         st = rep.mc_stats()
         okm = st["convergence_rate"] >= settings.min_convergence_rate
@@ -670,6 +682,15 @@ def _markdown(rep: PlanReport, figures: list[str], skipped: list[str]) -> str:
         lines += ["", "## Monte Carlo", "", "| quantity | value |", "|---|---|"]
         for k, v in st.items():
             lines.append(f"| {k} | {v if not isinstance(v, float) else f'{v:.4g}'} |")
+        se = rep.settings
+        horizon = se.dry_run_s if se.monte_carlo_s is None else se.monte_carlo_s
+        lines += ["", f"Each run: initial spacing errors uniform in ±{se.initial_spacing_error_m:g} m and velocity "
+                      f"errors in ±{se.initial_velocity_error_m_s:g} m/s per axis, its own seed, the planned densities "
+                      f"in turn; formation up to {horizon:g} s"
+                      + (f", ending {se.monte_carlo_hold_s:g} s after every error settled within tolerance"
+                         if se.monte_carlo_hold_s else "")
+                      + ". The runs fork from one shared take-off, assembly and run-up (each is bit for bit the run "
+                        "flown from the start)."]
     if figures:
         lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
     if skipped:

@@ -130,6 +130,54 @@ def test_cli_plan_exit_codes(tmp_path):
     assert r.returncode == 2 and "invalid YAML" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.parametrize("how", ["SIGTERM", "Ctrl-C"])
+def test_plan_stopped_by_a_signal_leaves_no_worker_behind(tmp_path, how):
+    """SIGTERM to the plan, or Ctrl-C to its whole process group (workers and their forked runs
+    included), mid Monte Carlo: one line, 143 / 130, and every process of the session gone."""
+    import os
+    import signal
+
+    from mockutil import wait_for
+
+    d = paper_dict()
+    d["plan"] = {"dry_run_s": 15, "runup_s": 10, "monte_carlo_runs": 2000, "workers": 2}
+    f = tmp_path / "long.yaml"
+    f.write_text(yaml.safe_dump(d))
+    p = subprocess.Popen([sys.executable, "-m", "mavswarm.cli", "plan", str(f), "--out", str(tmp_path / "o"),
+                          "--no-figures"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        def session_size() -> int:  # processes in the plan's session (Linux /proc)
+            n = 0
+            for stat in Path("/proc").glob("[0-9]*/stat"):
+                try:
+                    n += int(stat.read_text().rsplit(")", 1)[1].split()[3]) == p.pid  # field 5: pgrp
+                except (OSError, ValueError, IndexError):
+                    pass
+            return n
+        # into the Monte Carlo: the plan, two workers and at least one forked run
+        wait_for(lambda: session_size() >= 4, 60, "Monte Carlo runs forked by the workers")
+        if how == "SIGTERM":
+            p.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+        assert p.returncode == (143 if how == "SIGTERM" else 130), err
+        assert "Traceback" not in err and err.strip().splitlines()[-1] in ("mavswarm: terminated",
+                                                                          "mavswarm: interrupted")
+
+        def session_gone():
+            try:
+                os.killpg(p.pid, 0)
+                return False
+            except ProcessLookupError:
+                return True
+        wait_for(session_gone, 10, "every process of the plan's session to exit")
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+
+
 def test_repo_plan_file_loads():
     sc, st = load_plan(REPO / "configs" / "plan-paper.yaml")
     assert st.bound == "time_varying" and st.monte_carlo_runs == 200 and st.monte_carlo_hold_s == 5.0 and sc.name == "paper-triangle"
