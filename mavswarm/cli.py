@@ -115,7 +115,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
     from .bridge import Bridge, link_lines, make_links
     from .clock import WallClock
-    from .vehicle import EndpointError, TlogWriter, Vehicle, load_signing_key, open_transport
+    from .vehicle import EndpointError, TlogWriter, Vehicle, exposed_address, load_signing_key, open_transport
 
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration must be > 0, got {args.duration:g}")
@@ -149,6 +149,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             print("mavswarm fly: MAVLink 2 signing on (unsigned or wrongly signed frames are rejected)", flush=True)
         eps = [sc.vehicles.leader, *sc.vehicles.followers]
         for k, ep in enumerate(eps):
+            host = exposed_address(ep.connection)
+            if host is not None:  # the config asked for it; say so
+                print(f"mavswarm fly: {ep.role} listens on {host} ({ep.connection}): reachable from other machines,"
+                      f" not only 127.0.0.1", file=sys.stderr, flush=True)
             try:
                 transport = open_transport(ep.connection)
             except EndpointError as exc:  # a bad or busy endpoint in the config: bad input, not a failed flight
@@ -220,6 +224,11 @@ def _cmd_shim(args: argparse.Namespace) -> int:
         if warning:
             print(f"mavswarm shim: {warning}", file=sys.stderr)
     la = proxy.listen_addr
+    from .vehicle import exposed_address
+
+    if exposed_address(f"udpin:{la[0]}:{la[1]}") is not None:
+        print(f"mavswarm shim: listening on {la[0]}: reachable from other machines, not only 127.0.0.1",
+              file=sys.stderr)
     print(f"mavswarm shim: listening on {la[0]}:{la[1]}, forwarding to {forward[0]}:{forward[1]},"
           f" mode {cfg.mode}", file=sys.stderr, flush=True)
     try:

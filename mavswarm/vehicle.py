@@ -211,6 +211,21 @@ class MemoryTransport(Transport):
         self.link.write(bytes(data))
 
 
+def exposed_address(connection: str) -> str | None:
+    """The address a connection string *listens* on when that is not loopback (reachable from other
+    machines), else None. ``udpin:``/``udp:`` and ``tcpin:`` listen; ``udpout:``/``tcp:`` connect out."""
+    import ipaddress
+
+    kind, sep, rest = connection.strip().partition(":")
+    if not sep or kind.lower() not in ("udpin", "udp", "tcpin"):
+        return None
+    host = rest.rpartition(":")[0].strip("[]")
+    try:
+        return None if ipaddress.ip_address(host).is_loopback else host
+    except ValueError:
+        return None if host.lower() == "localhost" else (host or "0.0.0.0")
+
+
 def open_transport(connection: str, source_system: int = 255) -> Transport:
     """Open a pymavlink connection string as a :class:`Transport`.
 

@@ -42,6 +42,15 @@ def _home(text: str) -> tuple[float, float, float]:
     return lat, lon, alt
 
 
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
 def _hostport(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not host:
@@ -146,6 +155,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         server = UdpFleetServer(fleet, base_port=args.base_port, host=args.host,
                                 tcp_base_port=args.tcp_base_port if args.tcp else None, outs=args.out)
         server.open()
+        if not _is_loopback(args.host):
+            print(f"sitl-mock: listening on {args.host}: reachable from other machines, not only 127.0.0.1",
+                  file=sys.stderr, flush=True)
     except _UsageError as e:
         print(f"sitl-mock: error: {e}", file=sys.stderr)
         return 2

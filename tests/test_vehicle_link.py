@@ -186,3 +186,23 @@ def test_local_frame_matches_pymap3d_to_a_tenth_of_a_millimetre():
             want = pymap3d.geodetic2ned(lat, lon, h, lat0, lon0, h0)
             assert np.allclose(frame.ned_m(lat, lon, h), want, atol=1e-4, rtol=0)
             assert np.allclose(want, (dn, de, dh * 0.05), atol=1e-3)
+
+
+def test_endpoints_that_listen_beyond_loopback_are_recognised():
+    """fly and shim say so when a configured endpoint listens on more than 127.0.0.1 (tests never bind one)."""
+    from mavswarm.vehicle import exposed_address
+
+    assert exposed_address("udpin:0.0.0.0:14550") == "0.0.0.0"
+    assert exposed_address("udpin:192.168.1.20:14550") == "192.168.1.20"
+    assert exposed_address("tcpin:0.0.0.0:5760") == "0.0.0.0"
+    assert exposed_address("udp::14550") == "0.0.0.0"  # no host: every interface
+    for quiet in ("udpin:127.0.0.1:14550", "udpin:127.0.0.5:14550", "udpin:localhost:14550", "udpin:[::1]:14550",
+                  "udpout:10.0.0.2:14550", "tcp:10.0.0.2:5760", "/dev/ttyACM0"):
+        assert exposed_address(quiet) is None, quiet
+
+
+def test_sitl_mock_knows_loopback_from_other_addresses():
+    from sitl_mock.cli import _is_loopback
+
+    assert _is_loopback("127.0.0.1") and _is_loopback("::1") and _is_loopback("localhost")
+    assert not _is_loopback("0.0.0.0") and not _is_loopback("192.168.1.20")
