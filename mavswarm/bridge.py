@@ -61,14 +61,27 @@ __all__ = [
 ]
 
 
-def slot_shift(delta0_m: Sequence[float], z0_m_s: Sequence[float], t_rel_s: float, runup_s: float
-               ) -> tuple[tuple[float, float], tuple[float, float]]:
+def ic_lead_s(delta_max_m: float, z_max_m_s: float, accel_max_m_s2: float, runup_s: float) -> float:
+    """How long before engagement the run-up starts bringing in initial errors of norm up to
+    ``delta_max_m`` (spacing) and ``z_max_m_s`` (velocity): long enough that the slot's
+    acceleration relative to the leader stays below half the acceleration limit
+    (c1·delta/t² + c2·z/t, the quintic's peaks), between ``IC_LEAD_MIN_S`` and ``IC_LEAD_S``,
+    and never longer than the run-up."""
+    a = 0.5 * accel_max_m_s2
+    c1, c2 = 5.7735, 3.9402  # max |hp''| = 10/sqrt(3), max |hv''| of the two quintics below
+    d, z = abs(float(delta_max_m)), abs(float(z_max_m_s))
+    t = (c2 * z + math.sqrt((c2 * z) ** 2 + 4.0 * a * c1 * d)) / (2.0 * a)
+    return min(max(t, IC_LEAD_MIN_S), IC_LEAD_S, runup_s)
+
+
+def slot_shift(delta0_m: Sequence[float], z0_m_s: Sequence[float], t_rel_s: float, runup_s: float,
+               lead_s: float = 6.0) -> tuple[tuple[float, float], tuple[float, float]]:
     """Shift of a follower's run-up slot from its nominal place, and the shift's rate, at ``t_rel_s``
     from engagement, so that it starts the formation at spacing error ``delta0_m`` and velocity
     error ``z0_m_s`` (spacing error = leader - follower - offset, velocity error = follower -
     leader, as in the paper; so the slot sits at -delta0 and moves at +z0).
 
-    Until ``IC_LEAD_S`` (at most the run-up) before engagement the slot is the
+    Until ``lead_s`` (at most the run-up; see :func:`ic_lead_s`) before engagement the slot is the
     nominal one: take-off, assembly and most of the run-up do not depend on the
     initial conditions, which lets a Monte Carlo share them
     (:func:`mavswarm.plan.run_plan`). Then one quintic carries the slot from
@@ -80,7 +93,7 @@ def slot_shift(delta0_m: Sequence[float], z0_m_s: Sequence[float], t_rel_s: floa
     zx, zy = float(z0_m_s[0]), float(z0_m_s[1])
     if runup_s <= 0.0:
         return (-dx, -dy), (0.0, 0.0)
-    tl = min(IC_LEAD_S, runup_s)
+    tl = min(lead_s, runup_s)
     if t_rel_s <= -tl:
         return (0.0, 0.0), (0.0, 0.0)
     if t_rel_s >= 0.0:
@@ -245,7 +258,8 @@ JOIN_RADIUS_M = 1.0
 ASSEMBLE_TIMEOUT_S = 120.0
 SPACING_TOL_M = 0.2
 HOLD_CONFIRM_S = 3.0  # how long hold_all waits for every vehicle's heartbeat to report the hold/land mode
-IC_LEAD_S = 6.0  # the initial conditions enter the run-up this long before engagement (see Bridge._slot_shift)
+IC_LEAD_S = 6.0  # the initial conditions enter the run-up at most this long before engagement (ic_lead_s)
+IC_LEAD_MIN_S = 3.0  # ... and at least this long
 VELOCITY_TOL_M_S = 0.1
 
 
@@ -302,6 +316,10 @@ class Bridge:
         self.nb = scenario.formation.neighbour_indices()
         self.law = FormationLaw.build([(f.gains_x, f.gains_y) for f in fs], self.offsets, self.nb)
         self.set_initial_conditions(scenario.simulation.initial_conditions)
+        # fixed for the run (a Monte Carlo sets it from its bounds so that every run shares the prefix)
+        self.ic_lead_s = self.cfg.runup_ic_s if self.cfg.runup_ic_s is not None else ic_lead_s(
+            float(np.hypot(*self.delta0.T).max(initial=0.0)), float(np.hypot(*self.z0.T).max(initial=0.0)),
+            self.cfg.accel_max_m_s2, self.cfg.runup_s)
         #: Called once, with the bridge, at the first run-up tick from :meth:`branch_time_s` on:
         #: whatever happened before is the same for every initial condition, link delay and seed.
         self.on_branch: Callable[[Bridge], None] | None = None
@@ -343,7 +361,7 @@ class Bridge:
     def branch_time_s(self) -> float:
         """From this time on the run depends on the initial conditions (see :func:`slot_shift`;
         the run-up's velocity feed-forward looks one velocity time constant ahead)."""
-        return self.t_engage_s - min(IC_LEAD_S, self.cfg.runup_s) - self.cfg.velocity_time_constant_s
+        return self.t_engage_s - min(self.ic_lead_s, self.cfg.runup_s) - self.cfg.velocity_time_constant_s
 
     def _keepalive_all(self) -> None:
         """While any vehicle waits for a command, keep every vehicle's set-points streaming."""
@@ -971,9 +989,10 @@ class Bridge:
                 k = cfg.runup_gain_1_s
                 for i in range(n):
                     me = i + 1
-                    (sx, sy), _ = slot_shift(d0[i], z0[i], t_rel, cfg.runup_s)
+                    (sx, sy), _ = slot_shift(d0[i], z0[i], t_rel, cfg.runup_s, self.ic_lead_s)
                     # the slot's velocity one velocity time constant ahead: the autopilot's lag
-                    _, (wx, wy) = slot_shift(d0[i], z0[i], t_rel + cfg.velocity_time_constant_s, cfg.runup_s)
+                    _, (wx, wy) = slot_shift(d0[i], z0[i], t_rel + cfg.velocity_time_constant_s, cfg.runup_s,
+                                             self.ic_lead_s)
                     ex = P[0][0] - off[i][0] + sx - P[me][0]  # slot - position
                     ey = P[0][1] - off[i][1] + sy - P[me][1]
                     cmds[i] = (V[0][0] + wx + k * ex, V[0][1] + wy + k * ey)

@@ -409,6 +409,7 @@ class BridgeConfig:
     on_exit: str = "hold"  # hold | land
     runup_s: float = 20.0
     runup_gain_1_s: float = 0.8
+    runup_ic_s: float | None = None  # the initial errors come in over the run-up's last ... s (None: from their size)
     origin: tuple[float, float, float] | None = None  # None: the leader's first fix
 
 
@@ -718,6 +719,8 @@ def _bridge(node: Node) -> BridgeConfig:
         on_exit=node.get_str("on_exit", d.on_exit, choices=("hold", "land")),
         runup_s=node.get_float("runup_s", d.runup_s, ge=0.0, le=600.0),
         runup_gain_1_s=node.get_float("runup_gain_1_s", d.runup_gain_1_s, gt=0.0, le=10.0),
+        runup_ic_s=(None if node.child("runup_ic_s", None).value is None
+                    else node.get_float("runup_ic_s", gt=0.0, le=600.0)),
         origin=origin,
     )
     node.done()

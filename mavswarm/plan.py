@@ -272,7 +272,7 @@ def dry_run(
     scenario : Scenario
     seed : int
         Seeds the shim's generators and the mock's noise from the branch point on
-        (``IC_LEAD_S`` before engagement, see :class:`_World`).
+        (``bridge.runup_ic_s`` plus the velocity time constant before engagement, see :class:`_World`).
     density_per_m2 : float, optional
         Interferer density of the wireless model (default: the scenario's largest).
     duration_s, runup_s : float
@@ -366,16 +366,31 @@ def _mc_chunk(args: tuple) -> list[DryRunResult]:
     return [dataclasses.replace(res, seed=j.seed, density_per_m2=j.density_per_m2) for j in jobs]
 
 
+def _mc_base(scenario: Scenario, settings: PlanSettings) -> Scenario:
+    """The scenario every Monte Carlo run shares: the plan's run-up, and one run-up lead for the
+    largest initial errors the plan draws (so that the runs share their prefix)."""
+    from .bridge import ic_lead_s
+
+    b = scenario.bridge
+    lead = b.runup_ic_s if b.runup_ic_s is not None else ic_lead_s(
+        math.sqrt(2.0) * settings.initial_spacing_error_m, math.sqrt(2.0) * settings.initial_velocity_error_m_s,
+        b.accel_max_m_s2, settings.runup_s)
+    return dataclasses.replace(scenario, bridge=dataclasses.replace(b, runup_s=settings.runup_s, runup_ic_s=lead))
+
+
 def _initial_separation_m(scenario: Scenario, delta: np.ndarray, z: np.ndarray) -> float:
     """Smallest distance between two UAVs over the run-up's approach to the initial conditions
     (the slots of :func:`mavswarm.bridge.slot_shift`, relative to the leader)."""
-    from .bridge import IC_LEAD_S, slot_shift
+    from .bridge import ic_lead_s, slot_shift
 
     offs = np.array([f.offset_m for f in scenario.formation.followers])
-    runup = scenario.bridge.runup_s
-    ts = np.linspace(-min(IC_LEAD_S, runup), 0.0, 25) if runup > 0 else np.zeros(1)
-    pos = np.array([[np.zeros(2)] + [-offs[i] + slot_shift(delta[i], z[i], t, runup)[0] for i in range(len(offs))]
-                    for t in ts])  # (T, n+1, 2)
+    b = scenario.bridge
+    runup = b.runup_s
+    lead = b.runup_ic_s if b.runup_ic_s is not None else ic_lead_s(
+        float(np.hypot(*delta.T).max()), float(np.hypot(*z.T).max()), b.accel_max_m_s2, runup)
+    ts = np.linspace(-min(lead, runup), 0.0, 25) if runup > 0 else np.zeros(1)
+    pos = np.array([[np.zeros(2)] + [-offs[i] + slot_shift(delta[i], z[i], t, runup, lead)[0]
+                                     for i in range(len(offs))] for t in ts])  # (T, n+1, 2)
     diff = pos[:, :, None, :] - pos[:, None, :, :]
     d = np.sqrt((diff ** 2).sum(-1))
     iu = np.triu_indices(pos.shape[1], 1)
@@ -568,7 +583,7 @@ def run_plan(
         t0 = time.perf_counter()
         rng = np.random.default_rng(settings.seed)
         dens_mc = [settings.density_per_m2] if settings.density_per_m2 is not None else list(dens)
-        base = dataclasses.replace(scenario, bridge=dataclasses.replace(scenario.bridge, runup_s=settings.runup_s))
+        base = _mc_base(scenario, settings)
         workers = max(1, min(settings.workers or os.cpu_count() or 1, nmc))
         # chunks: each flies the shared prefix once; three per worker keep the progress lines coming
         size = max(1, math.ceil(nmc / (workers * 3)))

@@ -196,13 +196,32 @@ def test_the_run_up_delivers_the_configured_initial_conditions(personality):
     assert np.abs(err[:, 2:] - want[:, 2:]).max() < 0.12
 
 
+@pytest.mark.parametrize("personality", ["ardupilot", "px4"])
+def test_monte_carlo_sized_initial_conditions_come_in_over_a_shorter_run_up(personality):
+    """The Monte Carlo's ±0.5 m, ±0.5 m/s draws need a shorter approach (4.6 s, not the paper's 6 s)
+    and still start the formation where they were drawn."""
+    import numpy as np
+
+    from mavswarm.plan import _mc_base, _random_initial_conditions
+
+    base = _mc_base(scenario(paper_dict()), PlanSettings())
+    assert 4.0 < base.bridge.runup_ic_s < 5.0
+    sc = _random_initial_conditions(base, np.random.default_rng(11), 0.5, 0.5)
+    r = dry_run(sc, seed=1, duration_s=0.5, runup_s=20.0, personality=personality, record=True)
+    err = r.trajectory["err"][0]
+    want = np.array([list(c.spacing_error_m) + list(c.velocity_error_m_s) for c in sc.simulation.initial_conditions])
+    assert np.abs(err[:, :2] - want[:, :2]).max() < 0.05
+    assert np.abs(err[:, 2:] - want[:, 2:]).max() < 0.1
+
+
 def test_forked_monte_carlo_runs_are_exactly_runs_flown_from_the_start():
     """The fork from the shared prefix is an optimisation only: every result is bit for bit the cold run's."""
     import numpy as np
 
-    from mavswarm.plan import _Job, _mc_chunk, _random_initial_conditions
+    from mavswarm.plan import _Job, _mc_base, _mc_chunk, _random_initial_conditions
 
-    sc = scenario(paper_dict())
+    sc = _mc_base(scenario(paper_dict()), dataclasses.replace(QUICK, runup_s=12.0))
+    assert sc.bridge.runup_ic_s < 6.0  # small initial errors come in quicker than the paper's
     rng = np.random.default_rng(5)
     jobs = [_Job(_random_initial_conditions(sc, rng, 0.5, 0.5), 11 + k, lam)
             for k, lam in enumerate((0.05, 0.1, 0.01))]
