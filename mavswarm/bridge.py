@@ -75,7 +75,7 @@ def ic_lead_s(delta_max_m: float, z_max_m_s: float, accel_max_m_s2: float, runup
 
 
 def slot_shift(delta0_m: Sequence[float], z0_m_s: Sequence[float], t_rel_s: float, runup_s: float,
-               lead_s: float = 6.0) -> tuple[tuple[float, float], tuple[float, float]]:
+               lead_s: float) -> tuple[tuple[float, float], tuple[float, float]]:
     """Shift of a follower's run-up slot from its nominal place, and the shift's rate, at ``t_rel_s``
     from engagement, so that it starts the formation at spacing error ``delta0_m`` and velocity
     error ``z0_m_s`` (spacing error = leader - follower - offset, velocity error = follower -

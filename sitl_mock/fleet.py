@@ -93,7 +93,6 @@ class MemoryLink:
     def _pump(self) -> None:
         if not self._inbox:
             return
-        v = self._fleet.vehicles[self.index]
         inbox, self._inbox, self._inbox_bytes = self._inbox, [], 0
         for chunk in inbox:
             self._fleet.feed(self.index, chunk, ("mem", id(self)))

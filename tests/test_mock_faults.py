@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from mockutil import M, MemClient, make_fleet, ready_vehicle
+from mockutil import M, ready_vehicle
 
 from sitl_mock import ConfigError, Fleet, MockConfig, VirtualClock
 from sitl_mock.faults import BurstLoss, Outages
