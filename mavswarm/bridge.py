@@ -61,17 +61,19 @@ __all__ = [
 ]
 
 
-def ic_lead_s(delta_max_m: float, z_max_m_s: float, accel_max_m_s2: float, runup_s: float) -> float:
+def ic_lead_s(cfg: BridgeConfig, delta_max_m: float, z_max_m_s: float) -> float:
     """How long before engagement the run-up starts bringing in initial errors of norm up to
-    ``delta_max_m`` (spacing) and ``z_max_m_s`` (velocity): long enough that the slot's
-    acceleration relative to the leader stays below half the acceleration limit
-    (c1·delta/t² + c2·z/t, the quintic's peaks), between ``IC_LEAD_MIN_S`` and ``IC_LEAD_S``,
-    and never longer than the run-up."""
-    a = 0.5 * accel_max_m_s2
+    ``delta_max_m`` (spacing) and ``z_max_m_s`` (velocity): ``cfg.runup_ic_s`` when set, else
+    long enough that the slot's acceleration relative to the leader stays below half
+    ``cfg.accel_max_m_s2`` (c1·delta/t² + c2·z/t, the quintic's peaks), between
+    ``IC_LEAD_MIN_S`` and ``IC_LEAD_S``, and never longer than the run-up."""
+    if cfg.runup_ic_s is not None:
+        return cfg.runup_ic_s
+    a = 0.5 * cfg.accel_max_m_s2
     c1, c2 = 5.7735, 3.9402  # max |hp''| = 10/sqrt(3), max |hv''| of the two quintics below
     d, z = abs(float(delta_max_m)), abs(float(z_max_m_s))
     t = (c2 * z + math.sqrt((c2 * z) ** 2 + 4.0 * a * c1 * d)) / (2.0 * a)
-    return min(max(t, IC_LEAD_MIN_S), IC_LEAD_S, runup_s)
+    return min(max(t, IC_LEAD_MIN_S), IC_LEAD_S, cfg.runup_s)
 
 
 def slot_shift(delta0_m: Sequence[float], z0_m_s: Sequence[float], t_rel_s: float, runup_s: float,
@@ -317,9 +319,8 @@ class Bridge:
         self.law = FormationLaw.build([(f.gains_x, f.gains_y) for f in fs], self.offsets, self.nb)
         self.set_initial_conditions(scenario.simulation.initial_conditions)
         # fixed for the run (a Monte Carlo sets it from its bounds so that every run shares the prefix)
-        self.ic_lead_s = self.cfg.runup_ic_s if self.cfg.runup_ic_s is not None else ic_lead_s(
-            float(np.hypot(*self.delta0.T).max(initial=0.0)), float(np.hypot(*self.z0.T).max(initial=0.0)),
-            self.cfg.accel_max_m_s2, self.cfg.runup_s)
+        self.ic_lead_s = ic_lead_s(self.cfg, float(np.hypot(*self.delta0.T).max(initial=0.0)),
+                                   float(np.hypot(*self.z0.T).max(initial=0.0)))
         #: Called once, with the bridge, at the first run-up tick from :meth:`branch_time_s` on:
         #: whatever happened before is the same for every initial condition, link delay and seed.
         self.on_branch: Callable[[Bridge], None] | None = None

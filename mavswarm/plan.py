@@ -371,11 +371,10 @@ def _mc_base(scenario: Scenario, settings: PlanSettings) -> Scenario:
     largest initial errors the plan draws (so that the runs share their prefix)."""
     from .bridge import ic_lead_s
 
-    b = scenario.bridge
-    lead = b.runup_ic_s if b.runup_ic_s is not None else ic_lead_s(
-        math.sqrt(2.0) * settings.initial_spacing_error_m, math.sqrt(2.0) * settings.initial_velocity_error_m_s,
-        b.accel_max_m_s2, settings.runup_s)
-    return dataclasses.replace(scenario, bridge=dataclasses.replace(b, runup_s=settings.runup_s, runup_ic_s=lead))
+    b = dataclasses.replace(scenario.bridge, runup_s=settings.runup_s)
+    lead = ic_lead_s(b, math.sqrt(2.0) * settings.initial_spacing_error_m,
+                     math.sqrt(2.0) * settings.initial_velocity_error_m_s)
+    return dataclasses.replace(scenario, bridge=dataclasses.replace(b, runup_ic_s=lead))
 
 
 def _initial_separation_m(scenario: Scenario, delta: np.ndarray, z: np.ndarray) -> float:
@@ -386,8 +385,7 @@ def _initial_separation_m(scenario: Scenario, delta: np.ndarray, z: np.ndarray) 
     offs = np.array([f.offset_m for f in scenario.formation.followers])
     b = scenario.bridge
     runup = b.runup_s
-    lead = b.runup_ic_s if b.runup_ic_s is not None else ic_lead_s(
-        float(np.hypot(*delta.T).max()), float(np.hypot(*z.T).max()), b.accel_max_m_s2, runup)
+    lead = ic_lead_s(b, float(np.hypot(*delta.T).max()), float(np.hypot(*z.T).max()))
     ts = np.linspace(-min(lead, runup), 0.0, 25) if runup > 0 else np.zeros(1)
     pos = np.array([[np.zeros(2)] + [-offs[i] + slot_shift(delta[i], z[i], t, runup, lead)[0]
                                      for i in range(len(offs))] for t in ts])  # (T, n+1, 2)
