@@ -28,6 +28,8 @@ from typing import Any, Callable, BinaryIO
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+import mavwire
+
 from .clock import Clock
 from .geo import NedFrame
 
@@ -360,7 +362,7 @@ class Vehicle:
         self.target_system = target_system
         self.target_component = 1
         self.dialect = dialect
-        self.mav = mavlink.MAVLink(_LoggingFile(self), srcSystem=255, srcComponent=mavlink.MAV_COMP_ID_MISSIONPLANNER)
+        self.mav = mavwire.MAVLink(_LoggingFile(self), srcSystem=255, srcComponent=mavlink.MAV_COMP_ID_MISSIONPLANNER)
         self.mav.robust_parsing = True
         if signing_key is not None:
             if len(signing_key) != 32:

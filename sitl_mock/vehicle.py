@@ -22,6 +22,8 @@ from typing import Any, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+import mavwire
+
 from .geo import LocalFrame
 
 __all__ = ["MockVehicle", "ArduPilotVehicle", "PX4Vehicle", "TELEMETRY_MESSAGES", "make_vehicle"]
@@ -164,7 +166,7 @@ class MockVehicle:
         self.t_s = float(t_s)
         self.t_boot_s = float(t_s)
         self.ready_seen = False
-        self.mav = mavlink.MAVLink(None, self.sysid, self.compid)
+        self.mav = mavwire.MAVLink(None, self.sysid, self.compid)
         self.mav.robust_parsing = True
         if self.signing_key is not None:
             self.mav.signing.secret_key = self.signing_key
@@ -316,7 +318,7 @@ class MockVehicle:
     def _parser(self, channel: Any) -> mavlink.MAVLink:
         p = self._parsers.get(channel)
         if p is None:
-            p = mavlink.MAVLink(None, 255, 0)
+            p = mavwire.MAVLink(None, 255, 0)
             p.robust_parsing = True
             if self.signing_key is not None:
                 p.signing.secret_key = self.signing_key
@@ -399,7 +401,7 @@ class MockVehicle:
         if not self.alive:
             return
         mav = self.mav
-        self.outbox.append(msg.pack(mav))
+        self.outbox.append(mav.pack(msg))
         mav.seq = (mav.seq + 1) & 0xFF
         self.counters["tx_msgs"] += 1
 

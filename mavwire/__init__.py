@@ -1,0 +1,202 @@
+"""mavwire — pymavlink's MAVLink 2 codec with a fast path: the same bytes, the same message objects.
+
+pymavlink encodes and decodes every message through generic Python code: a
+header object, a CRC object, per-field loops, a parser that re-reads its buffer
+state byte count by byte count. About 12 µs per message on our machines — a
+third of a dry run, where four vehicles and the bridge exchange ~150 messages
+per simulated second. :class:`MAVLink` here is a drop-in subclass of a
+dialect's ``MAVLink`` class that takes a shorter path for the common case and
+leaves everything else to pymavlink, unchanged:
+
+* **decode** (``parse_char`` / ``parse_buffer``): a complete, unsigned MAVLink 2
+  frame with no incompatibility flags, of a message without arrays or strings,
+  whose CRC checks, on a parser without a signing key. Its message object is
+  built from a per-type template: the same class, the same attributes in the
+  same order, the same header, ``_msgbuf``, ``_payload`` and ``_crc`` as
+  pymavlink's ``decode`` gives, and the parser is left in the same state
+  (buffer index, expected length, counters, callbacks). Any other frame, and any
+  frame that fails a check, goes to pymavlink's own parser, which reports it
+  exactly as before (a bad CRC is still a ``BAD_DATA`` with pymavlink's reason).
+* **encode** (``send`` and :meth:`MAVLink.pack`): a message of such a type, not
+  signed and not forced to MAVLink 1: the payload packed with the type's own
+  ``struct``, trailing zeros cut as MAVLink 2 requires, header and CRC packed
+  in one go. The message object gets the same ``_header``, ``_payload``,
+  ``_msgbuf`` and ``_crc`` that pymavlink's ``pack`` gives it.
+
+Both are checked against pymavlink for every eligible message of the dialect
+(``tests/test_mavwire.py``). It is shared by ``mavswarm`` and ``sitl_mock``
+(which must not import each other's code) and imports only pymavlink and
+fastcrc.
+"""
+
+from __future__ import annotations
+
+import operator
+import struct
+from types import ModuleType
+from typing import Any
+
+try:  # the CRC pymavlink itself uses when it is installed
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except Exception:  # noqa: BLE001 - pymavlink's own fallback applies then
+    _mcrf4xx = None
+
+__all__ = ["MAVLink", "fast_class", "eligible"]
+
+_STX2 = 0xFD
+_HDR = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_X25_INIT = 0xFFFF
+
+
+def eligible(msgtype: type) -> bool:
+    """Whether the fast path covers this message class: no array fields, no strings."""
+    return all(n == 1 for n in msgtype.lengths) and "char" not in msgtype.fieldtypes
+
+
+class _Spec:
+    """What the fast path needs of one message type, worked out once."""
+
+    __slots__ = ("cls", "msgid", "size", "unpack", "pack", "names", "template", "values", "extra", "zeros",
+                 "id_lo", "id_hi")
+
+    def __init__(self, msgtype: type) -> None:
+        self.cls = msgtype
+        self.msgid = msgtype.id
+        self.id_lo, self.id_hi = msgtype.id & 0xFFFF, msgtype.id >> 16
+        self.size = msgtype.unpacker.size
+        self.unpack = msgtype.unpacker.unpack
+        self.pack = msgtype.unpacker.pack
+        self.names = tuple(msgtype.ordered_fieldnames)  # wire order, the unpacker's order
+        get = operator.attrgetter(*self.names)
+        self.values = get if len(self.names) > 1 else (lambda m, _g=get: (_g(m),))
+        # what a decoded object of this type holds: build one as pymavlink does, keep its attribute
+        # dictionary (in pymavlink's order) as the template that field values and framing overwrite
+        self.template = dict(msgtype(*[0] * len(msgtype.fieldnames)).__dict__)
+        self.extra = bytes((msgtype.crc_extra,))
+        self.zeros = bytes(self.size)
+
+
+def _crc(data: bytes, dialect: ModuleType) -> int:
+    if _mcrf4xx is not None:
+        return _mcrf4xx(data, _X25_INIT)
+    return dialect.x25crc(data).crc
+
+
+_classes: dict[str, type] = {}
+
+
+def fast_class(dialect: ModuleType) -> type:
+    """The fast ``MAVLink`` subclass for a pymavlink dialect module (built once per dialect)."""
+    cls = _classes.get(dialect.__name__)
+    if cls is not None:
+        return cls
+    specs: dict[int, _Spec] = {}
+    if getattr(dialect, "WIRE_PROTOCOL_VERSION", "") == "2.0":
+        for msgid, msgtype in dialect.mavlink_map.items():
+            if eligible(msgtype):
+                specs[msgid] = _Spec(msgtype)
+    header_cls = dialect.MAVLink_header
+    v2_idle_length = dialect.HEADER_LEN_V2 + 2
+    ignore_crc = bool(dialect.MAVLINK_IGNORE_CRC)
+    base = dialect.MAVLink
+    legacy = base._MAVLink__parse_char_legacy  # noqa: SLF001 - the parser pymavlink's parse_char wraps
+
+    def _fast_frame(self: Any) -> Any:
+        """Decode the frame at the buffer's index if the fast path covers it, else None (nothing consumed)."""
+        buf = self.buf
+        idx = self.buf_index
+        avail = len(buf) - idx
+        if avail < 12 or buf[idx] != _STX2 or buf[idx + 2] or ignore_crc or self.signing.secret_key is not None:
+            return None
+        mlen = buf[idx + 1]
+        end = idx + mlen + 12
+        if avail < mlen + 12:
+            return None
+        spec = specs.get(buf[idx + 7] | buf[idx + 8] << 8 | buf[idx + 9] << 16)
+        if spec is None:
+            return None
+        crc = buf[end - 2] | buf[end - 1] << 8
+        if _crc(bytes(buf[idx + 1:end - 2]) + spec.extra, dialect) != crc:
+            return None  # pymavlink reports it
+        size = spec.size
+        if mlen >= size:
+            t = spec.unpack(bytes(buf[idx + 10:idx + 10 + size]))
+        else:
+            t = spec.unpack(bytes(buf[idx + 10:end - 2]) + spec.zeros[mlen:])
+        d = spec.template.copy()
+        d.update(zip(spec.names, t))
+        msgbuf = buf[idx:end]
+        d["_signed"] = False
+        d["_msgbuf"] = msgbuf
+        d["_payload"] = msgbuf[6:-2]
+        d["_crc"] = crc
+        d["_header"] = header_cls(spec.msgid, 0, buf[idx + 3], mlen, buf[idx + 4], buf[idx + 5], buf[idx + 6])
+        m = object.__new__(spec.cls)
+        m.__dict__ = d
+        self.buf_index = end
+        self.expected_length = v2_idle_length
+        self.have_prefix_error = False
+        return m
+
+    def parse_char(self: Any, c: Any) -> Any:
+        """pymavlink's ``parse_char``, trying the fast path before its own parser."""
+        self.buf.extend(c)
+        self.total_bytes_received += len(c)
+        m = _fast_frame(self)
+        if m is None:
+            m = legacy(self)
+        if m is not None:
+            self.total_packets_received += 1
+            if self.callback is not None and self.callback_args is not None and self.callback_kwargs is not None:
+                self.callback(m, *self.callback_args, **self.callback_kwargs)
+        if self.buf_index != 0 and len(self.buf) == self.buf_index:
+            self.buf = bytearray()
+            self.buf_index = 0
+        return m
+
+    def pack(self: Any, mavmsg: Any, force_mavlink1: bool = False) -> bytes:
+        """``mavmsg.pack(self)``, the fast way where it applies (and with the same side effects on ``mavmsg``)."""
+        spec = specs.get(mavmsg.id)
+        if spec is None or force_mavlink1 or self.signing.sign_outgoing or type(mavmsg) is not spec.cls:
+            return mavmsg.pack(self, force_mavlink1=force_mavlink1)
+        payload = spec.pack(*spec.values(mavmsg))
+        p = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 drops trailing zeros, keeps one byte
+        seq, sysid, compid = self.seq, self.srcSystem, self.srcComponent
+        hdr = _HDR.pack(_STX2, len(p), 0, 0, seq, sysid, compid, spec.id_lo, spec.id_hi)
+        crc = _crc(hdr[1:] + p + spec.extra, dialect)
+        msgbuf = bytearray(hdr)
+        msgbuf += p
+        msgbuf += _CRC.pack(crc)
+        mavmsg._payload = p
+        mavmsg._header = header_cls(spec.msgid, 0, 0, len(p), seq, sysid, compid)
+        mavmsg._msgbuf = msgbuf
+        mavmsg._crc = crc
+        return bytes(msgbuf)
+
+    def send(self: Any, mavmsg: Any, force_mavlink1: bool = False) -> None:
+        """pymavlink's ``send`` through :meth:`pack`."""
+        buf = pack(self, mavmsg, force_mavlink1)
+        self.file.write(buf)
+        self.seq = (self.seq + 1) % 256
+        self.total_packets_sent += 1
+        self.total_bytes_sent += len(buf)
+        if self.send_callback is not None and self.send_callback_args is not None \
+                and self.send_callback_kwargs is not None:
+            self.send_callback(mavmsg, *self.send_callback_args, **self.send_callback_kwargs)
+
+    cls = type("MAVLink", (base,), {
+        "__module__": __name__,
+        "__doc__": f"{base.__module__}.MAVLink with mavwire's fast path for {len(specs)} message types.",
+        "fast_types": frozenset(specs),
+        "parse_char": parse_char, "pack": pack, "send": send, "_fast_frame": _fast_frame,
+    })
+    _classes[dialect.__name__] = cls
+    return cls
+
+
+def MAVLink(*args: Any, dialect: ModuleType | None = None, **kwargs: Any) -> Any:  # noqa: N802 - a class factory
+    """A fast ``MAVLink`` object for ``dialect`` (default: ArduPilot's MAVLink 2 dialect, ``ardupilotmega``)."""
+    if dialect is None:
+        from pymavlink.dialects.v20 import ardupilotmega as dialect
+    return fast_class(dialect)(*args, **kwargs)
