@@ -333,7 +333,7 @@ class Bridge:
         self.tick_latency_s: list[float] = []
         self._descended: set[int] = set()
         self._stale: set[int] = set()  # followers holding on stale information
-        self._pairs = np.triu_indices(n + 1, 1)  # every pair of vehicles, for the separation guard
+        self._pairs = [(a, b) for a in range(n + 1) for b in range(a + 1, n + 1)]  # for the separation guard
         self._slot_err = [math.inf] * len(self.offsets)
         for v in self.vehicles:
             v.idle_hook = self._keepalive_all
@@ -527,17 +527,20 @@ class Bridge:
                 delays[i, 1] = math.nan if view is None else view[1]
         return v1v, vjv
 
-    def _separation_guard(self, p3: np.ndarray, now: float) -> float:
-        """Smallest 3-D distance between two vehicles with a position; abort below ``min_separation_m``."""
-        iu = self._pairs
-        diff = p3[:, None, :] - p3[None, :, :]
-        dist = np.sqrt((diff ** 2).sum(-1))[iu]
-        dist = np.where(np.isnan(dist), np.inf, dist)  # a vehicle without a position yet (rebooting)
-        k_min = int(np.argmin(dist))
-        dmin = float(dist[k_min])
+    def _separation_guard(self, p3: list, now: float) -> float:
+        """Smallest 3-D distance between two vehicles with a position; abort below ``min_separation_m``.
+
+        ``p3``: each vehicle's NED position (NaN without one yet, e.g. rebooting: such pairs never count).
+        Plain Python: for a handful of vehicles numpy's per-call overhead costs more than the arithmetic.
+        """
+        dmin, pair = math.inf, (0, 0)
+        for a, b in self._pairs:
+            d = math.dist(p3[a], p3[b])
+            if d < dmin:  # False for NaN
+                dmin, pair = d, (a, b)
         self.summary.min_separation_m = min(self.summary.min_separation_m, dmin)
         if dmin < self.cfg.min_separation_m:
-            a, b = self.vehicles[iu[0][k_min]].name, self.vehicles[iu[1][k_min]].name
+            a, b = self.vehicles[pair[0]].name, self.vehicles[pair[1]].name
             raise FormationAborted(f"minimum separation {dmin:.2f} m < {self.cfg.min_separation_m:g} m "
                                    f"({a}-{b}, {phase_of(now, self.t_engage_s)})")
         return dmin
@@ -648,7 +651,7 @@ class Bridge:
             lost = [u.name for u in others if u.seconds_since_position() > cfg.lost_link_abort_s]
             if lost:
                 raise FormationAborted(f"lost link to {', '.join(lost)} while {v.name} rejoined")
-            self._separation_guard(np.array([u.state.pos_ned_m for u in self.vehicles], float), now)
+            self._separation_guard([u.state.pos_ned_m for u in self.vehicles], now)
             for u in others:
                 u.send_velocity_ned(0.0, 0.0, self._vd(u))
             if drive is not None:
@@ -915,13 +918,14 @@ class Bridge:
             self._position_jump_guard(now)
             # states, each position extrapolated to now with its velocity (see _extrapolation)
             states = [v.state for v in self.vehicles]
-            p3 = np.array([st.pos_ned_m for st in states], float)  # (n+1, 3)
+            p3_list = [st.pos_ned_m for st in states]
+            p3 = np.array(p3_list, float)  # (n+1, 3)
             v3 = np.array([st.vel_ned_m_s for st in states], float)
-            age = np.clip(now - np.array([st.t_rx_s for st in states], float), 0.0, MAX_EXTRAPOLATION_S)
+            age = np.array([min(max(now - st.t_rx_s, 0.0), MAX_EXTRAPOLATION_S) for st in states])
             vel = v3[:, :2]
             pos = p3[:, :2] + age[:, None] * vel  # (n+1, 2)
             # ---- separation (3-D) and geofence guards
-            dmin = self._separation_guard(p3, now)
+            dmin = self._separation_guard(p3_list, now)
             far = np.hypot(pos[:, 0], pos[:, 1]).max()
             if far > cfg.geofence_radius_m:
                 raise FormationAborted(f"geofence: {far:.0f} m from the origin > {cfg.geofence_radius_m:g} m")

@@ -461,6 +461,10 @@ class Vehicle:
         try:
             mav.buf.extend(data)
             while True:
+                m = mav.parse_fast()  # a good frame the fast path covers (most of them): no checks needed
+                if m is not None:
+                    out.append(m)
+                    continue
                 idx = mav.buf_index
                 buf = mav.buf
                 avail = len(buf) - idx

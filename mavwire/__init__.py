@@ -8,7 +8,8 @@ per simulated second. :class:`MAVLink` here is a drop-in subclass of a
 dialect's ``MAVLink`` class that takes a shorter path for the common case and
 leaves everything else to pymavlink, unchanged:
 
-* **decode** (``parse_char`` / ``parse_buffer``): a complete, unsigned MAVLink 2
+* **decode** (``parse_char``, ``parse_buffer``, and :meth:`parse_fast` for callers with a
+  parsing loop of their own): a complete, unsigned MAVLink 2
   frame with no incompatibility flags, of a message without arrays or strings,
   whose CRC checks, on a parser without a signing key. Its message object is
   built from a per-type template: the same class, the same attributes in the
@@ -57,7 +58,7 @@ def eligible(msgtype: type) -> bool:
 class _Spec:
     """What the fast path needs of one message type, worked out once."""
 
-    __slots__ = ("cls", "msgid", "size", "unpack", "pack", "names", "template", "values", "extra", "zeros",
+    __slots__ = ("cls", "msgid", "size", "unpack", "pack", "names", "template", "values", "extra", "zeros", "unpack_from",
                  "id_lo", "id_hi")
 
     def __init__(self, msgtype: type) -> None:
@@ -66,6 +67,7 @@ class _Spec:
         self.id_lo, self.id_hi = msgtype.id & 0xFFFF, msgtype.id >> 16
         self.size = msgtype.unpacker.size
         self.unpack = msgtype.unpacker.unpack
+        self.unpack_from = msgtype.unpacker.unpack_from
         self.pack = msgtype.unpacker.pack
         self.names = tuple(msgtype.ordered_fieldnames)  # wire order, the unpacker's order
         get = operator.attrgetter(*self.names)
@@ -77,10 +79,16 @@ class _Spec:
         self.zeros = bytes(self.size)
 
 
-def _crc(data: bytes, dialect: ModuleType) -> int:
-    if _mcrf4xx is not None:
-        return _mcrf4xx(data, _X25_INIT)
-    return dialect.x25crc(data).crc
+
+
+def _pymavlink_crc16(dialect: ModuleType) -> Any:
+    """CRC-16/MCRF4XX continued from ``crc`` over ``data``, by pymavlink's ``x25crc`` (without fastcrc)."""
+    def crc16(data: Any, crc: int) -> int:
+        c = dialect.x25crc()
+        c.crc = crc
+        c.accumulate(bytes(data))
+        return c.crc
+    return crc16
 
 
 _classes: dict[str, type] = {}
@@ -97,6 +105,7 @@ def fast_class(dialect: ModuleType) -> type:
             if eligible(msgtype):
                 specs[msgid] = _Spec(msgtype)
     header_cls = dialect.MAVLink_header
+    crc16 = _mcrf4xx if _mcrf4xx is not None else _pymavlink_crc16(dialect)
     v2_idle_length = dialect.HEADER_LEN_V2 + 2
     ignore_crc = bool(dialect.MAVLINK_IGNORE_CRC)
     base = dialect.MAVLink
@@ -117,11 +126,11 @@ def fast_class(dialect: ModuleType) -> type:
         if spec is None:
             return None
         crc = buf[end - 2] | buf[end - 1] << 8
-        if _crc(bytes(buf[idx + 1:end - 2]) + spec.extra, dialect) != crc:
+        if crc16(spec.extra, crc16(buf[idx + 1:end - 2], _X25_INIT)) != crc:
             return None  # pymavlink reports it
         size = spec.size
         if mlen >= size:
-            t = spec.unpack(bytes(buf[idx + 10:idx + 10 + size]))
+            t = spec.unpack_from(buf, idx + 10)
         else:
             t = spec.unpack(bytes(buf[idx + 10:end - 2]) + spec.zeros[mlen:])
         d = spec.template.copy()
@@ -139,13 +148,8 @@ def fast_class(dialect: ModuleType) -> type:
         self.have_prefix_error = False
         return m
 
-    def parse_char(self: Any, c: Any) -> Any:
-        """pymavlink's ``parse_char``, trying the fast path before its own parser."""
-        self.buf.extend(c)
-        self.total_bytes_received += len(c)
-        m = _fast_frame(self)
-        if m is None:
-            m = legacy(self)
+    def _done(self: Any, m: Any) -> Any:
+        """What pymavlink's ``parse_char`` does after its parser: count, call back, free a consumed buffer."""
         if m is not None:
             self.total_packets_received += 1
             if self.callback is not None and self.callback_args is not None and self.callback_kwargs is not None:
@@ -154,6 +158,34 @@ def fast_class(dialect: ModuleType) -> type:
             self.buf = bytearray()
             self.buf_index = 0
         return m
+
+    def parse_char(self: Any, c: Any) -> Any:
+        """pymavlink's ``parse_char``, trying the fast path before its own parser."""
+        self.buf.extend(c)
+        self.total_bytes_received += len(c)
+        m = _fast_frame(self)
+        return _done(self, legacy(self) if m is None else m)
+
+    def parse_fast(self: Any) -> Any:
+        """The next message in the buffer if the fast path covers it (as ``parse_char(b"")`` would give
+        it), else None with nothing consumed: the caller then goes on with ``parse_char``."""
+        m = _fast_frame(self)
+        return None if m is None else _done(self, m)
+
+    def parse_buffer(self: Any, s: Any) -> Any:
+        """pymavlink's ``parse_buffer``; an empty buffer ends it without another pass through the parser."""
+        m = parse_char(self, s)
+        if m is None:
+            return None
+        ret = [m]
+        while True:
+            if not self.buf:  # what pymavlink's parser does on an empty buffer, and all it does
+                self.have_prefix_error = False
+                return ret
+            m = parse_char(self, b"")
+            if m is None:
+                return ret
+            ret.append(m)
 
     def pack(self: Any, mavmsg: Any, force_mavlink1: bool = False) -> bytes:
         """``mavmsg.pack(self)``, the fast way where it applies (and with the same side effects on ``mavmsg``)."""
@@ -164,7 +196,7 @@ def fast_class(dialect: ModuleType) -> type:
         p = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 drops trailing zeros, keeps one byte
         seq, sysid, compid = self.seq, self.srcSystem, self.srcComponent
         hdr = _HDR.pack(_STX2, len(p), 0, 0, seq, sysid, compid, spec.id_lo, spec.id_hi)
-        crc = _crc(hdr[1:] + p + spec.extra, dialect)
+        crc = crc16(spec.extra, crc16(p, crc16(hdr[1:], _X25_INIT)))
         msgbuf = bytearray(hdr)
         msgbuf += p
         msgbuf += _CRC.pack(crc)
@@ -189,7 +221,8 @@ def fast_class(dialect: ModuleType) -> type:
         "__module__": __name__,
         "__doc__": f"{base.__module__}.MAVLink with mavwire's fast path for {len(specs)} message types.",
         "fast_types": frozenset(specs),
-        "parse_char": parse_char, "pack": pack, "send": send, "_fast_frame": _fast_frame,
+        "parse_char": parse_char, "parse_buffer": parse_buffer, "parse_fast": parse_fast, "pack": pack,
+        "send": send, "_fast_frame": _fast_frame,
     })
     _classes[dialect.__name__] = cls
     return cls

@@ -201,3 +201,12 @@ def test_send_counts_and_callbacks_like_pymavlink():
         got.append((f.data, seen, mav.seq, mav.total_packets_sent, mav.total_bytes_sent))
     assert got[1] == got[0]
     assert got[0][2] == 4  # the sequence number wrapped
+
+
+def test_the_crc_without_fastcrc_is_the_same():
+    rng = random.Random(5)
+    slow = mavwire._pymavlink_crc16(M)
+    for _ in range(200):
+        data, init = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))), rng.randrange(1 << 16)
+        assert slow(data, init) == mavwire._mcrf4xx(data, init)
+        assert slow(bytearray(data), 0xFFFF) == M.x25crc(data).crc
