@@ -131,8 +131,8 @@ class NeighbourLinks(Protocol):
     def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
         """(velocity of ``src`` as ``dst`` currently knows it, its age in s), or None."""
 
-    def stats(self) -> dict:
-        """Per-link statistics for the summary."""
+    def stats(self, model: bool = True) -> dict:
+        """Per-link statistics for the summary (with ``model``: Lemma 1 at each link's mean distance)."""
 
 
 class PassThroughLinks:
@@ -149,7 +149,7 @@ class PassThroughLinks:
     def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
         return None if self._vel is None else (self._vel[src], t_s - self._t)
 
-    def stats(self) -> dict:
+    def stats(self, model: bool = True) -> dict:
         return {"mode": "pass-through"}
 
 
@@ -183,8 +183,8 @@ class DelayedLinks:
         got = self.lines[(src, dst)].latest(t_s)
         return None if got is None else (got[1], t_s - got[0])
 
-    def stats(self) -> dict:
-        return {f"{self.ids[s]}->{self.ids[d]}": line.stats.summary() for (s, d), line in self.lines.items()}
+    def stats(self, model: bool = True) -> dict:
+        return {f"{self.ids[s]}->{self.ids[d]}": line.stats.summary(model) for (s, d), line in self.lines.items()}
 
 
 def make_links(scenario: Scenario, clock: Clock | None = None) -> NeighbourLinks:
@@ -324,6 +324,9 @@ class Bridge:
         #: Called once, with the bridge, at the first run-up tick from :meth:`branch_time_s` on:
         #: whatever happened before is the same for every initial condition, link delay and seed.
         self.on_branch: Callable[[Bridge], None] | None = None
+        #: The summary's links carry Lemma 1 at each link's mean distance (a numerical integral per
+        #: link; a Monte Carlo, which judges the links once at the planned spacing, leaves it out).
+        self.link_model_figures = True
         self._settle_hold_s: float | None = None
         self.summary = RunSummary()
         self.log_dir = Path(log_dir) if log_dir is not None else None
@@ -854,7 +857,7 @@ class Bridge:
             gc.set_threshold(*gc_thresholds)
             gc.unfreeze()
             self.summary.counters = {v.name: dict(v.counters) for v in self.vehicles}
-            self.summary.links = self.links.stats()
+            self.summary.links = self.links.stats(self.link_model_figures)
             self._close_records()
         return self.summary
 

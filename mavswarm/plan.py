@@ -191,7 +191,7 @@ class _World:
     """
 
     def __init__(self, scenario: Scenario, runup_s: float, personality: str, prefix_seed: int,
-                 record: bool = False) -> None:
+                 record: bool = False, link_model_figures: bool = True) -> None:
         from sitl_mock import Fleet, MockConfig
         from sitl_mock import VirtualClock as MockClock
 
@@ -218,6 +218,7 @@ class _World:
         tr = self.trajectory
         self.bridge = Bridge(self.sc, vehicles, self.clock, on_tick=None if tr is None else
                              (lambda t, pos, err: (tr["t_s"].append(t), tr["pos"].append(pos), tr["err"].append(err))))
+        self.bridge.link_model_figures = link_model_figures
         self.job: _Job | None = None
         self.child_fd: int | None = None  # set in a forked child: where its result goes
 
@@ -259,6 +260,7 @@ def dry_run(
     record: bool = False,
     prefix_seed: int | None = None,
     settle_hold_s: float | None = None,
+    link_model_figures: bool = True,
 ) -> DryRunResult:
     """Fly the scenario on three (or more) in-process sitl_mock vehicles on the virtual clock.
 
@@ -284,12 +286,17 @@ def dry_run(
         Keep the trajectory (positions and errors per tick) in the result.
     prefix_seed : int, optional
         The mock's noise seed until the branch point (default ``seed``). A Monte
-        Carlo run is exactly ``dry_run(..., prefix_seed=plan.seed, settle_hold_s=plan.monte_carlo_hold_s)``.
+        Carlo run is exactly ``dry_run(..., prefix_seed=plan.seed, settle_hold_s=plan.monte_carlo_hold_s,
+        link_model_figures=False)``.
     settle_hold_s : float, optional
         End the formation early, converged, once within tolerance this long.
+    link_model_figures : bool
+        The summary's link statistics include Lemma 1 at each link's mean distance (False: ``None``;
+        the Monte Carlo leaves these integrals out, the plan evaluates Lemma 1 once per planned link).
     """
     dens = max(scenario.wireless.interferer_densities_per_m2) if density_per_m2 is None else density_per_m2
-    world = _World(scenario, runup_s, personality, seed if prefix_seed is None else prefix_seed, record)
+    world = _World(scenario, runup_s, personality, seed if prefix_seed is None else prefix_seed, record,
+                   link_model_figures)
     job = _Job(scenario, int(seed), float(dens), shim_mode)
     if runup_s > 0:
         world.bridge.on_branch = lambda _bridge: world.branch_to(job)
@@ -307,7 +314,8 @@ def _mc_worker_init() -> None:
 
 
 def _mc_chunk(args: tuple) -> list[DryRunResult]:
-    """Dry runs of a Monte Carlo chunk, bit for bit ``dry_run(job..., prefix_seed=prefix_seed)`` each.
+    """Dry runs of a Monte Carlo chunk, bit for bit ``dry_run(job..., prefix_seed=prefix_seed,
+    settle_hold_s=hold_s, link_model_figures=False)`` each.
 
     Where ``os.fork`` exists the shared prefix (take-off, assembly, most of the
     run-up) is flown once and each job forks from the branch point: the child
@@ -317,10 +325,10 @@ def _mc_chunk(args: tuple) -> list[DryRunResult]:
     base, jobs, duration_s, runup_s, personality, prefix_seed, hold_s = args
     if runup_s <= 0 or not hasattr(os, "fork"):
         return [dry_run(j.scenario, j.seed, j.density_per_m2, duration_s, runup_s, personality,
-                        prefix_seed=prefix_seed, settle_hold_s=hold_s) for j in jobs]
+                        prefix_seed=prefix_seed, settle_hold_s=hold_s, link_model_figures=False) for j in jobs]
     import pickle
 
-    world = _World(base, runup_s, personality, prefix_seed)
+    world = _World(base, runup_s, personality, prefix_seed, link_model_figures=False)
     results: list[DryRunResult] = []
 
     def serve(_bridge: Any) -> None:

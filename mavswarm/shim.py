@@ -585,8 +585,8 @@ class LinkStats:
             out.append({"lo_s": float(HIST_EDGES_S[k]), "hi_s": float(hi), "count": int(self.hist_counts[k])})
         return {"bins": out}
 
-    def summary(self) -> dict:
-        """All statistics as a JSON-friendly dict."""
+    def summary(self, model: bool = True) -> dict:
+        """All statistics as a JSON-friendly dict (``model=False``: without :meth:`lemma1`, then None)."""
         p, se = self.reliability()
         dropped_total = sum(self.dropped.values())
         return {
@@ -603,7 +603,7 @@ class LinkStats:
             "observed_reliability": p,
             "observed_reliability_stderr": se,
             "delivered_within_tau_max": (self.delivered_within_tau_max / self.delivered) if self.delivered else math.nan,
-            "lemma1": self.lemma1(),
+            "lemma1": self.lemma1() if model else None,
             "histogram": self.histogram(),
         }
 

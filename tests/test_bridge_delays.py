@@ -150,7 +150,7 @@ def test_a_delay_spike_far_beyond_the_requirement_is_ridden_out_safely(tmp_path)
         def view(self, dst, src, t):
             return (self.inner or self.pt).view(dst, src, t)
 
-        def stats(self):
+        def stats(self, model=True):
             return self.inner.stats() if self.inner else {}
 
     bridge.links = Late()

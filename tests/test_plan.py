@@ -228,8 +228,10 @@ def test_forked_monte_carlo_runs_are_exactly_runs_flown_from_the_start():
     forked = _mc_chunk((sc, jobs, 12.0, 12.0, "ardupilot", 2, 3.0))
     assert len(forked) == 3
     for job, got in zip(jobs, forked):
-        cold = dry_run(job.scenario, job.seed, job.density_per_m2, 12.0, 12.0, prefix_seed=2, settle_hold_s=3.0)
+        cold = dry_run(job.scenario, job.seed, job.density_per_m2, 12.0, 12.0, prefix_seed=2, settle_hold_s=3.0,
+                       link_model_figures=False)
         assert got.summary == cold.summary and got.sim_s == cold.sim_s
+        assert all(st["lemma1"] is None for st in got.summary["links"].values())  # judged once, by the plan
         assert (got.seed, got.density_per_m2) == (job.seed, job.density_per_m2)
         # the early stop: converged, and the formation ended 3 s after it settled, before the 12 s horizon
         s = got.summary
