@@ -8,9 +8,9 @@
   run-up are reported separately since the target names the 60 s flight;
 * a Monte Carlo of N dry runs (default 1000; formation up to 30 s, ending
   5 s after the errors settle within tolerance) on W processes, each worker
-  forking its runs from one shared take-off, assembly and run-up — target
-  <= 60 s on 2 cores; the chunk's shared prefix, the per-run (child) wall time
-  and the simulated seconds per run are reported.
+  flying its runs on from a copy of one shared take-off, assembly and run-up
+  — target <= 60 s on 2 cores; the per-run wall time (copy and flight after
+  the branch point) and the simulated seconds per run are reported.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import time
 
 from mavswarm.config import load_scenario
@@ -70,6 +71,8 @@ def main() -> None:
             "target_wall_s": 60.0,
         },
         "short_run_sim_s": short.sim_s,
+        "peak_rss_mb": {"main": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                        "largest_worker": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024},
     }, indent=2))
 
 

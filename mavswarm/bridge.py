@@ -321,9 +321,11 @@ class Bridge:
         # fixed for the run (a Monte Carlo sets it from its bounds so that every run shares the prefix)
         self.ic_lead_s = ic_lead_s(self.cfg, float(np.hypot(*self.delta0.T).max(initial=0.0)),
                                    float(np.hypot(*self.z0.T).max(initial=0.0)))
-        #: Called once, with the bridge, at the first run-up tick from :meth:`branch_time_s` on:
-        #: whatever happened before is the same for every initial condition, link delay and seed.
+        #: Called once, with the bridge, at the top of the first tick from :meth:`branch_time_s` on
+        #: (before that tick's telemetry): whatever happened before is the same for every initial
+        #: condition, link delay and seed. A copy taken there can :meth:`resume`.
         self.on_branch: Callable[[Bridge], None] | None = None
+        self._suspended: tuple | None = None
         #: The summary's links carry Lemma 1 at each link's mean distance (a numerical integral per
         #: link; a Monte Carlo, which judges the links once at the planned spacing, leaves it out).
         self.link_model_figures = True
@@ -346,7 +348,6 @@ class Bridge:
         self._uses = np.zeros((n, n + 1), bool)  # [i, k]: follower i (0-based) uses vehicle k's state
         self._uses[:, 0] = True
         self._uses[:, 1:] = adj | np.eye(n, dtype=bool)
-        self._index = {id(v): k for k, v in enumerate(self.vehicles)}
         self._jumps_seen = [0] * (n + 1)
         self._jump: dict[int, dict] = {}  # vehicle index -> the jump under confirmation
         self._held: set[int] = set()  # vehicle indices holding their velocity on a jumped position
@@ -548,10 +549,14 @@ class Bridge:
                                    f"({a}-{b}, {phase_of(now, self.t_engage_s)})")
         return dmin
 
+    def _k(self, v: Vehicle) -> int:
+        """The index of vehicle ``v`` (0: the leader); by identity, which holds in a copied bridge too."""
+        return next(k for k, u in enumerate(self.vehicles) if u is v)
+
     def _rerequest_position(self, v: Vehicle, now: float) -> None:
         """A vehicle that still beats but sends no position may have rebooted (ArduPilot then streams
         nothing until asked): ask for GLOBAL_POSITION_INT again, at most once a second."""
-        k = self._index[id(v)]
+        k = self._k(v)
         if v.seconds_since_heartbeat() < 2.0 and now - self._rerequested_s.get(k, -math.inf) >= 1.0:
             self._rerequested_s[k] = now
             rate = self.cfg.telemetry_rate_hz or max(2.0 * self.cfg.rate_hz, 10.0)
@@ -738,7 +743,7 @@ class Bridge:
             for i in range(self.n))
 
     def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None) -> None:
-        if self._held and self._index.get(id(v)) in self._held:
+        if self._held and self._k(v) in self._held:
             # acting on a jumped position: keep the velocity (it is not affected), no climb or descent
             vn, ve = v.state.vel_ned_m_s[:2]
             v.send_velocity_ned(float(vn), float(ve), 0.0)
@@ -841,13 +846,32 @@ class Bridge:
         duration_s = self.sc.simulation.duration_s if duration_s is None else duration_s
         self._settle_hold_s = settle_hold_s
         self._open_csv()
+        return self._guarded(lambda: self._loop(duration_s))
+
+    def resume(self) -> RunSummary:
+        """Go on with a run from its branch point, on a copy of the bridge and of everything it flies.
+
+        :attr:`on_branch` is called at the top of a tick, with the loop's state
+        kept in the bridge: a ``copy.deepcopy`` of the bridge, its vehicles and
+        their world taken there (as the plan's Monte Carlo takes one, see
+        :meth:`mavswarm.plan._World.copy`) resumes exactly where the original
+        went on after the call, and ends as :meth:`run` ends.
+        """
+        if self._suspended is None:
+            raise RuntimeError("resume(): this bridge was not copied at its branch point")
+        return self._guarded(lambda: self._loop(math.nan, resume=True))
+
+    def _guarded(self, loop: Callable[[], None]) -> RunSummary:
         # Fewer, cheaper garbage collections on the control path: what exists now is long-lived
-        # (freeze), and the loop itself makes little cyclic garbage (higher gen-0 threshold).
+        # (freeze), and the loop itself makes little cyclic garbage (higher gen-0 threshold). A caller
+        # that froze the heap itself (the plan's Monte Carlo, around the runs of one copy) keeps it so.
         gc_thresholds = gc.get_threshold()
-        gc.freeze()
+        freeze = gc.get_freeze_count() == 0
+        if freeze:
+            gc.freeze()
         gc.set_threshold(50_000, gc_thresholds[1], gc_thresholds[2])
         try:
-            self._loop(duration_s)
+            loop()
         except (FormationAborted, VehicleError) as exc:
             self.summary.outcome = f"aborted: {exc}"
             self.hold_all(str(exc))
@@ -855,32 +879,45 @@ class Bridge:
             self.hold_all("interrupted" if self.summary.outcome == "interrupted" else "run complete")
         finally:
             gc.set_threshold(*gc_thresholds)
-            gc.unfreeze()
+            if freeze:
+                gc.unfreeze()
             self.summary.counters = {v.name: dict(v.counters) for v in self.vehicles}
             self.summary.links = self.links.stats(self.link_model_figures)
             self._close_records()
         return self.summary
 
-    def _loop(self, duration_s: float) -> None:
+    def _loop(self, duration_s: float, resume: bool = False) -> None:
         cfg = self.cfg
         period = 1.0 / cfg.rate_hz
-        t_start = self.clock.now()
-        # assemble (leader hovers, followers join their slots), then run up for runup_s
-        self.t_engage_s = math.inf
-        t_end = math.inf
-        assemble_deadline = t_start + ASSEMBLE_TIMEOUT_S
         n = self.n
-        last_bad = -math.inf
-        worst = 0.0
-        last_second = -1
-        lost_since: dict[int, float] = {}
-        next_tick = t_start
-        e_spacing = np.full((n, 2), np.nan)
-        e_vel = np.full((n, 2), np.nan)
+        if resume:  # the state the loop had when on_branch was called (a copy's, see resume())
+            (t_end, assemble_deadline, last_bad, worst, last_second, lost_since, next_tick, e_spacing,
+             e_vel) = self._suspended
+            self._suspended = None
+        else:
+            t_start = self.clock.now()
+            # assemble (leader hovers, followers join their slots), then run up for runup_s
+            self.t_engage_s = math.inf
+            t_end = math.inf
+            assemble_deadline = t_start + ASSEMBLE_TIMEOUT_S
+            last_bad = -math.inf
+            worst = 0.0
+            last_second = -1
+            lost_since: dict[int, float] = {}
+            next_tick = t_start
+            e_spacing = np.full((n, 2), np.nan)
+            e_vel = np.full((n, 2), np.nan)
         while True:
             now = self.clock.now()
             if now >= t_end:
                 break
+            if self.on_branch is not None and self.branch_time_s() <= now < self.t_engage_s:  # in the run-up
+                branch, self.on_branch = self.on_branch, None
+                # everything the loop carries from tick to tick, for a copy taken in the call to resume
+                self._suspended = (t_end, assemble_deadline, last_bad, worst, last_second, lost_since, next_tick,
+                                   e_spacing, e_vel)
+                branch(self)
+                self._suspended = None
             if self.stop_requested():
                 self.summary.outcome = "interrupted"
                 self._event("stop requested")
@@ -945,9 +982,6 @@ class Bridge:
                     raise FormationAborted(f"followers did not reach their slots within {ASSEMBLE_TIMEOUT_S:g} s")
             else:
                 phase = "runup" if now < self.t_engage_s else "formation"
-            if self.on_branch is not None and phase == "runup" and now >= self.branch_time_s():
-                branch, self.on_branch = self.on_branch, None
-                branch(self)
             # leader: hover while assembling, then its target velocity (the current leg's after t = 0)
             if phase == "assemble":
                 self.vbar = np.zeros(2)

@@ -29,6 +29,7 @@ optional ``plan:`` section::
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -176,7 +177,7 @@ class _Job:
 
 
 class _Served(BaseException):
-    """The shared prefix of a forked Monte Carlo chunk has served all its jobs."""
+    """The shared prefix of a Monte Carlo chunk reached its branch point (and was copied there)."""
 
 
 class _World:
@@ -187,7 +188,8 @@ class _World:
     without its initial conditions, the personality and ``prefix_seed``: the
     neighbour links are a pass-through until then (no state crosses a link before
     the formation engages). At the branch point :meth:`branch_to` puts in one
-    job's initial conditions, its delay shim and its noise seed.
+    job's initial conditions, its delay shim and its noise seed; a Monte Carlo
+    flies the prefix once and each job from a :meth:`copy` taken there.
     """
 
     def __init__(self, scenario: Scenario, runup_s: float, personality: str, prefix_seed: int,
@@ -220,7 +222,19 @@ class _World:
                              (lambda t, pos, err: (tr["t_s"].append(t), tr["pos"].append(pos), tr["err"].append(err))))
         self.bridge.link_model_figures = link_model_figures
         self.job: _Job | None = None
-        self.child_fd: int | None = None  # set in a forked child: where its result goes
+
+    def copy(self) -> "_World":
+        """An independent copy of the whole world (vehicles, links, clocks, bridge), taken in the
+        bridge's :attr:`~mavswarm.bridge.Bridge.on_branch`; :meth:`resume` flies it on from there."""
+        hook, self.bridge.on_branch = self.bridge.on_branch, None
+        try:
+            return copy.deepcopy(self)
+        finally:
+            self.bridge.on_branch = hook
+
+    def resume(self) -> DryRunResult:
+        """Fly a copy taken at the branch point on to the end of its run (as :meth:`fly` would have)."""
+        return self._result(self.bridge.resume())
 
     def branch_to(self, job: _Job) -> None:
         from .bridge import make_links
@@ -239,6 +253,10 @@ class _World:
         except Exception as exc:  # noqa: BLE001 - a dry run that cannot even start is a finding, not a crash
             bridge.summary.outcome = f"aborted: {exc}"
             summary = bridge.summary
+        return self._result(summary)
+
+    def _result(self, summary: Any) -> DryRunResult:
+        bridge = self.bridge
         traj = None
         tr = self.trajectory
         if tr is not None and tr["t_s"]:
@@ -317,61 +335,54 @@ def _mc_chunk(args: tuple) -> list[DryRunResult]:
     """Dry runs of a Monte Carlo chunk, bit for bit ``dry_run(job..., prefix_seed=prefix_seed,
     settle_hold_s=hold_s, link_model_figures=False)`` each.
 
-    Where ``os.fork`` exists the shared prefix (take-off, assembly, most of the
-    run-up) is flown once and each job forks from the branch point: the child
-    takes the job and flies on, the parent waits for its pickled result and
-    forks the next. Elsewhere every job flies from the start.
+    The shared prefix (take-off, assembly, most of the run-up) is flown once; at
+    the branch point the whole world is copied, and each job flies on from a
+    fresh copy of that (:meth:`_World.copy`, :meth:`_World.resume`). A run-up too
+    short to hold the branch point (the initial conditions matter from its first
+    tick) flies every job from the start.
     """
     base, jobs, duration_s, runup_s, personality, prefix_seed, hold_s = args
-    if runup_s <= 0 or not hasattr(os, "fork"):
+    from .bridge import IC_LEAD_S
+
+    b = base.bridge
+    lead_s = IC_LEAD_S if b.runup_ic_s is None else b.runup_ic_s
+    if runup_s <= lead_s + b.velocity_time_constant_s + 2.0 / b.rate_hz:
         return [dry_run(j.scenario, j.seed, j.density_per_m2, duration_s, runup_s, personality,
                         prefix_seed=prefix_seed, settle_hold_s=hold_s, link_model_figures=False) for j in jobs]
-    import pickle
-
     world = _World(base, runup_s, personality, prefix_seed, link_model_figures=False)
-    results: list[DryRunResult] = []
+    at_branch: list[_World] = []
 
     def serve(_bridge: Any) -> None:
-        import gc
-
-        gc.collect()
-        gc.freeze()  # the children's collections then leave the shared pages alone (fewer copy-on-write faults)
-        for job in jobs:
-            r, w = os.pipe()
-            pid = os.fork()
-            if pid == 0:  # the child flies this job from here
-                os.close(r)
-                world.child_fd, world.t0 = w, time.perf_counter()
-                world.branch_to(job)
-                return
-            os.close(w)
-            with os.fdopen(r, "rb") as f:
-                data = f.read()
-            _, status = os.waitpid(pid, 0)
-            if data:
-                results.append(pickle.loads(data))
-            else:
-                results.append(DryRunResult(job.seed, job.density_per_m2, dict(_bridge.summary.to_dict(), outcome=(
-                    f"aborted: dry-run process died (wait status {status})"), converged=False), 0.0, 0.0))
+        at_branch.append(world.copy())
         raise _Served
 
     world.bridge.on_branch = serve
     try:
         res = world.fly(duration_s, hold_s)
     except _Served:
-        return results
-    except BaseException:
-        if world.child_fd is not None:
-            os._exit(70)
-        raise
-    if world.child_fd is not None:
-        try:
-            with os.fdopen(world.child_fd, "wb") as f:
-                f.write(pickle.dumps(res))
-        finally:
-            os._exit(0)
-    # the shared prefix ended before the branch point (e.g. the assembly failed): so would every job
-    return [dataclasses.replace(res, seed=j.seed, density_per_m2=j.density_per_m2) for j in jobs]
+        pass
+    else:  # the shared prefix ended before the branch point (e.g. the assembly failed): so would every job
+        return [dataclasses.replace(res, seed=j.seed, density_per_m2=j.density_per_m2) for j in jobs]
+    del world
+    import gc
+
+    # What exists now lives through the chunk (frozen: no collection looks at it again); each run's
+    # copy is young, and collected as soon as the run is done (a run leaves reference cycles behind).
+    gc.collect()
+    gc.freeze()
+    results: list[DryRunResult] = []
+    try:
+        for job in jobs:
+            t0 = time.perf_counter()
+            w = at_branch[0].copy()
+            w.t0 = t0  # the run's wall time includes its copy
+            w.branch_to(job)
+            results.append(w.resume())
+            del w
+            gc.collect()
+    finally:
+        gc.unfreeze()
+    return results
 
 
 def _mc_base(scenario: Scenario, settings: PlanSettings) -> Scenario:
@@ -710,8 +721,8 @@ def _markdown(rep: PlanReport, figures: list[str], skipped: list[str]) -> str:
                       f"in turn; formation up to {horizon:g} s"
                       + (f", ending {se.monte_carlo_hold_s:g} s after every error settled within tolerance"
                          if se.monte_carlo_hold_s else "")
-                      + ". The runs fork from one shared take-off, assembly and run-up (each is bit for bit the run "
-                        "flown from the start)."]
+                      + ". The runs share one take-off, assembly and run-up, each going on from a copy taken where "
+                        "its initial conditions start to matter (bit for bit the run flown from the start)."]
     if figures:
         lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
     if skipped:

@@ -32,6 +32,7 @@ fastcrc.
 
 from __future__ import annotations
 
+import copy
 import operator
 import struct
 from types import ModuleType
@@ -217,12 +218,21 @@ def fast_class(dialect: ModuleType) -> type:
                 and self.send_callback_kwargs is not None:
             self.send_callback(mavmsg, *self.send_callback_args, **self.send_callback_kwargs)
 
+    def __deepcopy__(self: Any, memo: dict) -> Any:
+        """A copy with its own parser and signing state; the ``struct.Struct`` helpers (immutable, and
+        not copyable) are shared."""
+        new = object.__new__(type(self))
+        memo[id(self)] = new
+        for k, v in self.__dict__.items():
+            new.__dict__[k] = v if isinstance(v, struct.Struct) else copy.deepcopy(v, memo)
+        return new
+
     cls = type("MAVLink", (base,), {
         "__module__": __name__,
         "__doc__": f"{base.__module__}.MAVLink with mavwire's fast path for {len(specs)} message types.",
         "fast_types": frozenset(specs),
         "parse_char": parse_char, "parse_buffer": parse_buffer, "parse_fast": parse_fast, "pack": pack,
-        "send": send, "_fast_frame": _fast_frame,
+        "send": send, "_fast_frame": _fast_frame, "__deepcopy__": __deepcopy__,
     })
     _classes[dialect.__name__] = cls
     return cls

@@ -51,9 +51,10 @@ class MemoryLink:
     :meth:`read`.  The encode/decode path is exactly the one UDP uses.
     """
 
-    def __init__(self, fleet: "Fleet", index: int) -> None:
+    def __init__(self, fleet: "Fleet", index: int, name: str = "default") -> None:
         self._fleet = fleet
         self.index = index
+        self._channel = ("mem", index, name)  # the vehicle's parser for this client (stable in a copy)
         self._inbox: list[bytes] = []
         self._inbox_bytes = 0
         self._out = bytearray()
@@ -95,7 +96,7 @@ class MemoryLink:
             return
         inbox, self._inbox, self._inbox_bytes = self._inbox, [], 0
         for chunk in inbox:
-            self._fleet.feed(self.index, chunk, ("mem", id(self)))
+            self._fleet.feed(self.index, chunk, self._channel)
 
 
 class Fleet:
@@ -175,7 +176,7 @@ class Fleet:
         key = (i, name)
         link = self._links.get(key)
         if link is None:
-            link = MemoryLink(self, i)
+            link = MemoryLink(self, i, name)
             self._links[key] = link
             self._sinks[i].append(link._deliver)
         return link

@@ -14,10 +14,12 @@ Two personalities share the physics and the protocol services:
 from __future__ import annotations
 
 import collections
+import copy
 import dataclasses
 import math
 import random
 import struct
+import types
 from typing import Any, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -103,6 +105,21 @@ def _wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def _copy_closure(f: Callable, memo: dict) -> Callable:
+    """``f`` bound to copies of what it captured (``copy.deepcopy`` shares functions as they are)."""
+    if not getattr(f, "__closure__", None):
+        return f
+    cells = []
+    for c in f.__closure__:
+        try:
+            cells.append(types.CellType(copy.deepcopy(c.cell_contents, memo)))
+        except ValueError:  # a cell not filled yet
+            cells.append(types.CellType())
+    g = types.FunctionType(f.__code__, f.__globals__, f.__name__, f.__defaults__, tuple(cells))
+    g.__kwdefaults__ = f.__kwdefaults__
+    return g
+
+
 @dataclasses.dataclass
 class _Param:
     name: str
@@ -111,6 +128,11 @@ class _Param:
     set: Callable[[float], None]
     lo: float = -math.inf
     hi: float = math.inf
+
+    def __deepcopy__(self, memo: dict) -> "_Param":
+        # a copied vehicle (a dry run resumed from a copy) reads and writes its own parameters
+        return _Param(self.name, self.ptype, _copy_closure(self.get, memo), _copy_closure(self.set, memo),
+                      self.lo, self.hi)
 
 
 class MockVehicle:

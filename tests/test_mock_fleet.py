@@ -267,3 +267,24 @@ def test_boot_delay_silences_a_booting_autopilot():
     assert c.log[0][0] == pytest.approx(1.0, abs=0.11)  # first heartbeat about 1 s after start, like SITL
     c.command_long(M.MAV_CMD_REQUEST_MESSAGE, 148)
     assert c.ack(M.MAV_CMD_REQUEST_MESSAGE) == M.MAV_RESULT_ACCEPTED
+
+
+def test_a_copied_vehicle_has_its_own_parameters_and_state():
+    """The plan's Monte Carlo copies the whole world at its branch point (copy.deepcopy): a copy's
+    parameters, configuration, parsers, clock and state must be its own."""
+    import copy
+
+    fleet, c = ready_vehicle()
+    v = fleet.vehicles[0]
+    twin_fleet = copy.deepcopy(fleet)
+    twin, twin_c = twin_fleet.vehicles[0], MemClient(twin_fleet)  # on the copy's link
+    assert twin is not v and twin.cfg is not v.cfg and twin.mav is not v.mav and twin_fleet.clock is not fleet.clock
+    twin._params["GUID_TIMEOUT"].set(1.5)
+    assert twin.cfg.guided_timeout_s == 1.5 and twin._params["GUID_TIMEOUT"].get() == 1.5
+    assert v.cfg.guided_timeout_s != 1.5 and v._params["GUID_TIMEOUT"].get() == v.cfg.guided_timeout_s
+    # the copy answers its own client over its own link, and the original hears nothing of it
+    t0, n_log = fleet.clock.now(), len(c.log)
+    twin_c.command_long(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    assert twin_c.ack(M.MAV_CMD_REQUEST_MESSAGE) == M.MAV_RESULT_ACCEPTED
+    assert twin_c.of_type("AUTOPILOT_VERSION") or twin_c.wait("AUTOPILOT_VERSION")
+    assert fleet.clock.now() == t0 and len(c.log) == n_log and twin_fleet.clock.now() > t0

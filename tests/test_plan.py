@@ -132,8 +132,8 @@ def test_cli_plan_exit_codes(tmp_path):
 
 @pytest.mark.parametrize("how", ["SIGTERM", "Ctrl-C"])
 def test_plan_stopped_by_a_signal_leaves_no_worker_behind(tmp_path, how):
-    """SIGTERM to the plan, or Ctrl-C to its whole process group (workers and their forked runs
-    included), mid Monte Carlo: one line, 143 / 130, and every process of the session gone."""
+    """SIGTERM to the plan, or Ctrl-C to its whole process group (its pool workers included), mid
+    Monte Carlo: one line, 143 / 130, and every process of the session gone."""
     import os
     import signal
 
@@ -155,8 +155,8 @@ def test_plan_stopped_by_a_signal_leaves_no_worker_behind(tmp_path, how):
                 except (OSError, ValueError, IndexError):
                     pass
             return n
-        # into the Monte Carlo: the plan, two workers and at least one forked run
-        wait_for(lambda: session_size() >= 4, 60, "Monte Carlo runs forked by the workers")
+        # into the Monte Carlo: the plan and its two pool workers (started by the Monte Carlo)
+        wait_for(lambda: session_size() >= 3, 60, "the Monte Carlo's workers")
         if how == "SIGTERM":
             p.send_signal(signal.SIGTERM)
         else:
@@ -176,6 +176,33 @@ def test_plan_stopped_by_a_signal_leaves_no_worker_behind(tmp_path, how):
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
+
+
+def test_a_long_monte_carlo_chunk_does_not_accumulate_memory(monkeypatch):
+    """Each run's copy of the world leaves reference cycles behind; they must go with the run, not pile
+    up over a chunk (live objects when the 25th run starts ~ when the 5th did)."""
+    import gc
+
+    import numpy as np
+
+    from mavswarm import plan as planmod
+    from mavswarm.plan import _Job, _mc_base, _mc_chunk, _random_initial_conditions
+
+    sc = _mc_base(scenario(paper_dict()), dataclasses.replace(QUICK, runup_s=12.0))
+    rng = np.random.default_rng(9)
+    jobs = [_Job(_random_initial_conditions(sc, rng, 0.5, 0.5), 40 + k, 0.05) for k in range(25)]
+    live: list[int] = []
+    copy = planmod._World.copy
+
+    def counting_copy(self):
+        live.append(len(gc.get_objects()))
+        return copy(self)
+
+    monkeypatch.setattr(planmod._World, "copy", counting_copy)
+    runs = _mc_chunk((sc, jobs, 8.0, 12.0, "ardupilot", 2, 2.0))
+    assert len(runs) == 25 and all(r.summary["outcome"] != "" for r in runs)
+    per_run = (live[25] - live[5]) / 20  # live[0]: the copy at the branch point
+    assert per_run < 50, live
 
 
 def test_repo_plan_file_loads():
@@ -214,8 +241,9 @@ def test_monte_carlo_sized_initial_conditions_come_in_over_a_shorter_run_up(pers
     assert np.abs(err[:, 2:] - want[:, 2:]).max() < 0.1
 
 
-def test_forked_monte_carlo_runs_are_exactly_runs_flown_from_the_start():
-    """The fork from the shared prefix is an optimisation only: every result is bit for bit the cold run's."""
+def test_monte_carlo_runs_from_the_shared_prefix_are_exactly_runs_flown_from_the_start():
+    """Going on from a copy of the shared prefix is an optimisation only: every result is bit for bit the
+    cold run's, whatever ran from the same copy before (each job gets a fresh copy)."""
     import numpy as np
 
     from mavswarm.plan import _Job, _mc_base, _mc_chunk, _random_initial_conditions
@@ -225,9 +253,9 @@ def test_forked_monte_carlo_runs_are_exactly_runs_flown_from_the_start():
     rng = np.random.default_rng(5)
     jobs = [_Job(_random_initial_conditions(sc, rng, 0.5, 0.5), 11 + k, lam)
             for k, lam in enumerate((0.05, 0.1, 0.01))]
-    forked = _mc_chunk((sc, jobs, 12.0, 12.0, "ardupilot", 2, 3.0))
-    assert len(forked) == 3
-    for job, got in zip(jobs, forked):
+    runs = _mc_chunk((sc, jobs, 12.0, 12.0, "ardupilot", 2, 3.0))
+    assert len(runs) == 3
+    for job, got in zip(jobs, runs):
         cold = dry_run(job.scenario, job.seed, job.density_per_m2, 12.0, 12.0, prefix_seed=2, settle_hold_s=3.0,
                        link_model_figures=False)
         assert got.summary == cold.summary and got.sim_s == cold.sim_s
@@ -239,5 +267,8 @@ def test_forked_monte_carlo_runs_are_exactly_runs_flown_from_the_start():
         assert s["formation_duration_s"] == pytest.approx(s["settling_time_s"] + 3.0, abs=0.06)
         assert any("stopping early" in e["event"] for e in s["events"])
     # the initial conditions, seeds and densities did take effect
-    assert len({r.summary["worst_spacing_error_m"] for r in forked}) == 3
-    assert len({json.dumps(r.summary["links"], sort_keys=True) for r in forked}) == 3
+    assert len({r.summary["worst_spacing_error_m"] for r in runs}) == 3
+    assert len({json.dumps(r.summary["links"], sort_keys=True) for r in runs}) == 3
+    # nothing of one run leaks into the next from the same copy: another order, a repeat, the same results
+    again = _mc_chunk((sc, [jobs[2], jobs[0], jobs[2]], 12.0, 12.0, "ardupilot", 2, 3.0))
+    assert [r.summary for r in again] == [runs[2].summary, runs[0].summary, runs[2].summary]
