@@ -34,7 +34,7 @@ def test_readme_quick_start_installs_and_runs_the_main_job():
 
 PURE_MODULES = ["mavswarm.control", "mavswarm.stability", "mavswarm.reliability", "mavswarm.config",
                 "mavswarm.analysis", "mavswarm.clock", "mavswarm.vehicle", "mavswarm.bridge", "mavswarm.plan",
-                "mavswarm.demo", "mavswarm.figures"]
+                "mavswarm.demo", "mavswarm.figures", "mavwire"]
 
 
 @pytest.mark.parametrize("modname", PURE_MODULES)
@@ -59,6 +59,15 @@ def test_sitl_mock_never_imports_mavswarm():
     for py in (REPO / "sitl_mock").rglob("*.py"):
         src = py.read_text()
         assert not re.search(r"^\s*(from|import)\s+mavswarm", src, re.M), py
+
+
+def test_mavwire_is_shared_and_imports_neither_side():
+    """mavwire is the codec both sides use (sitl_mock must not import mavswarm, so it lives apart):
+    it imports neither of them, and both import it."""
+    src = (REPO / "mavwire" / "__init__.py").read_text()
+    assert not re.search(r"^\s*(from|import)\s+(mavswarm|sitl_mock)", src, re.M)
+    for side in ("mavswarm/vehicle.py", "sitl_mock/vehicle.py"):
+        assert re.search(r"^import mavwire$", (REPO / side).read_text(), re.M), side
 
 
 def test_no_sleeping_in_the_logic():
