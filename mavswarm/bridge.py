@@ -32,6 +32,7 @@ while the others hold). See docs/bridge.md, "Guards".
 
 from __future__ import annotations
 
+import array
 import csv
 import gc
 import json
@@ -329,13 +330,15 @@ class Bridge:
         #: The summary's links carry Lemma 1 at each link's mean distance (a numerical integral per
         #: link; a Monte Carlo, which judges the links once at the planned spacing, leaves it out).
         self.link_model_figures = True
+        #: Freeze the heap for the run (see _guarded); off where the caller manages the collector.
+        self.gc_freeze = True
         self._settle_hold_s: float | None = None
         self.summary = RunSummary()
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self._csv_file = None
         self._csv = None
         self.t_engage_s = math.nan
-        self.tick_latency_s: list[float] = []
+        self.tick_latency_s = array.array("d")  # per tick, wall seconds (a compact array: copied whole)
         self._descended: set[int] = set()
         self._stale: set[int] = set()  # followers holding on stale information
         self._pairs = [(a, b) for a in range(n + 1) for b in range(a + 1, n + 1)]  # for the separation guard
@@ -864,9 +867,10 @@ class Bridge:
     def _guarded(self, loop: Callable[[], None]) -> RunSummary:
         # Fewer, cheaper garbage collections on the control path: what exists now is long-lived
         # (freeze), and the loop itself makes little cyclic garbage (higher gen-0 threshold). A caller
-        # that froze the heap itself (the plan's Monte Carlo, around the runs of one copy) keeps it so.
+        # that freezes the heap itself (the plan's Monte Carlo, around the runs of one copy) turns
+        # gc_freeze off. (Not gc.get_freeze_count(): it walks every frozen object.)
         gc_thresholds = gc.get_threshold()
-        freeze = gc.get_freeze_count() == 0
+        freeze = self.gc_freeze
         if freeze:
             gc.freeze()
         gc.set_threshold(50_000, gc_thresholds[1], gc_thresholds[2])

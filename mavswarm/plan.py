@@ -376,6 +376,7 @@ def _mc_chunk(args: tuple) -> list[DryRunResult]:
             t0 = time.perf_counter()
             w = at_branch[0].copy()
             w.t0 = t0  # the run's wall time includes its copy
+            w.bridge.gc_freeze = False  # frozen here, around all the runs
             w.branch_to(job)
             results.append(w.resume())
             del w
