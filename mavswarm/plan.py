@@ -217,11 +217,15 @@ class _World:
         vehicles = [Vehicle(names[i], MemoryTransport(self.fleet.memory_link(i), f"mem{i}"), self.clock, i + 1)
                     for i in range(n + 1)]
         self.trajectory: dict[str, list] | None = {"t_s": [], "pos": [], "err": []} if record else None
-        tr = self.trajectory
-        self.bridge = Bridge(self.sc, vehicles, self.clock, on_tick=None if tr is None else
-                             (lambda t, pos, err: (tr["t_s"].append(t), tr["pos"].append(pos), tr["err"].append(err))))
+        self.bridge = Bridge(self.sc, vehicles, self.clock, on_tick=None if self.trajectory is None else self._record)
         self.bridge.link_model_figures = link_model_figures
         self.job: _Job | None = None
+
+    def _record(self, t: float, pos: np.ndarray, err: np.ndarray) -> None:  # a method: a copy records its own
+        tr = self.trajectory
+        tr["t_s"].append(t)
+        tr["pos"].append(pos)
+        tr["err"].append(err)
 
     def copy(self) -> "_World":
         """An independent copy of the whole world (vehicles, links, clocks, bridge), taken in the
