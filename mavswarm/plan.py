@@ -333,6 +333,19 @@ def _mc_worker_init() -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if hasattr(signal, "pthread_sigmask"):  # started with both held back (see _hold_signals)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
+def _hold_signals() -> Callable[[], None]:
+    """Hold Ctrl-C and SIGTERM back (POSIX); the returned function lets them through again, and a
+    signal that arrived meanwhile is then handled (at that call)."""
+    import signal
+
+    if not hasattr(signal, "pthread_sigmask"):
+        return lambda: None
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    return lambda: signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _mc_chunk(args: tuple) -> list[DryRunResult]:
@@ -633,16 +646,23 @@ def run_plan(
             import multiprocessing as mp
 
             ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-            pool = ctx.Pool(workers, initializer=_mc_worker_init)
+            # a signal while the workers start is handled once the pool exists (and can be terminated)
+            release = _hold_signals()
+            pool = None
             try:
+                pool = ctx.Pool(workers, initializer=_mc_worker_init)
+                release()
                 for rs in pool.imap(_mc_chunk, chunks()):  # in order: the report lists the runs as drawn
                     report(rs)
                 pool.close()
             except BaseException:  # Ctrl-C, SIGTERM, an error: no worker outlives the plan
-                pool.terminate()
+                if pool is not None:
+                    pool.terminate()
                 raise
             finally:
-                pool.join()
+                release()
+                if pool is not None:
+                    pool.join()
         rep.monte_carlo_wall_s = time.perf_counter() - t0
         st = rep.mc_stats()
         okm = st["convergence_rate"] >= settings.min_convergence_rate

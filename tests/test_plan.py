@@ -205,6 +205,37 @@ def test_a_long_monte_carlo_chunk_does_not_accumulate_memory(monkeypatch):
     assert per_run < 50, live
 
 
+def test_a_signal_while_the_pool_starts_is_handled_once_it_exists(monkeypatch):
+    """SIGTERM between the pool's first worker and the pool object: held back, then raised where the
+    pool can be terminated; no worker is left (the race a process-count wait cannot pin down)."""
+    import multiprocessing
+    import multiprocessing.pool
+    import os
+    import signal
+
+    class Stop(BaseException):
+        pass
+
+    def stop(_signum, _frame):
+        raise Stop
+
+    start = multiprocessing.pool.Pool._repopulate_pool
+
+    def repopulate_then_signal(self):
+        start(self)
+        os.kill(os.getpid(), signal.SIGTERM)  # the workers exist; Pool() has not returned yet
+
+    monkeypatch.setattr(multiprocessing.pool.Pool, "_repopulate_pool", repopulate_then_signal)
+    old = signal.signal(signal.SIGTERM, stop)
+    try:
+        with pytest.raises(Stop):
+            run_plan(scenario(paper_dict()), dataclasses.replace(QUICK, monte_carlo_runs=50), figures=False)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    assert multiprocessing.active_children() == []
+    assert signal.pthread_sigmask(signal.SIG_BLOCK, set()) == set()  # nothing left held back
+
+
 def test_repo_plan_file_loads():
     sc, st = load_plan(REPO / "configs" / "plan-paper.yaml")
     assert st.bound == "time_varying" and st.monte_carlo_runs == 200 and st.monte_carlo_hold_s == 5.0 and sc.name == "paper-triangle"
