@@ -238,7 +238,12 @@ class _World:
 
     def resume(self) -> DryRunResult:
         """Fly a copy taken at the branch point on to the end of its run (as :meth:`fly` would have)."""
-        return self._result(self.bridge.resume())
+        try:
+            summary = self.bridge.resume()
+        except Exception as exc:  # noqa: BLE001 - as in fly: one failed run is a finding, not the plan's crash
+            self.bridge.summary.outcome = f"aborted: {exc}"
+            summary = self.bridge.summary
+        return self._result(summary)
 
     def branch_to(self, job: _Job) -> None:
         from .bridge import make_links

@@ -178,6 +178,31 @@ def test_plan_stopped_by_a_signal_leaves_no_worker_behind(tmp_path, how):
             os.killpg(p.pid, signal.SIGKILL)
 
 
+def test_a_run_that_fails_is_reported_not_fatal(monkeypatch):
+    """An unexpected error in one resumed run is that run's outcome; the chunk goes on with the others."""
+    import numpy as np
+
+    from mavswarm.bridge import Bridge
+    from mavswarm.plan import _Job, _mc_base, _mc_chunk, _random_initial_conditions
+
+    sc = _mc_base(scenario(paper_dict()), dataclasses.replace(QUICK, runup_s=12.0))
+    rng = np.random.default_rng(3)
+    jobs = [_Job(_random_initial_conditions(sc, rng, 0.5, 0.5), 70 + k, 0.05) for k in range(3)]
+    resume, calls = Bridge.resume, []
+
+    def flaky(self):  # the second run of the chunk fails
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("injected fault")
+        return resume(self)
+
+    monkeypatch.setattr(Bridge, "resume", flaky)
+    runs = _mc_chunk((sc, jobs, 8.0, 12.0, "ardupilot", 2, 2.0))
+    assert [r.seed for r in runs] == [70, 71, 72]
+    assert runs[1].summary["outcome"] == "aborted: injected fault" and not runs[1].summary["converged"]
+    assert runs[0].summary["outcome"] == runs[2].summary["outcome"] == "converged"
+
+
 def test_a_long_monte_carlo_chunk_does_not_accumulate_memory(monkeypatch):
     """Each run's copy of the world leaves reference cycles behind; they must go with the run, not pile
     up over a chunk (live objects when the 25th run starts ~ when the 5th did)."""
