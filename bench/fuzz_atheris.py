@@ -4,7 +4,7 @@
     python bench/fuzz_atheris.py [--runs N] [--seed S] [--target NAME ...]
 
 The same targets as ``bench/fuzz.py``, but the inputs evolve towards new
-coverage of the instrumented code (sitl_mock, mavswarm and pymavlink's
+coverage of the instrumented code (sitl_mock, mavswarm, mavwire and pymavlink's
 parser) instead of being drawn blindly:
 
 * ``sitl_mock_ardupilot``, ``sitl_mock_px4`` — ``MockVehicle.feed`` of a fresh
@@ -102,7 +102,7 @@ def child(target: str, runs: int, seed: int, corpus: str) -> None:
     """Run one target under libFuzzer (this process ends when the runs are done)."""
     import atheris
 
-    with atheris.instrument_imports(include=["sitl_mock", "mavswarm", "pymavlink"]):
+    with atheris.instrument_imports(include=["sitl_mock", "mavswarm", "mavwire", "pymavlink"]):
         import mavswarm.shim_proxy  # noqa: F401
         import mavswarm.vehicle  # noqa: F401
         import sitl_mock  # noqa: F401
