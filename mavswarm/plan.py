@@ -230,11 +230,7 @@ class _World:
     def copy(self) -> "_World":
         """An independent copy of the whole world (vehicles, links, clocks, bridge), taken in the
         bridge's :attr:`~mavswarm.bridge.Bridge.on_branch`; :meth:`resume` flies it on from there."""
-        hook, self.bridge.on_branch = self.bridge.on_branch, None
-        try:
-            return copy.deepcopy(self)
-        finally:
-            self.bridge.on_branch = hook
+        return copy.deepcopy(self)
 
     def resume(self) -> DryRunResult:
         """Fly a copy taken at the branch point on to the end of its run (as :meth:`fly` would have)."""

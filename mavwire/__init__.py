@@ -38,6 +38,8 @@ import struct
 from types import ModuleType
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as _ardupilotmega
+
 try:  # the CRC pymavlink itself uses when it is installed
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
 except Exception:  # noqa: BLE001 - pymavlink's own fallback applies then
@@ -238,8 +240,5 @@ def fast_class(dialect: ModuleType) -> type:
     return cls
 
 
-def MAVLink(*args: Any, dialect: ModuleType | None = None, **kwargs: Any) -> Any:  # noqa: N802 - a class factory
-    """A fast ``MAVLink`` object for ``dialect`` (default: ArduPilot's MAVLink 2 dialect, ``ardupilotmega``)."""
-    if dialect is None:
-        from pymavlink.dialects.v20 import ardupilotmega as dialect
-    return fast_class(dialect)(*args, **kwargs)
+#: The fast class for ArduPilot's MAVLink 2 dialect (``ardupilotmega``), the one both sides use.
+MAVLink = fast_class(_ardupilotmega)
