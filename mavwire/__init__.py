@@ -61,8 +61,8 @@ def eligible(msgtype: type) -> bool:
 class _Spec:
     """What the fast path needs of one message type, worked out once."""
 
-    __slots__ = ("cls", "msgid", "size", "unpack", "pack", "names", "template", "values", "extra", "zeros", "unpack_from",
-                 "id_lo", "id_hi")
+    __slots__ = ("cls", "msgid", "id_lo", "id_hi", "size", "unpack", "unpack_from", "pack", "names", "template",
+                 "values", "extra", "zeros")
 
     def __init__(self, msgtype: type) -> None:
         self.cls = msgtype
@@ -80,8 +80,6 @@ class _Spec:
         self.template = dict(msgtype(*[0] * len(msgtype.fieldnames)).__dict__)
         self.extra = bytes((msgtype.crc_extra,))
         self.zeros = bytes(self.size)
-
-
 
 
 def _pymavlink_crc16(dialect: ModuleType) -> Any:
