@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import gc
 import json
 import math
 import os
@@ -234,12 +235,7 @@ class _World:
 
     def resume(self) -> DryRunResult:
         """Fly a copy taken at the branch point on to the end of its run (as :meth:`fly` would have)."""
-        try:
-            summary = self.bridge.resume()
-        except Exception as exc:  # noqa: BLE001 - as in fly: one failed run is a finding, not the plan's crash
-            self.bridge.summary.outcome = f"aborted: {exc}"
-            summary = self.bridge.summary
-        return self._result(summary)
+        return self._result(self.bridge.resume)
 
     def branch_to(self, job: _Job) -> None:
         from .bridge import make_links
@@ -251,17 +247,20 @@ class _World:
         self.fleet.reseed(job.seed)
 
     def fly(self, duration_s: float, settle_hold_s: float | None = None) -> DryRunResult:
+        def setup_and_run() -> Any:
+            self.bridge.setup()
+            return self.bridge.run(duration_s, settle_hold_s)
+
+        return self._result(setup_and_run)
+
+    def _result(self, run: Callable[[], Any]) -> DryRunResult:
+        """``run()`` (the bridge's summary) as a result; a run that fails is a finding, not a crash."""
         bridge = self.bridge
         try:
-            bridge.setup()
-            summary = bridge.run(duration_s, settle_hold_s)
-        except Exception as exc:  # noqa: BLE001 - a dry run that cannot even start is a finding, not a crash
+            summary = run()
+        except Exception as exc:  # noqa: BLE001
             bridge.summary.outcome = f"aborted: {exc}"
             summary = bridge.summary
-        return self._result(summary)
-
-    def _result(self, summary: Any) -> DryRunResult:
-        bridge = self.bridge
         traj = None
         tr = self.trajectory
         if tr is not None and tr["t_s"]:
@@ -360,14 +359,11 @@ def _mc_chunk(args: tuple) -> list[DryRunResult]:
     tick) flies every job from the start.
     """
     base, jobs, duration_s, runup_s, personality, prefix_seed, hold_s = args
-    from .bridge import IC_LEAD_S
-
-    b = base.bridge
-    lead_s = IC_LEAD_S if b.runup_ic_s is None else b.runup_ic_s
-    if runup_s <= lead_s + b.velocity_time_constant_s + 2.0 / b.rate_hz:
+    world = _World(base, runup_s, personality, prefix_seed, link_model_figures=False)
+    b = world.bridge
+    if runup_s <= b.ic_lead_s + b.cfg.velocity_time_constant_s + 2.0 / b.cfg.rate_hz:
         return [dry_run(j.scenario, j.seed, j.density_per_m2, duration_s, runup_s, personality,
                         prefix_seed=prefix_seed, settle_hold_s=hold_s, link_model_figures=False) for j in jobs]
-    world = _World(base, runup_s, personality, prefix_seed, link_model_figures=False)
     at_branch: list[_World] = []
 
     def serve(_bridge: Any) -> None:
@@ -382,8 +378,7 @@ def _mc_chunk(args: tuple) -> list[DryRunResult]:
     else:  # the shared prefix ended before the branch point (e.g. the assembly failed): so would every job
         return [dataclasses.replace(res, seed=j.seed, density_per_m2=j.density_per_m2) for j in jobs]
     del world
-    import gc
-
+    at_branch[0].bridge.gc_freeze = False  # the heap is frozen here, around all the runs (so every copy)
     # What exists now lives through the chunk (frozen: no collection looks at it again); each run's
     # copy is young, and collected as soon as the run is done (a run leaves reference cycles behind).
     gc.collect()
@@ -394,7 +389,6 @@ def _mc_chunk(args: tuple) -> list[DryRunResult]:
             t0 = time.perf_counter()
             w = at_branch[0].copy()
             w.t0 = t0  # the run's wall time includes its copy
-            w.bridge.gc_freeze = False  # frozen here, around all the runs
             w.branch_to(job)
             results.append(w.resume())
             del w

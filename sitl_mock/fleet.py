@@ -263,7 +263,7 @@ class Fleet:
         """Restart every vehicle's noise generator from ``seed`` (as if the fleet had been made with it).
 
         Lets a caller branch many runs from one shared state (e.g. a Monte
-        Carlo forking from one airborne formation) with independent noise.
+        Carlo branching from one airborne formation) with independent noise.
         """
         self.seed = int(seed)
         for v in self.vehicles:
