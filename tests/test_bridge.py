@@ -134,16 +134,40 @@ def test_lost_link_guard_holds_the_others_then_aborts(tmp_path):
     assert np.hypot(*fleet.vehicles[0].velocity_ned_m_s[:2]) < 0.3
 
 
-def test_minimum_separation_guard_stops_a_collision_course(tmp_path):
+def test_a_formation_whose_slots_collide_is_refused_before_anything_moves(tmp_path):
     sc = mock_scenario()
     fs = list(sc.formation.followers)
-    # follower 3's slot on top of follower 2's: the law drives them into each other
+    # follower 3's slot 0.3 m from follower 2's: no assembly (nor formation) keeps the 1 m guard
     fs[1] = dataclasses.replace(fs[1], offset_m=(fs[0].offset_m[0] + 0.3, fs[0].offset_m[1]))
     sc = dataclasses.replace(sc, formation=dataclasses.replace(sc.formation, followers=tuple(fs)))
     fleet, clock, bridge, _ = in_memory("ardupilot", sc, tmp_path)
     bridge.setup()
+    start = [tuple(v.state.pos_ned_m[:2]) for v in bridge.vehicles]
+    summary = bridge.run(30.0)
+    assert summary.outcome.startswith("aborted: no conflict-free assembly: planned separation 0.30 m"), summary.outcome
+    assert "formation's own slots" in summary.outcome
+    assert summary.min_separation_m >= sc.bridge.min_separation_m  # refused, not tripped
+    assert all(v.mode == "BRAKE" for v in bridge.vehicles)
+    moved = [float(np.hypot(*(np.array(v.state.pos_ned_m[:2]) - p))) for v, p in zip(bridge.vehicles, start)]
+    assert max(moved) < 0.5
+
+
+def test_minimum_separation_guard_stops_a_collision_course(tmp_path):
+    """The guard stays as the last line of defence: initial conditions that put follower 3 on
+    follower 2 at engagement (the run-up's moving slots, which the assembly plan does not check)."""
+    from mavswarm.config import InitialCondition
+
+    sc = mock_scenario()
+    f2, f3 = sc.formation.followers
+    # spacing error = leader - follower - offset: follower 3 at engagement where follower 2 should be
+    d = (f2.offset_m[0] - f3.offset_m[0] + 0.3, f2.offset_m[1] - f3.offset_m[1])
+    ics = (InitialCondition(f2.id, (0.0, 0.0), (0.0, 0.0)), InitialCondition(f3.id, d, (0.0, 0.0)))
+    sc = dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, initial_conditions=ics))
+    fleet, clock, bridge, _ = in_memory("ardupilot", sc, tmp_path)
+    bridge.setup()
     summary = bridge.run(30.0)
     assert summary.outcome.startswith("aborted: minimum separation"), summary.outcome
+    assert "run-up" in summary.outcome
     assert summary.min_separation_m < sc.bridge.min_separation_m
     assert summary.min_separation_m > 0.5  # stopped in time at 20 Hz
     assert all(v.mode == "BRAKE" for v in bridge.vehicles)

@@ -116,12 +116,19 @@ def test_short_loss_bursts_hold_the_followers_that_depend_on_them_and_the_run_co
     fleet, clock, bridge, _ = in_memory("ardupilot", sc, tmp_path)
     bridge.setup()
     true_sep = track_true_separation(fleet, clock)
-    t0 = clock.now() + 25.0  # the formation engages about 20 s (run-up) after setup
-    # bursts for 22 s, then a clean link for the last ~10 s of the formation (convergence is judged at the end)
-    channel = BurstLoss(mean_good_s=3.0, mean_bad_s=0.5, min_bad_s=0.3, max_bad_s=0.9, seed=4, start_s=t0,
-                        end_s=t0 + 22.0)
-    fleet.set_link_loss(2, channel)
+    # from the engagement on: bursts for 22 s, then a clean link for the last ~10 s of the formation
+    # (convergence is judged at the end)
+    made = []
+
+    def start_bursts():
+        t0 = clock.now()
+        made.append(BurstLoss(mean_good_s=3.0, mean_bad_s=0.5, min_bad_s=0.3, max_bad_s=0.9, seed=4, start_s=t0,
+                              end_s=t0 + 22.0))
+        fleet.set_link_loss(2, made[0])
+
+    at_formation_time(clock, bridge, 0.0, start_bursts)
     summary = bridge.run(35.0)
+    channel = made[0]
     fleet.set_link_loss(2, None)
     assert summary.outcome == "converged", summary.events
     spells = [s for s in channel.spells if s[1] < bridge.t_engage_s + 35.0]

@@ -1,112 +1,38 @@
-"""The formation bridge: the paper's control law flying MAVLink vehicles.
+"""The formation loop: :class:`Bridge`, the fixed-rate tick that flies the paper's law.
 
-A fixed-rate loop on an injected clock. Each tick:
-
-1. drain telemetry from every vehicle (:meth:`Vehicle.poll`);
-2. publish each vehicle's velocity into the neighbour-state links (a
-   zero-delay pass-through, or the delay shim) and read what each follower
-   currently *knows* of the leader and of its neighbours;
-3. compute each follower's :math:`u_i` on both axes with
-   :func:`mavswarm.control.control_accel`;
-4. turn it into a velocity set-point and send it.
-
-**From acceleration to a velocity set-point.** Autopilots take velocity
-set-points and track them with a lag. Modelling that lag as first order with
-time constant T (``bridge.velocity_time_constant_s``), the command
-:math:`v_{cmd} = v_i + T u_i` gives :math:`\\dot v_i = (v_{cmd} - v_i)/T = u_i`:
-the vehicle accelerates as the law asks (up to its own acceleration limit).
-The increment :math:`T u_i` is clamped to :math:`T a_{\\max}` and the speed to
-``speed_max_m_s``; the velocity-only type_mask 0x0DC7 is used on both
-ArduPilot (GUIDED) and PX4 (OFFBOARD). Altitude is held by a proportional
-climb-rate term.
-
-**Phases.** ``setup`` (heartbeats, streams, readiness, mode, arm, takeoff),
-``runup`` (the leader accelerates to its target velocity; the followers
-track moving slots that put them at the configured initial spacing and
-velocity errors at t = 0), ``formation`` (the paper's law), ``stop``
-(hold or land). Guards: minimum separation, lost link, geofence, stale
-information (delayed links, telemetry too old to extrapolate), position jumps
-(``on_position_jump``), reboots (``on_reboot``: abort, or rejoin a follower
-while the others hold). See docs/bridge.md, "Guards".
+Each tick: drain telemetry; guards (reboot, lost link, position jumps,
+separation, geofence); publish every vehicle's state into the neighbour links
+and read what each follower knows; then by phase — assembly
+(:mod:`.assembly`), run-up (moving slots), formation (the paper's law) — a
+velocity set-point per vehicle (:mod:`.setpoint`); the tick's row
+(:mod:`.records`). The package docstring (:mod:`mavswarm.bridge`) describes
+the whole.
 """
 
 from __future__ import annotations
 
 import array
-import csv
 import gc
-import json
 import math
 import time
-from dataclasses import dataclass, field
+from collections import deque
 from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .clock import Clock
-from .config import BridgeConfig, Scenario
-from .control import FormationLaw
-from .vehicle import NotReady, Vehicle, VehicleError
+from ..clock import Clock
+from ..config import BridgeConfig, Scenario
+from ..control import FormationLaw
+from ..vehicle import NotReady, Vehicle, VehicleError
+from .assembly import (IC_LEAD_MIN_S, IC_LEAD_S, JOIN_RADIUS_M, STAGGER_M, AssemblyPlan, AssemblyUnsafe,  # noqa: F401
+                       ic_lead_s, slot_shift)
+from .links import NeighbourLinks, PassThroughLinks
+from .records import RunSummary, TickRecorder
+from .setpoint import ShortfallCompensator
 
-__all__ = [
-    "NeighbourLinks",
-    "PassThroughLinks",
-    "DelayedLinks",
-    "make_links",
-    "link_lines",
-    "RunSummary",
-    "Bridge",
-    "FormationAborted",
-]
-
-
-def ic_lead_s(cfg: BridgeConfig, delta_max_m: float, z_max_m_s: float) -> float:
-    """How long before engagement the run-up starts bringing in initial errors of norm up to
-    ``delta_max_m`` (spacing) and ``z_max_m_s`` (velocity): ``cfg.runup_ic_s`` when set, else
-    long enough that the slot's acceleration relative to the leader stays below half
-    ``cfg.accel_max_m_s2`` (c1·delta/t² + c2·z/t, the quintic's peaks), between
-    ``IC_LEAD_MIN_S`` and ``IC_LEAD_S``, and never longer than the run-up."""
-    if cfg.runup_ic_s is not None:
-        return cfg.runup_ic_s
-    a = 0.5 * cfg.accel_max_m_s2
-    c1, c2 = 5.7735, 3.9402  # max |hp''| = 10/sqrt(3), max |hv''| of the two quintics below
-    d, z = abs(float(delta_max_m)), abs(float(z_max_m_s))
-    t = (c2 * z + math.sqrt((c2 * z) ** 2 + 4.0 * a * c1 * d)) / (2.0 * a)
-    return min(max(t, IC_LEAD_MIN_S), IC_LEAD_S, cfg.runup_s)
-
-
-def slot_shift(delta0_m: Sequence[float], z0_m_s: Sequence[float], t_rel_s: float, runup_s: float,
-               lead_s: float) -> tuple[tuple[float, float], tuple[float, float]]:
-    """Shift of a follower's run-up slot from its nominal place, and the shift's rate, at ``t_rel_s``
-    from engagement, so that it starts the formation at spacing error ``delta0_m`` and velocity
-    error ``z0_m_s`` (spacing error = leader - follower - offset, velocity error = follower -
-    leader, as in the paper; so the slot sits at -delta0 and moves at +z0).
-
-    Until ``lead_s`` (at most the run-up; see :func:`ic_lead_s`) before engagement the slot is the
-    nominal one: take-off, assembly and most of the run-up do not depend on the
-    initial conditions, which lets a Monte Carlo share them
-    (:func:`mavswarm.plan.run_plan`). Then one quintic carries the slot from
-    rest to (-delta0, +z0) at t = 0 with zero relative acceleration at both ends,
-    which the autopilot's velocity loop can follow. With no run-up the slot
-    carries delta0 from the start (and no velocity error).
-    """
-    dx, dy = float(delta0_m[0]), float(delta0_m[1])
-    zx, zy = float(z0_m_s[0]), float(z0_m_s[1])
-    if runup_s <= 0.0:
-        return (-dx, -dy), (0.0, 0.0)
-    tl = min(lead_s, runup_s)
-    if t_rel_s <= -tl:
-        return (0.0, 0.0), (0.0, 0.0)
-    if t_rel_s >= 0.0:
-        return (-dx + zx * t_rel_s, -dy + zy * t_rel_s), (zx, zy)
-    x = (t_rel_s + tl) / tl
-    hp = x ** 3 * (10.0 - 15.0 * x + 6.0 * x * x)  # 0 -> 1, flat at both ends
-    dhp = 30.0 * x * x * (1.0 - x) ** 2 / tl
-    hv = tl * x ** 3 * (-4.0 + 7.0 * x - 3.0 * x * x)  # 0 -> 0, slope 0 -> 1, flat curvature at both ends
-    dhv = x * x * (-12.0 + 28.0 * x - 15.0 * x * x)
-    return (-dx * hp + zx * hv, -dy * hp + zy * hv), (-dx * dhp + zx * dhv, -dy * dhp + zy * dhv)
+__all__ = ["Bridge", "FormationAborted", "phase_of"]
 
 
 def phase_of(now_s: float, t_engage_s: float) -> str:
@@ -120,149 +46,10 @@ class FormationAborted(Exception):
     """The run stopped on a guard (the reason is in the message and the summary)."""
 
 
-class NeighbourLinks(Protocol):
-    """What a follower knows of another vehicle's state, through a (possibly delayed) link.
-
-    Vehicle indices: 0 the leader, 1..n the followers in formation order.
-    """
-
-    def publish(self, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
-        """Every vehicle broadcasts its state at ``t_s`` (arrays of shape (n + 1, 2))."""
-
-    def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
-        """(velocity of ``src`` as ``dst`` currently knows it, its age in s), or None."""
-
-    def stats(self, model: bool = True) -> dict:
-        """Per-link statistics for the summary (with ``model``: Lemma 1 at each link's mean distance)."""
-
-
-class PassThroughLinks:
-    """Zero-delay links: every follower sees every vehicle's latest published state."""
-
-    def __init__(self) -> None:
-        self._t = math.nan
-        self._vel: np.ndarray | None = None
-
-    def publish(self, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
-        self._t = t_s
-        self._vel = np.array(vel_m_s, float)
-
-    def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
-        return None if self._vel is None else (self._vel[src], t_s - self._t)
-
-    def stats(self, model: bool = True) -> dict:
-        return {"mode": "pass-through"}
-
-
-class DelayedLinks:
-    """One delay line per directed link src -> dst that a follower listens to.
-
-    Each published state is pushed into the lines with the live distance
-    between the two vehicles (the wireless model draws the delay from it);
-    a follower acts on the freshest state delivered so far.
-
-    Parameters
-    ----------
-    lines : dict
-        ``{(src, dst): DelayLine}`` with vehicle *indices* (0 the leader,
-        1..n the followers in formation order).
-    names : sequence of int or str
-        Per index, the name used in statistics (the vehicle id).
-    """
-
-    def __init__(self, lines: dict[tuple[int, int], Any], names: Sequence[Any]):
-        self.lines = dict(lines)
-        self.ids = list(names)
-
-    def publish(self, t_s: float, vel_m_s: np.ndarray, pos_m: np.ndarray) -> None:
-        pos, vel = pos_m.tolist(), vel_m_s.tolist()  # plain floats: a handful of scalars per line
-        for (src, dst), line in self.lines.items():
-            a, b = pos[src], pos[dst]
-            line.push((t_s, vel[src]), t_s, math.hypot(a[0] - b[0], a[1] - b[1]))
-
-    def view(self, dst: int, src: int, t_s: float) -> tuple[np.ndarray, float] | None:
-        got = self.lines[(src, dst)].latest(t_s)
-        return None if got is None else (got[1], t_s - got[0])
-
-    def stats(self, model: bool = True) -> dict:
-        return {f"{self.ids[s]}->{self.ids[d]}": line.stats.summary(model) for (s, d), line in self.lines.items()}
-
-
-def make_links(scenario: Scenario, clock: Clock | None = None) -> NeighbourLinks:
-    """The neighbour links a scenario asks for: its ``shim:`` section, else pass-through."""
-    if scenario.shim is None:
-        return PassThroughLinks()
-    from .shim import formation_delay_lines
-
-    ids = [1] + [f.id for f in scenario.formation.followers]
-    index = {vid: k for k, vid in enumerate(ids)}
-    lines = formation_delay_lines(scenario.shim, scenario, clock)
-    return DelayedLinks({(index[s], index[d]): line for (s, d), line in lines.items()}, ids)
-
-
-def link_lines(links: dict) -> list[str]:
-    """One line per delayed link of a run summary: delays, observed reliability, Lemma 1 beside it."""
-    out = []
-    for name, s in links.items():
-        if isinstance(s, dict) and s.get("count"):
-            lem = s.get("lemma1") or {}
-            line = (f"  link {name}: {s['count']} states, mean delay {s['mean_delay_s'] * 1e3:.2f} ms, within "
-                    f"{s['tau_max_s'] * 1e3:.1f} ms: {s['observed_reliability']:.4f} ± "
-                    f"{s['observed_reliability_stderr']:.4f}")
-            if lem:
-                line += (f" (Lemma 1 at {lem['distance_m']:.2f} m: approx {lem['approx']:.4f}, "
-                         f"exact {lem['exact']:.4f})")
-            out.append(line)
-    return out
-
-
-@dataclass
-class RunSummary:
-    """End-of-run figures (JSON-ready through :meth:`to_dict`)."""
-
-    outcome: str = "not started"  # converged | not converged | aborted: <reason> | interrupted
-    converged: bool = False
-    settling_time_s: float = math.nan
-    worst_spacing_error_m: float = math.nan
-    final_spacing_error_m: float = math.nan
-    final_velocity_error_m_s: float = math.nan
-    min_separation_m: float = math.inf
-    formation_duration_s: float = 0.0
-    ticks: int = 0
-    stale_holds: int = 0  # times a follower held its velocity on stale information
-    events: list[tuple[float, str]] = field(default_factory=list)
-    links: dict = field(default_factory=dict)
-    counters: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        def num(x):
-            return None if isinstance(x, float) and (math.isnan(x) or math.isinf(x)) else x
-
-        return {
-            "outcome": self.outcome,
-            "converged": self.converged,
-            "settling_time_s": num(self.settling_time_s),
-            "worst_spacing_error_m": num(self.worst_spacing_error_m),
-            "final_spacing_error_m": num(self.final_spacing_error_m),
-            "final_velocity_error_m_s": num(self.final_velocity_error_m_s),
-            "min_separation_m": num(self.min_separation_m),
-            "formation_duration_s": self.formation_duration_s,
-            "ticks": self.ticks,
-            "stale_holds": self.stale_holds,
-            "events": [{"t_s": t, "event": e} for t, e in self.events],
-            "links": self.links,
-            "counters": self.counters,
-        }
-
-
 MAX_EXTRAPOLATION_S = 0.25
-STAGGER_M = 3.0
-JOIN_RADIUS_M = 1.0
 ASSEMBLE_TIMEOUT_S = 120.0
 SPACING_TOL_M = 0.2
 HOLD_CONFIRM_S = 3.0  # how long hold_all waits for every vehicle's heartbeat to report the hold/land mode
-IC_LEAD_S = 6.0  # the initial conditions enter the run-up at most this long before engagement (ic_lead_s)
-IC_LEAD_MIN_S = 3.0  # ... and at least this long
 VELOCITY_TOL_M_S = 0.1
 
 
@@ -335,11 +122,17 @@ class Bridge:
         self._settle_hold_s: float | None = None
         self.summary = RunSummary()
         self.log_dir = Path(log_dir) if log_dir is not None else None
-        self._csv_file = None
-        self._csv = None
+        self.records = TickRecorder(self.log_dir)
         self.t_engage_s = math.nan
         self.tick_latency_s = array.array("d")  # per tick, wall seconds (a compact array: copied whole)
-        self._descended: set[int] = set()
+        self.assembly = AssemblyPlan(n, scenario.formation.altitude_m, self.cfg.min_separation_m)
+        # one set-point compensator per vehicle (leader first): see setpoint.py
+        self.compensators = [ShortfallCompensator(self.cfg.velocity_time_constant_s, self.cfg.accel_max_m_s2,
+                                                  self.cfg.shortfall_gain_1_s, self.cfg.shortfall_max_m_s)
+                             for _ in self.vehicles]
+        # the settle rule's moving averages of the largest spacing and velocity errors (see _loop)
+        self._settle_window: deque = deque()
+        self._settle_sums: list = [None]
         self._stale: set[int] = set()  # followers holding on stale information
         self._pairs = [(a, b) for a in range(n + 1) for b in range(a + 1, n + 1)]  # for the separation guard
         self._slot_err = [math.inf] * len(self.offsets)
@@ -635,7 +428,7 @@ class Bridge:
         On its new boot the vehicle is on the ground, disarmed, in its boot
         mode, streaming nothing or its defaults: request telemetry, wait for
         readiness, set the mode, arm, take off to its staggered join altitude
-        (``STAGGER_M`` per follower above the formation), fly to its slot
+        (its assembly layer), fly to its slot
         (the leader's position minus the offset) above the others, descend.
         Guards stay on: separation, the others' lost link, a second reboot,
         the stop request and ``rejoin_timeout_s``.
@@ -644,7 +437,7 @@ class Bridge:
         v = self.vehicles[k]
         i = k - 1
         alt = self.sc.formation.altitude_m
-        join_alt = alt + STAGGER_M * (i + 1)
+        join_alt = self.assembly.layers_m[i]
         period = 1.0 / cfg.rate_hz
         stage = ["waiting for its heartbeat"]
         others = [u for j, u in enumerate(self.vehicles) if j != k]
@@ -720,30 +513,46 @@ class Bridge:
     # 0.18 m of apparent spacing error. Bounded by MAX_EXTRAPOLATION_S (older data is a
     # lost link anyway).
 
-    def _runup_altitude_m(self, i: int, slot_error_m: float) -> float:
-        """Follower ``i`` (0-based) joins at a staggered altitude and descends at its slot.
+    def _settle_errors(self, now: float, e_spacing: np.ndarray, e_vel: np.ndarray) -> tuple[float, float]:
+        """The largest spacing and velocity errors the settle rule judges: each error's mean over the
+        last ``settle_window_s`` (telemetry noise averages out; a real offset does not), or the
+        errors themselves with no window. See docs/bridge.md, "Settling on real telemetry"."""
+        w = self.cfg.settle_window_s
+        if w <= 0.0:
+            return float(np.abs(e_spacing).max()), float(np.abs(e_vel).max())
+        e = np.concatenate([e_spacing, e_vel], axis=1)
+        win, sums = self._settle_window, self._settle_sums
+        if not win:
+            sums[0] = np.zeros_like(e)
+        win.append((now, e))
+        sums[0] = sums[0] + e
+        while win[0][0] <= now - w:
+            sums[0] = sums[0] - win.popleft()[1]
+        m = np.abs(sums[0] / len(win))
+        k = e_spacing.shape[1]
+        return float(m[:, :k].max()), float(m[:, k:].max())
 
-        Straight-line joins from arbitrary take-off spots can cross; a
-        vertical stagger of ``STAGGER_M`` per follower keeps them apart. While
-        the leader hovers, a follower descends to the formation altitude once
-        it is within ``JOIN_RADIUS_M`` of its slot and every follower below it
-        has descended (nobody descends through another's layer).
-        """
-        alt = self.sc.formation.altitude_m
-        if i in self._descended:
-            return alt
-        lower_done = all(j in self._descended for j in range(i))
-        if slot_error_m < JOIN_RADIUS_M and lower_done:
-            self._descended.add(i)
-            return alt
-        return alt + STAGGER_M * (i + 1)
+    def _assembly_step(self, P: list, dmin: float, now: float) -> None:
+        """Plan the assembly on its first tick, then advance its stages (see :class:`AssemblyPlan`)."""
+        plan = self.assembly
+        if not plan.spots_m:
+            try:
+                planned = plan.start(P, [(P[0][0] - o[0], P[0][1] - o[1]) for o in self._offsets])
+            except AssemblyUnsafe as exc:
+                raise FormationAborted(str(exc)) from None
+            self._event("assembly: followers climb to their layers over their take-off spots ("
+                        + ", ".join(f"{self.vehicles[i + 1].name} {plan.layers_m[i]:g} m" for i in range(self.n)
+                                    if plan.stage[i] != "joined")
+                        + "), then fly to their slots, then descend in order; planned separation "
+                        + ", ".join(f"{k} {v:.2f} m" for k, v in planned.items() if math.isfinite(v))
+                        + f" (guard {self.cfg.min_separation_m:g} m)")
+        alts = [self.vehicles[i + 1].state.relative_alt_m for i in range(self.n)]
+        for text in plan.update(alts, self._slot_err, dmin):
+            self._event(f"assembly: {text}")
 
     def _assembled(self) -> bool:
-        """Every follower descended and within ``JOIN_RADIUS_M`` of its slot, at the formation altitude."""
-        alt = self.sc.formation.altitude_m
-        return len(self._descended) == self.n and all(
-            self._slot_err[i] < JOIN_RADIUS_M and abs(self.vehicles[i + 1].state.relative_alt_m - alt) < 0.5
-            for i in range(self.n))
+        """Every follower joined its slot at the formation altitude (the plan's last stage)."""
+        return self.assembly.done
 
     def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None) -> None:
         if self._held and self._k(v) in self._held:
@@ -752,6 +561,11 @@ class Bridge:
             v.send_velocity_ned(float(vn), float(ve), 0.0)
             return
         vn, ve = float(vel_xy[0]), float(vel_xy[1])
+        comp = self.compensators[self._k(v)]
+        if comp.gain_1_s > 0.0:
+            vel = v.state.vel_ned_m_s
+            clamped = math.hypot(vn + comp.bias[0], ve + comp.bias[1]) > self.cfg.speed_max_m_s
+            vn, ve = comp.command(self.clock.now(), vn, ve, float(vel[0]), float(vel[1]), clamped)
         sp = math.hypot(vn, ve)
         if sp > self.cfg.speed_max_m_s:
             k = self.cfg.speed_max_m_s / sp
@@ -812,31 +626,13 @@ class Bridge:
 
     # ------------------------------------------------------------------ records
     def _open_csv(self) -> None:
-        if self.log_dir is None:
-            return
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        self._csv_file = open(self.log_dir / "ticks.csv", "w", newline="")  # noqa: SIM115
-        cols = ["t_s", "phase"]
-        for i, v in enumerate(self.vehicles):
-            cols += [f"{v.name}_{k}" for k in ("n_m", "e_m", "alt_m", "vn_m_s", "ve_m_s", "age_s")]
-        for i in range(self.n):
-            nm = self.vehicles[i + 1].name
-            cols += [f"{nm}_{k}" for k in ("dx_m", "dy_m", "zx_m_s", "zy_m_s", "ux_m_s2", "uy_m_s2",
-                                           "cmd_vn_m_s", "cmd_ve_m_s", "leader_delay_s", "neighbour_delay_s")]
-        self._csv = csv.writer(self._csv_file)
-        self._csv.writerow(cols)
+        self.records.open([v.name for v in self.vehicles], [v.name for v in self.vehicles[1:]])
 
     def _close_records(self) -> None:
-        if self._csv_file is not None:
-            self._csv_file.flush()
-            self._csv_file.close()
-            self._csv_file = None
         for v in self.vehicles:
             if v.tlog is not None:
                 v.tlog.flush()
-        if self.log_dir is not None:
-            self.log_dir.mkdir(parents=True, exist_ok=True)
-            (self.log_dir / "summary.json").write_text(json.dumps(self.summary.to_dict(), indent=2))
+        self.records.close(self.summary)
 
     # ------------------------------------------------------------------ the loop
     def run(self, duration_s: float | None = None, settle_hold_s: float | None = None) -> RunSummary:
@@ -977,10 +773,12 @@ class Bridge:
             self.links.publish(now, vel, pos)
             if math.isinf(self.t_engage_s):
                 phase = "assemble"
+                self._assembly_step(pos.tolist(), dmin, now)
                 if self._assembled():
                     self.t_engage_s = now + cfg.runup_s
                     t_end = self.t_engage_s + duration_s
-                    self._event(f"assembled at hover; running up for {cfg.runup_s:g} s")
+                    self._event(f"assembled at hover (separation kept: {self.assembly.kept_summary()}); "
+                                f"running up for {cfg.runup_s:g} s")
                     phase = "runup" if cfg.runup_s > 0 else "formation"
                 elif now > assemble_deadline:
                     raise FormationAborted(f"followers did not reach their slots within {ASSEMBLE_TIMEOUT_S:g} s")
@@ -997,7 +795,7 @@ class Bridge:
             delays = np.full((n, 2), np.nan)
             fpos, fvel = pos[1:], vel[1:]
             e_spacing[:] = pos[0] - fpos - self.offsets
-            e_vel[:] = fvel - self.vbar
+            e_vel[:] = fvel - vel[0]  # relative to the leader as it flies, not to its target (docs/bridge.md)
             if phase == "formation":
                 # what each follower knows of the leader and of its neighbours, through the links
                 if isinstance(self.links, PassThroughLinks):  # fast path: everyone sees the current states
@@ -1041,18 +839,28 @@ class Bridge:
                                              self.ic_lead_s)
                     ex = P[0][0] - off[i][0] + sx - P[me][0]  # slot - position
                     ey = P[0][1] - off[i][1] + sy - P[me][1]
-                    cmds[i] = (V[0][0] + wx + k * ex, V[0][1] + wy + k * ey)
                     slot_err = math.hypot(ex, ey)
                     self._slot_err[i] = slot_err
-                    self._send(self.vehicles[me], cmds[i], self._runup_altitude_m(i, slot_err))
+                    if phase == "assemble":
+                        plan = self.assembly
+                        if plan.holds_spot(i):  # climbing to its layer: hold the take-off spot
+                            hx, hy = plan.spots_m[i]
+                            cmds[i] = (k * (hx - P[me][0]), k * (hy - P[me][1]))
+                        else:  # to the slot, never faster than it can brake at half its acceleration
+                            sp = min(cfg.speed_max_m_s, k * slot_err, math.sqrt(cfg.accel_max_m_s2 * slot_err))
+                            f = sp / max(slot_err, 1e-9)
+                            cmds[i] = (V[0][0] + ex * f, V[0][1] + ey * f)
+                        self._send(self.vehicles[me], cmds[i], plan.altitude_for(i))
+                    else:
+                        cmds[i] = (V[0][0] + wx + k * ex, V[0][1] + wy + k * ey)
+                        self._send(self.vehicles[me], cmds[i])
             self.tick_latency_s.append(time.perf_counter() - t_read)
             self.summary.ticks += 1
             if phase == "formation":
                 if math.isnan(self.summary.worst_spacing_error_m):
                     self._event("formation engaged")
-                err_s = float(np.abs(e_spacing).max())
-                err_v = float(np.abs(e_vel).max())
-                worst = max(worst, err_s)
+                worst = max(worst, float(np.abs(e_spacing).max()))
+                err_s, err_v = self._settle_errors(now, e_spacing, e_vel)
                 self.summary.worst_spacing_error_m = worst
                 if err_s >= SPACING_TOL_M or err_v >= VELOCITY_TOL_M_S:
                     last_bad = now
@@ -1063,7 +871,7 @@ class Bridge:
                 settled = hold is not None and now - max(last_bad, self.t_engage_s) >= hold
             if self.on_tick is not None and phase == "formation":
                 self.on_tick(now - self.t_engage_s, pos.copy(), np.concatenate([e_spacing, e_vel], axis=1))
-            if self._csv is not None:
+            if self.records.active:
                 row: list[Any] = [f"{now:.4f}", phase]
                 for i, v in enumerate(self.vehicles):
                     row += [f"{pos[i, 0]:.4f}", f"{pos[i, 1]:.4f}", f"{v.state.relative_alt_m:.3f}",
@@ -1072,7 +880,8 @@ class Bridge:
                     row += [f"{e_spacing[i, 0]:.4f}", f"{e_spacing[i, 1]:.4f}", f"{e_vel[i, 0]:.4f}",
                             f"{e_vel[i, 1]:.4f}", f"{us[i, 0]:.4f}", f"{us[i, 1]:.4f}",
                             f"{cmds[i, 0]:.4f}", f"{cmds[i, 1]:.4f}", f"{delays[i, 0]:.5f}", f"{delays[i, 1]:.5f}"]
-                self._csv.writerow(row)
+                row.append(f"{dmin:.3f}")
+                self.records.row(row)
             sec = int(now - self.t_engage_s) if phase == "formation" else -1
             if self.on_second and phase == "formation" and sec != last_second:
                 last_second = sec

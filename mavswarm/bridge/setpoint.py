@@ -1,0 +1,113 @@
+"""From what the bridge wants a vehicle to fly to the velocity set-point it sends.
+
+Autopilots track a velocity set-point with a lag, and some of them short of it:
+PX4 SITL (SIH) holds 4.36 m/s for a 5 m/s set-point and creeps to 90 % only
+after 9 s (its velocity integrator against the airframe's drag); ArduCopter
+SITL holds 5.02 m/s. The paper's law needs the vehicle to realise the
+acceleration it asks for, and the formation's target velocity needs the leader
+to fly it: a steady shortfall leaves a steady spacing error (the follower's
+``v + T·u`` rule then needs ``u ≠ 0`` to hold its speed) and a leader slower
+than v̄.
+
+:class:`ShortfallCompensator` is a slow outer integrator around the
+autopilot's own velocity loop, one per vehicle and axis. It runs the nominal
+response the bridge assumes — a first-order lag of time constant T
+(``bridge.velocity_time_constant_s``) limited to ``bridge.accel_max_m_s2`` —
+on the wanted velocity, and integrates the difference between that nominal
+response and the measured velocity into a bias added to the set-point:
+
+.. math:: \\dot b = k_b\\,(v_{nom} - v), \\qquad v_{cmd} = v_{want} + b,
+          \\qquad \\dot v_{nom} = \\mathrm{sat}_{a_{max}}((v_{want} - v_{nom})/T).
+
+On a vehicle that flies the nominal response, b stays at zero; on one that
+falls short by a fraction, b converges to what closes the gap (with time
+constant about 1/k_b). The bias is bounded (``bias_max_m_s``) and integrates
+only while the set-point is not clamped (no wind-up against the speed limit).
+With ``gain_1_s = 0`` the set-point is the wanted velocity, as before.
+Plain floats: it runs for every vehicle on every tick.
+"""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["ShortfallCompensator"]
+
+
+class ShortfallCompensator:
+    """Bias on one vehicle's horizontal velocity set-point that removes a steady tracking shortfall.
+
+    Parameters
+    ----------
+    time_constant_s : float
+        The nominal velocity lag T (0: the nominal vehicle follows at once, up to ``accel_max_m_s2``).
+    accel_max_m_s2 : float
+        The nominal acceleration limit.
+    gain_1_s : float
+        The integrator's gain k_b (1/s); 0 turns the compensation off.
+    bias_max_m_s : float
+        The largest bias (norm of the horizontal vector).
+    """
+
+    __slots__ = ("tau_s", "accel_max_m_s2", "gain_1_s", "bias_max_m_s", "nom", "bias", "t_s", "want")
+
+    #: A gap between two set-points longer than this (the vehicle held, rejoined, was commanded
+    #: directly) restarts the nominal response from the measured velocity; the bias is kept.
+    GAP_S = 0.5
+
+    def __init__(self, time_constant_s: float, accel_max_m_s2: float, gain_1_s: float, bias_max_m_s: float):
+        self.tau_s = float(time_constant_s)
+        self.accel_max_m_s2 = float(accel_max_m_s2)
+        self.gain_1_s = float(gain_1_s)
+        self.bias_max_m_s = float(bias_max_m_s)
+        self.nom: tuple[float, float] | None = None  # the nominal vehicle's velocity
+        self.bias = (0.0, 0.0)
+        self.t_s = -math.inf
+        self.want = (0.0, 0.0)
+
+    def reset(self) -> None:
+        """Forget the nominal state and the bias (the vehicle stopped following set-points: held, rebooted)."""
+        self.nom = None
+        self.bias = (0.0, 0.0)
+        self.t_s = -math.inf
+
+    def command(self, now_s: float, want_x: float, want_y: float, vel_x: float, vel_y: float,
+                clamped: bool = False) -> tuple[float, float]:
+        """The set-point at ``now_s`` for a wanted velocity, given the measured velocity.
+
+        The nominal response to the previous call's wanted velocity is advanced to ``now_s`` and
+        compared with the measurement; ``clamped``: the caller limits the result (the speed limit),
+        and the bias then holds.
+        """
+        if self.gain_1_s <= 0.0:
+            return want_x, want_y
+        dt_s, self.t_s = now_s - self.t_s, now_s
+        if not (math.isfinite(vel_x) and math.isfinite(vel_y)):
+            self.nom = None  # no measurement: nothing to compare with; restart on the next one
+        elif self.nom is None or dt_s > self.GAP_S:
+            self.nom = (vel_x, vel_y)  # the nominal response starts from where the vehicle is
+        else:
+            nx, ny = self._advance(dt_s)
+            self.nom = (nx, ny)
+            if not clamped:
+                k = self.gain_1_s * dt_s
+                bx, by = self.bias[0] + k * (nx - vel_x), self.bias[1] + k * (ny - vel_y)
+                norm = math.hypot(bx, by)
+                if norm > self.bias_max_m_s:
+                    bx, by = bx * (self.bias_max_m_s / norm), by * (self.bias_max_m_s / norm)
+                self.bias = (bx, by)
+        self.want = (want_x, want_y)
+        return want_x + self.bias[0], want_y + self.bias[1]
+
+    def _advance(self, dt_s: float) -> tuple[float, float]:
+        """The nominal vehicle's velocity ``dt_s`` after the last call, driven by that call's wanted velocity."""
+        nx, ny = self.nom
+        ax, ay = self.want[0] - nx, self.want[1] - ny
+        if dt_s <= 0.0:
+            return nx, ny
+        f = (1.0 - math.exp(-dt_s / self.tau_s)) / dt_s if self.tau_s > 0.0 else 1.0 / dt_s
+        ax, ay = ax * f, ay * f
+        a = math.hypot(ax, ay)
+        if a > self.accel_max_m_s2:
+            ax, ay = ax * (self.accel_max_m_s2 / a), ay * (self.accel_max_m_s2 / a)
+        return nx + ax * dt_s, ny + ay * dt_s

@@ -1,0 +1,128 @@
+"""The assembly from arbitrary take-off spots: conflict-free by construction, the guard never tripped.
+
+The crossing case is the one real ArduCopter and PX4 SITL showed (issue 12): follower 2 takes off
+about 6 m south and 2 m west of the leader, follower 3 about 2 m south and 7 m west, and their
+straight paths to their slots (3, 4) and (4, 3) m behind the leader cross. The assembly that
+translated while it climbed aborted there at 0.95-0.96 m on both autopilots; on this test's mock
+it aborted too: `aborted: minimum separation 0.96 m < 1 m (follower2-follower3, assembly)`
+(ArduPilot personality) and 0.99 m (PX4), flown with the bridge of commit de74989.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pymap3d
+import pytest
+
+from mavswarm.bridge import AssemblyPlan, AssemblyUnsafe, Bridge
+from mavswarm.clock import VirtualClock
+from mavswarm.vehicle import MemoryTransport, TlogWriter, Vehicle
+from sitl_mock import Fleet
+from sitl_mock import VirtualClock as MockClock
+from sitl_mock.fleet import LocalFrame
+from sitl_mock.vehicle import make_vehicle
+from test_bridge import NAMES, mock_scenario
+
+CROSSING_SPOTS_NE_M = [(0.0, 0.0), (-6.0, -2.0), (-2.0, -7.0)]  # leader, follower 2, follower 3
+
+
+def fleet_at(personality, spots_ne_m, **mock):
+    """A mock fleet whose vehicle i takes off at ``spots_ne_m[i]`` (metres north/east of the leader's home)."""
+    fleet = Fleet(count=len(spots_ne_m), personality=personality, clock=MockClock())
+    base = LocalFrame(fleet.vehicles[0].lat_deg, fleet.vehicles[0].lon_deg, fleet.vehicles[0].alt_m)
+    cfg = fleet.config.replace(**mock) if mock else fleet.config
+    fleet.vehicles = [make_vehicle(personality, index=i, sysid=i + 1, home=base.offset(n, e, 0.0), config=cfg,
+                                   clock=fleet.clock, seed=fleet.seed, t_s=fleet.clock.now())
+                      for i, (n, e) in enumerate(spots_ne_m)]
+    return fleet
+
+
+def fly(personality, spots, tmp_path, duration_s=25.0, **bridge_cfg):
+    sc = mock_scenario(**bridge_cfg)
+    fleet = fleet_at(personality, spots)
+    clock = VirtualClock()
+    clock.on_advance(fleet.step)
+    origin = (fleet.vehicles[0].lat_deg, fleet.vehicles[0].lon_deg, fleet.vehicles[0].alt_m)
+    true_min = {"assembly": math.inf, "all": math.inf}
+    tlog = TlogWriter(str(tmp_path / "flight.tlog"))
+    vs = [Vehicle(NAMES[i], MemoryTransport(fleet.memory_link(i), f"mem{i}"), clock, i + 1, tlog=tlog)
+          for i in range(3)]
+    bridge = Bridge(sc, vs, clock, log_dir=tmp_path)
+
+    def hook(_dt):
+        p = np.array([pymap3d.geodetic2ned(v.lat_deg, v.lon_deg, v.alt_m, *origin) for v in fleet.vehicles])
+        d = float(np.sqrt(((p[:, None, :] - p[None, :, :]) ** 2).sum(-1))[np.triu_indices(len(p), 1)].min())
+        true_min["all"] = min(true_min["all"], d)
+        if math.isinf(bridge.t_engage_s):
+            true_min["assembly"] = min(true_min["assembly"], d)
+
+    clock.on_advance(hook)
+    bridge.setup()
+    summary = bridge.run(duration_s)
+    tlog.close()
+    return summary, bridge, true_min
+
+
+@pytest.mark.parametrize("personality", ["ardupilot", "px4"])
+def test_crossing_take_off_paths_assemble_without_tripping_the_guard(personality, tmp_path):
+    summary, bridge, true_min = fly(personality, CROSSING_SPOTS_NE_M, tmp_path)
+    events = [e for _, e in summary.events]
+    assert not summary.outcome.startswith("aborted"), summary.outcome
+    guard = bridge.cfg.min_separation_m
+    assert true_min["assembly"] >= guard, true_min  # the true separation, not only what telemetry said
+    assert true_min["all"] >= guard
+    # the plan and what it kept are in the log
+    plan = next(e for e in events if e.startswith("assembly: followers climb to their layers"))
+    assert "planned separation climb" in plan and "(guard 1 m)" in plan
+    assert any(e.startswith("assembly: every follower in its layer (13 m, 16 m)") for e in events)
+    kept = next(e for e in events if e.startswith("assembled at hover (separation kept:"))
+    kept_m = [float(x.split()[1]) for x in kept.split("kept: ")[1].split(")")[0].split(", ")]
+    assert min(kept_m) >= guard
+    # the stages ran in order: nobody moved sideways before every follower was in its layer
+    t_layers = next(t for t, e in summary.events if e.startswith("assembly: every follower in its layer"))
+    t_plan = next(t for t, e in summary.events if e.startswith("assembly: followers climb"))
+    assert t_layers > t_plan
+
+
+def test_followers_hold_their_spots_until_every_one_is_in_its_layer(tmp_path):
+    """ticks.csv: before the last follower reaches its layer, no follower has moved sideways."""
+    import csv
+
+    summary, bridge, _ = fly("ardupilot", CROSSING_SPOTS_NE_M, tmp_path, duration_s=5.0)
+    t_layers = next(t for t, e in summary.events if e.startswith("assembly: every follower in its layer"))
+    rows = [r for r in csv.DictReader(open(tmp_path / "ticks.csv")) if r["phase"] == "assemble"]
+    before = [r for r in rows if float(r["t_s"]) < t_layers]
+    assert len(before) > 20
+    for name, (n0, e0) in zip(NAMES[1:], CROSSING_SPOTS_NE_M[1:]):
+        drift = max(math.hypot(float(r[f"{name}_n_m"]) - n0, float(r[f"{name}_e_m"]) - e0) for r in before)
+        assert drift < 0.3, (name, drift)
+    assert min(float(r["min_separation_m"]) for r in rows) >= bridge.cfg.min_separation_m
+
+
+def test_the_plan_refuses_take_off_spots_closer_than_the_guard():
+    plan = AssemblyPlan(2, 10.0, 1.0)
+    with pytest.raises(AssemblyUnsafe, match=r"planned separation 0\.60 m in the climb stage < 1 m guard"):
+        plan.start([(0.0, 0.0), (-6.0, -2.0), (-6.0, -1.4)], [(-3.0, -4.0), (-4.0, -3.0)])
+
+
+def test_layers_are_apart_by_more_than_the_guard_and_both_tolerances():
+    plan = AssemblyPlan(3, 10.0, 4.0)  # a large guard widens the layer step
+    step = plan.layers_m[1] - plan.layers_m[0]
+    assert step >= 4.0 + 2 * 0.5
+    planned = plan.start([(0.0, 0.0), (-10.0, 0.0), (0.0, -10.0), (-10.0, -10.0)],
+                         [(-5.0, 0.0), (0.0, -5.0), (-5.0, -5.0)])
+    assert planned["transit"] >= 4.0 and planned["climb"] == pytest.approx(10.0)
+
+
+def test_a_follower_that_takes_off_at_its_slot_joins_at_once():
+    plan = AssemblyPlan(2, 10.0, 1.0)
+    plan.start([(0.0, 0.0), (-3.0, -4.0), (-2.0, -9.0)], [(-3.0, -4.0), (-4.0, -3.0)])
+    assert plan.stage == ["joined", "climb"]
+    # follower 2 (index 1) climbs alone; in its layer it transits, and descends (follower 1 is joined)
+    assert plan.update([10.0, 16.0], [0.0, 6.1], 5.0) and plan.stage[1] == "transit"
+    plan.update([10.0, 16.0], [0.0, 0.5], 5.0)
+    assert plan.stage[1] == "descend" and plan.altitude_for(1) == 10.0
+    plan.update([10.0, 10.1], [0.0, 0.5], 1.5)
+    assert plan.done
