@@ -302,3 +302,20 @@ def test_a_follower_that_reboots_mid_flight_aborts_the_run(tmp_path, personality
     hold = "AUTO.LOITER" if personality == "px4" else "BRAKE"
     assert bridge.vehicles[0].mode == hold and bridge.vehicles[2].mode == hold
     assert summary.counters["follower2"]["reboots"] == 1
+
+
+@pytest.mark.parametrize("personality,mode", [("px4", "AUTO.LOITER"), ("ardupilot", "LOITER")])
+def test_a_vehicle_taken_out_of_its_mode_stops_the_run(personality, mode, tmp_path):
+    """A ground station (a second link to follower 3) switches it to LOITER mid-formation: the bridge
+    must stop flying the formation (the others hold), not go on commanding a vehicle it lost."""
+    sc = mock_scenario()
+    fleet, clock, bridge, _ = in_memory(personality, sc, tmp_path)
+    gcs = Vehicle("gcs", MemoryTransport(fleet.memory_link(2, "gcs"), "gcs"), clock, 3)
+    bridge.setup()
+    flying = bridge.vehicles[2].mode
+    at_formation_time(clock, bridge, 3.0, lambda: (gcs.poll(), gcs.request_mode(mode)))  # poll: its dialect
+    summary = bridge.run(30.0)
+    assert summary.outcome.startswith(f"aborted: follower3 left {flying} (now {mode}"), summary.outcome
+    t_left = next(t for t, e in summary.events if e.startswith("hold: follower3 left"))
+    assert t_left - bridge.t_engage_s == pytest.approx(3.0, abs=1.5)  # within a heartbeat or so
+    assert bridge.vehicles[0].mode == bridge.vehicles[0].hold_mode()

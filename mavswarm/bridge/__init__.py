@@ -12,7 +12,8 @@ A fixed-rate loop on an injected clock. Each tick:
 
 The package, one phase a module: :mod:`.assembly` (conflict-free assembly
 from any take-off spots, the run-up's moving slots), :mod:`.formation` (the
-:class:`Bridge` and its tick), :mod:`.setpoint` (from wanted velocity to the
+:class:`Bridge` and its tick), :mod:`.guards` (separation, position jumps,
+stale information), :mod:`.setpoint` (from wanted velocity to the
 set-point sent, with the shortfall compensation), :mod:`.links` (what a
 follower knows of the others, through the delay shim or not),
 :mod:`.records` (``ticks.csv``, ``summary.json``).
@@ -40,7 +41,8 @@ while the others hold). See docs/bridge.md, "Guards".
 """
 
 from .assembly import AssemblyPlan, AssemblyUnsafe, ic_lead_s, slot_shift
-from .formation import Bridge, FormationAborted, phase_of
+from .formation import Bridge
+from .guards import FormationAborted, ModeGuard, PositionJumpGuard, SeparationGuard, StaleMonitor, phase_of
 from .links import DelayedLinks, NeighbourLinks, PassThroughLinks, link_lines, make_links
 from .records import RunSummary, TickRecorder
 from .setpoint import ShortfallCompensator
@@ -58,6 +60,10 @@ __all__ = [
     "RunSummary",
     "TickRecorder",
     "ShortfallCompensator",
+    "SeparationGuard",
+    "ModeGuard",
+    "PositionJumpGuard",
+    "StaleMonitor",
     "ic_lead_s",
     "slot_shift",
     "phase_of",

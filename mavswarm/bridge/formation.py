@@ -28,25 +28,14 @@ from ..control import FormationLaw
 from ..vehicle import NotReady, Vehicle, VehicleError
 from .assembly import (IC_LEAD_MIN_S, IC_LEAD_S, JOIN_RADIUS_M, STAGGER_M, AssemblyPlan, AssemblyUnsafe,  # noqa: F401
                        ic_lead_s, slot_shift)
+from .guards import (MAX_EXTRAPOLATION_S, FormationAborted, ModeGuard, PositionJumpGuard, SeparationGuard,
+                     StaleMonitor, phase_of)
 from .links import NeighbourLinks, PassThroughLinks
 from .records import RunSummary, TickRecorder
 from .setpoint import ShortfallCompensator
 
 __all__ = ["Bridge", "FormationAborted", "phase_of"]
 
-
-def phase_of(now_s: float, t_engage_s: float) -> str:
-    """'run-up' before the formation engages, else 'formation'."""
-    if math.isinf(t_engage_s):
-        return "assembly"
-    return "run-up" if now_s < t_engage_s else "formation"
-
-
-class FormationAborted(Exception):
-    """The run stopped on a guard (the reason is in the message and the summary)."""
-
-
-MAX_EXTRAPOLATION_S = 0.25
 ASSEMBLE_TIMEOUT_S = 120.0
 SPACING_TOL_M = 0.2
 HOLD_CONFIRM_S = 3.0  # how long hold_all waits for every vehicle's heartbeat to report the hold/land mode
@@ -133,8 +122,9 @@ class Bridge:
         # the settle rule's moving averages of the largest spacing and velocity errors (see _loop)
         self._settle_window: deque = deque()
         self._settle_sums: list = [None]
-        self._stale: set[int] = set()  # followers holding on stale information
-        self._pairs = [(a, b) for a in range(n + 1) for b in range(a + 1, n + 1)]  # for the separation guard
+        names = [v.name for v in self.vehicles]
+        self.separation = SeparationGuard(names, self.cfg.min_separation_m)
+        self.stale_monitor = StaleMonitor(names, self.cfg.stale_info_s, self._event)
         self._slot_err = [math.inf] * len(self.offsets)
         for v in self.vehicles:
             v.idle_hook = self._keepalive_all
@@ -144,10 +134,8 @@ class Bridge:
         self._uses = np.zeros((n, n + 1), bool)  # [i, k]: follower i (0-based) uses vehicle k's state
         self._uses[:, 0] = True
         self._uses[:, 1:] = adj | np.eye(n, dtype=bool)
-        self._jumps_seen = [0] * (n + 1)
-        self._jump: dict[int, dict] = {}  # vehicle index -> the jump under confirmation
-        self._held: set[int] = set()  # vehicle indices holding their velocity on a jumped position
-        self._glitching = [False] * (n + 1)
+        self.jumps = PositionJumpGuard(self.vehicles, self.cfg, self._uses, self._event)
+        self.modes = ModeGuard(self.vehicles)
         self._reboots_seen = [0] * (n + 1)
         self._rerequested_s: dict[int, float] = {}  # vehicle index -> when its position was last asked for
 
@@ -286,32 +274,6 @@ class Bridge:
     def _event(self, text: str) -> None:
         self.summary.events.append((round(self.clock.now(), 3), text))
 
-    def _report_stale(self, stale_rows: np.ndarray, delays: np.ndarray, tele_age: np.ndarray, now: float) -> None:
-        """Events when a follower starts and stops holding on stale information.
-
-        Stale: the leader's or a neighbour's state through the links older than
-        ``stale_info_s``, or the telemetry of a vehicle it uses (itself, the
-        leader, its neighbours) older than ``MAX_EXTRAPOLATION_S``.
-        """
-        for i in range(self.n):
-            name = self.vehicles[i + 1].name
-            k_old = int(np.argmax(tele_age[i]))
-            tele_stale = tele_age[i, k_old] > MAX_EXTRAPOLATION_S
-            if (stale_rows[i] or tele_stale) and i not in self._stale:
-                self._stale.add(i)
-                self.summary.stale_holds += 1
-                if stale_rows[i]:
-                    age = np.nan_to_num(delays[i], nan=np.inf).max()
-                    why = (f"information {'never received' if math.isinf(age) else f'{age:.2f} s old'}"
-                           f" (> {self.cfg.stale_info_s:g} s)")
-                else:
-                    why = (f"telemetry of {self.vehicles[k_old].name} {tele_age[i, k_old]:.2f} s old"
-                           f" (> {MAX_EXTRAPOLATION_S:g} s, too old to extrapolate)")
-                self._event(f"{name}: {why}: holding its velocity")
-            elif not (stale_rows[i] or tele_stale) and i in self._stale:
-                self._stale.discard(i)
-                self._event(f"{name}: information fresh again")
-
     def _views(self, now: float, fvel: np.ndarray, delays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """What each follower knows of the leader's and its neighbours' velocities, and how old it is."""
         n = self.n
@@ -328,22 +290,10 @@ class Bridge:
         return v1v, vjv
 
     def _separation_guard(self, p3: list, now: float) -> float:
-        """Smallest 3-D distance between two vehicles with a position; abort below ``min_separation_m``.
-
-        ``p3``: each vehicle's NED position (NaN without one yet, e.g. rebooting: such pairs never count).
-        Plain Python: for a handful of vehicles numpy's per-call overhead costs more than the arithmetic.
-        """
-        dmin, pair = math.inf, (0, 0)
-        for a, b in self._pairs:
-            d = math.dist(p3[a], p3[b])
-            if d < dmin:  # False for NaN
-                dmin, pair = d, (a, b)
-        self.summary.min_separation_m = min(self.summary.min_separation_m, dmin)
-        if dmin < self.cfg.min_separation_m:
-            a, b = self.vehicles[pair[0]].name, self.vehicles[pair[1]].name
-            raise FormationAborted(f"minimum separation {dmin:.2f} m < {self.cfg.min_separation_m:g} m "
-                                   f"({a}-{b}, {phase_of(now, self.t_engage_s)})")
-        return dmin
+        try:
+            return self.separation.check(p3, phase_of(now, self.t_engage_s))
+        finally:
+            self.summary.min_separation_m = self.separation.min_seen_m
 
     def _k(self, v: Vehicle) -> int:
         """The index of vehicle ``v`` (0: the leader); by identity, which holds in a copied bridge too."""
@@ -358,49 +308,6 @@ class Bridge:
             rate = self.cfg.telemetry_rate_hz or max(2.0 * self.cfg.rate_hz, 10.0)
             v.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                            int(1e6 / rate), wait=False)
-
-    def _position_jump_guard(self, now: float) -> None:
-        """GPS jumps: hold the users of a jumped position, then accept it or abort (``on_position_jump``).
-
-        A jump (:meth:`Vehicle._check_jump`) starts a confirmation window of
-        ``position_jump_confirm_s``; the jumped vehicle (if a follower) and every
-        follower that uses its position hold their velocity meanwhile. A step
-        back that cancels the jump (a glitch that reverted) ends the window at
-        once; further steps restart it. At its end the new position is accepted
-        (``accept``) or the run aborts (``abort``). EKF_STATUS_REPORT's
-        EKF_GPS_GLITCHING (ArduPilot rejecting its GPS) is reported as events.
-        """
-        cfg = self.cfg
-        for k, v in enumerate(self.vehicles):
-            if v.ekf_gps_glitching != self._glitching[k]:
-                self._glitching[k] = v.ekf_gps_glitching
-                self._event(f"{v.name}: EKF reports a GPS glitch (GPS rejected; its position may reset)"
-                            if v.ekf_gps_glitching else f"{v.name}: EKF GPS glitch cleared")
-            new = v.position_jumps[self._jumps_seen[k]:]
-            self._jumps_seen[k] = len(v.position_jumps)
-            for _t, step, dt in new:
-                j = self._jump.setdefault(k, {"offset": np.zeros(3), "t0": now})
-                j["offset"] += step
-                j["until"] = now + cfg.position_jump_confirm_s
-                size = float(np.linalg.norm(step))
-                if float(np.linalg.norm(j["offset"])) < cfg.position_jump_m:
-                    del self._jump[k]
-                    self._event(f"{v.name}: position stepped back {size:.2f} m: the jump reverted; controllers resume")
-                    continue
-                users = [self.vehicles[i + 1].name for i in np.flatnonzero(self._uses[:, k])]
-                self._event(f"{v.name}: position jumped {size:.2f} m in {dt * 1e3:.0f} ms, more than its velocity "
-                            f"explains (> {cfg.position_jump_m:g} m): {', '.join(users)} hold their velocity "
-                            f"for {cfg.position_jump_confirm_s:g} s")
-        for k, j in list(self._jump.items()):
-            if now >= j["until"]:
-                name, size = self.vehicles[k].name, float(np.linalg.norm(j["offset"]))
-                if cfg.on_position_jump == "abort":
-                    raise FormationAborted(f"{name}: position jumped {size:.2f} m and stayed "
-                                           f"(GPS jump or EKF reset; on_position_jump: abort)")
-                del self._jump[k]
-                self._event(f"{name}: new position accepted ({size:.2f} m off the old track, steady for "
-                            f"{cfg.position_jump_confirm_s:g} s); controllers resume")
-        self._held = {i + 1 for k in self._jump for i in np.flatnonzero(self._uses[:, k])}
 
     def _on_reboot(self, rebooted: list[int]) -> float:
         """A vehicle rebooted: abort (``on_reboot: abort``) or fly it back; return the pause in s."""
@@ -506,6 +413,7 @@ class Bridge:
         until(lambda: float(np.hypot(*slot_error())) < JOIN_RADIUS_M, lambda: "flying to its slot", to_slot(join_alt))
         until(lambda: abs(v.state.relative_alt_m - alt) < 0.3 and float(np.hypot(*slot_error())) < JOIN_RADIUS_M,
               lambda: "descending into its slot", to_slot(alt))
+        self.modes.arm(k)
         self._event(f"{v.name} rejoined its slot")
 
     # Positions are extrapolated to the tick time with the reported velocity: telemetry from
@@ -555,7 +463,7 @@ class Bridge:
         return self.assembly.done
 
     def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None) -> None:
-        if self._held and self._k(v) in self._held:
+        if self.jumps.held and self._k(v) in self.jumps.held:
             # acting on a jumped position: keep the velocity (it is not affected), no climb or descent
             vn, ve = v.state.vel_ned_m_s[:2]
             v.send_velocity_ned(float(vn), float(ve), 0.0)
@@ -696,6 +604,7 @@ class Bridge:
             self._suspended = None
         else:
             t_start = self.clock.now()
+            self.modes.arm()  # every vehicle stays in the mode setup left it in (GUIDED / OFFBOARD)
             # assemble (leader hovers, followers join their slots), then run up for runup_s
             self.t_engage_s = math.inf
             t_end = math.inf
@@ -733,6 +642,8 @@ class Bridge:
                 lost_since.clear()
                 next_tick = self.clock.now()
                 continue
+            # ---- mode guard: an autopilot failsafe or a ground station took a vehicle
+            self.modes.check(now)
             # ---- lost-link guard
             stale = [i for i, v in enumerate(self.vehicles) if v.seconds_since_position() > cfg.lost_link_timeout_s]
             for i in list(lost_since):
@@ -755,7 +666,7 @@ class Bridge:
                 next_tick += period
                 self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
                 continue
-            self._position_jump_guard(now)
+            self.jumps.update(now)
             # states, each position extrapolated to now with its velocity (see _extrapolation)
             states = [v.state for v in self.vehicles]
             p3_list = [st.pos_ned_m for st in states]
@@ -810,10 +721,11 @@ class Bridge:
                 stale_rows = ~(delays <= cfg.stale_info_s).all(axis=1)  # NaN: nothing received yet
                 # ... and so does one acting on telemetry too old to extrapolate (a burst of lost packets)
                 tele_age = np.where(self._uses, (now - np.array([st.t_rx_s for st in states]))[None, :], 0.0)
-                self._report_stale(stale_rows, delays, tele_age, now)
+                self.stale_monitor.report(stale_rows, delays, tele_age)
+                self.summary.stale_holds = self.stale_monitor.holds
                 stale_rows |= tele_age.max(axis=1) > MAX_EXTRAPOLATION_S
-                if self._held:
-                    stale_rows[[k - 1 for k in self._held]] = True
+                if self.jumps.held:
+                    stale_rows[[k - 1 for k in self.jumps.held]] = True
                 us[stale_rows] = 0.0
                 T = cfg.velocity_time_constant_s
                 if T > 0:
