@@ -18,4 +18,11 @@ bridge:
   lost_link_abort_s: 3.0
   geofence_radius_m: 1000
   runup_s: 25
+  # PX4 SIH's velocity loop is a P gain (MPC_XY_VEL_P_ACC 1.8) against the airframe's drag (SIH_KDV 1 N
+  # per m/s on 1 kg) with a slow integrator: a set-point change is 64 % realised at once, the rest over ~7 s
+  # (a (5, 5) m/s set-point held 3 m/s for 3 s on the leader). The bridge divides the change out
+  # (bridge/setpoint.py); the slow shortfall bias stays gentle (it fights the integrator otherwise).
+  velocity_gain: 0.64
+  velocity_gain_tau_s: 7.0
+  shortfall_gain_1_s: 0.3
   on_exit: hold                     # AUTO.LOITER

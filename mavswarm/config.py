@@ -410,6 +410,8 @@ class BridgeConfig:
     runup_s: float = 20.0
     runup_gain_1_s: float = 0.8
     runup_ic_s: float | None = None  # the initial errors come in over the run-up's last ... s (None: from their size)
+    velocity_gain: float = 1.0  # fraction of a set-point change the vehicle's fast loop realises (identified)
+    velocity_gain_tau_s: float = 7.0  # ... before its own slow integrator realises the rest (bridge/setpoint.py)
     shortfall_gain_1_s: float = 0.5  # set-point bias integrator against a tracking shortfall (0: off; bridge/setpoint.py)
     shortfall_max_m_s: float = 2.0  # ... and its largest bias
     settle_window_s: float = 1.0  # the settle rule judges each error's mean over this window (0: the raw errors)
@@ -724,6 +726,8 @@ def _bridge(node: Node) -> BridgeConfig:
         runup_gain_1_s=node.get_float("runup_gain_1_s", d.runup_gain_1_s, gt=0.0, le=10.0),
         runup_ic_s=(None if node.child("runup_ic_s", None).value is None
                     else node.get_float("runup_ic_s", gt=0.0, le=600.0)),
+        velocity_gain=node.get_float("velocity_gain", d.velocity_gain, gt=0.1, le=2.0),
+        velocity_gain_tau_s=node.get_float("velocity_gain_tau_s", d.velocity_gain_tau_s, gt=0.0, le=600.0),
         shortfall_gain_1_s=node.get_float("shortfall_gain_1_s", d.shortfall_gain_1_s, ge=0.0, le=10.0),
         shortfall_max_m_s=node.get_float("shortfall_max_m_s", d.shortfall_max_m_s, ge=0.0, le=20.0),
         settle_window_s=node.get_float("settle_window_s", d.settle_window_s, ge=0.0, le=30.0),

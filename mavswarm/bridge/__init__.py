@@ -45,7 +45,7 @@ from .formation import Bridge
 from .guards import FormationAborted, ModeGuard, PositionJumpGuard, SeparationGuard, StaleMonitor, phase_of
 from .links import DelayedLinks, NeighbourLinks, PassThroughLinks, link_lines, make_links
 from .records import RunSummary, TickRecorder
-from .setpoint import ShortfallCompensator
+from .setpoint import FastLoopGain, ShortfallCompensator
 
 __all__ = [
     "Bridge",
@@ -60,6 +60,7 @@ __all__ = [
     "RunSummary",
     "TickRecorder",
     "ShortfallCompensator",
+    "FastLoopGain",
     "SeparationGuard",
     "ModeGuard",
     "PositionJumpGuard",

@@ -32,7 +32,7 @@ from .guards import (MAX_EXTRAPOLATION_S, FormationAborted, ModeGuard, PositionJ
                      StaleMonitor, phase_of)
 from .links import NeighbourLinks, PassThroughLinks
 from .records import RunSummary, TickRecorder
-from .setpoint import ShortfallCompensator
+from .setpoint import FastLoopGain, ShortfallCompensator
 
 __all__ = ["Bridge", "FormationAborted", "phase_of"]
 
@@ -119,6 +119,7 @@ class Bridge:
         self.compensators = [ShortfallCompensator(self.cfg.velocity_time_constant_s, self.cfg.accel_max_m_s2,
                                                   self.cfg.shortfall_gain_1_s, self.cfg.shortfall_max_m_s)
                              for _ in self.vehicles]
+        self.gain_filters = [FastLoopGain(self.cfg.velocity_gain, self.cfg.velocity_gain_tau_s) for _ in self.vehicles]
         # the settle rule's moving averages of the largest spacing and velocity errors (see _loop)
         self._settle_window: deque = deque()
         self._settle_sums: list = [None]
@@ -469,15 +470,17 @@ class Bridge:
             v.send_velocity_ned(float(vn), float(ve), 0.0)
             return
         vn, ve = float(vel_xy[0]), float(vel_xy[1])
+        # what the vehicle may fly: within the speed limit
+        sp, top = math.hypot(vn, ve), self.cfg.speed_max_m_s
+        if sp > top:
+            vn, ve = vn * (top / sp), ve * (top / sp)
+        # the set-point that makes it fly that (setpoint.py): plus the shortfall bias, over the loop's gain
         comp = self.compensators[self._k(v)]
         if comp.gain_1_s > 0.0:
             vel = v.state.vel_ned_m_s
-            clamped = math.hypot(vn + comp.bias[0], ve + comp.bias[1]) > self.cfg.speed_max_m_s
-            vn, ve = comp.command(self.clock.now(), vn, ve, float(vel[0]), float(vel[1]), clamped)
-        sp = math.hypot(vn, ve)
-        if sp > self.cfg.speed_max_m_s:
-            k = self.cfg.speed_max_m_s / sp
-            vn, ve = vn * k, ve * k
+            vn, ve = comp.command(self.clock.now(), vn, ve, float(vel[0]), float(vel[1]), clamped=sp > top)
+        if self.cfg.velocity_gain != 1.0:
+            vn, ve = self.gain_filters[self._k(v)].command(self.clock.now(), vn, ve)
         v.send_velocity_ned(vn, ve, self._vd(v, altitude_m))
 
     def hold_all(self, reason: str) -> None:

@@ -1,5 +1,14 @@
 """From what the bridge wants a vehicle to fly to the velocity set-point it sends.
 
+Two parts, both from the vehicle's identified response (``mavswarm identify``):
+the *gain* K (``bridge.velocity_gain``, :class:`FastLoopGain`): the fraction
+of a set-point *change* the autopilot's fast velocity loop realises (ArduCopter
+1.0; PX4 SIH about 0.64: a P gain of 1.8 against a drag of 1/s) before its own
+slow integrator (``velocity_gain_tau_s``, ~7 s on PX4) realises the rest. The
+bridge divides the change out and leaves the slow part to the autopilot:
+``v_cmd = v_slow + (v_want - v_slow)/K``, with v_slow the wanted velocity
+low-passed over that time; and the *bias* below, for what the gain leaves.
+
 Autopilots track a velocity set-point with a lag, and some of them short of it:
 PX4 SITL (SIH) holds 4.36 m/s for a 5 m/s set-point and creeps to 90 % only
 after 9 s (its velocity integrator against the airframe's drag); ArduCopter
@@ -23,6 +32,10 @@ On a vehicle that flies the nominal response, b stays at zero; on one that
 falls short by a fraction, b converges to what closes the gap (with time
 constant about 1/k_b). The bias is bounded (``bias_max_m_s``) and integrates
 only while the set-point is not clamped (no wind-up against the speed limit).
+In the formation the wanted velocity is the law's ``v + T·u``: the nominal
+response then accelerates at exactly ``u``, so the integrator sees only what
+the vehicle fails to realise of the law's acceleration (a disturbance
+observer, not integral action on the law: on the nominal vehicle b stays 0).
 With ``gain_1_s = 0`` the set-point is the wanted velocity, as before.
 Plain floats: it runs for every vehicle on every tick.
 """
@@ -31,7 +44,33 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["ShortfallCompensator"]
+__all__ = ["ShortfallCompensator", "FastLoopGain"]
+
+
+class FastLoopGain:
+    """``v_cmd = v_slow + (v_want - v_slow) / K``: amplify set-point changes by 1/K, pass the slow part.
+
+    For an autopilot whose velocity loop realises a fraction K of a change at once (a P loop
+    against drag) and the rest over ``tau_s`` (its integrator). Plain floats, per vehicle.
+    """
+
+    __slots__ = ("gain", "tau_s", "slow", "t_s")
+
+    def __init__(self, gain: float, tau_s: float):
+        self.gain = float(gain)
+        self.tau_s = float(tau_s)
+        self.slow: tuple[float, float] | None = None
+        self.t_s = -math.inf
+
+    def command(self, now_s: float, want_x: float, want_y: float) -> tuple[float, float]:
+        dt, self.t_s = now_s - self.t_s, now_s
+        if self.slow is None or not math.isfinite(dt) or dt > 1.0:
+            self.slow = (want_x, want_y)
+        else:
+            f = 1.0 - math.exp(-max(dt, 0.0) / self.tau_s)
+            self.slow = (self.slow[0] + f * (want_x - self.slow[0]), self.slow[1] + f * (want_y - self.slow[1]))
+        sx, sy = self.slow
+        return sx + (want_x - sx) / self.gain, sy + (want_y - sy) / self.gain
 
 
 class ShortfallCompensator:
