@@ -49,6 +49,12 @@ HOMES = {  # the autopilots' own default homes
     "ardupilot": (-35.363261, 149.165230, 584.0),
     "px4": (47.397742, 8.545594, 489.4),
 }
+#: Each autopilot's velocity response for the reference simulator (first-order lag, pure delay,
+#: acceleration limit) as `mavswarm identify` fitted it on these SITL builds (tests/data/identify-*.fit.json):
+#: ArduCopter lag 0.50 s, delay 0.29 s, 2.47 m/s^2; PX4 SIH's fast loop lag 0.35 s, delay 0.22 s (its
+#: 70 % share is scaled to 100 % by the bridge's velocity_gain; the slow 30 % is left out).
+RESPONSE = {"ardupilot": {"lag_s": 0.50, "delay_s": 0.29, "accel_m_s2": 2.47},
+            "px4": {"lag_s": 0.35, "delay_s": 0.22, "accel_m_s2": 6.8}}
 CONFIGS = {"ardupilot": REPO / "configs" / "ardupilot-sitl.yaml", "px4": REPO / "configs" / "px4-sitl.yaml"}
 
 
@@ -172,11 +178,25 @@ def read_ticks(path: Path):
     return rows
 
 
-def reference_rms(sc, rows, velocity_lag_s: float | None = None) -> float:
-    """RMS distance of the logged formation errors from the reference simulator's, relative to the
-    initial error norm. The reference: the paper's law on double integrators with the bridge's
-    acceleration limit (:func:`mavswarm.control.simulate_formation`), started from the logged
-    state at engagement, the leader flying the target velocity."""
+def _reference(sc, P0, V0, duration_s: float, response: dict | None):
+    """The reference simulator from an engagement state: the paper's law through the bridge's
+    set-point rule on the vehicle's response (``response``: lag, delay, acceleration limit; None:
+    double integrators with the bridge's acceleration limit), the leader flying the target velocity."""
+    offs = np.array([f.offset_m for f in sc.formation.followers])
+    extra = {}
+    accel = sc.bridge.accel_max_m_s2
+    if response:
+        accel = min(accel, response["accel_m_s2"])
+        extra = dict(vehicle_lag_s=response["lag_s"], vehicle_delay_s=response["delay_s"],
+                     setpoint_time_constant_s=sc.bridge.velocity_time_constant_s)
+    return simulate_formation([(f.gains_x, f.gains_y) for f in sc.formation.followers], offs,
+                              np.array(sc.formation.leader_velocity_m_s), P0[1:], V0[1:], duration_s, 1e-3,
+                              leader_pos0_m=P0[0], accel_max_m_s2=accel, **extra)
+
+
+def reference_rms(sc, rows, response: dict | None = None) -> float:
+    """RMS distance of the logged formation errors from the reference simulator's (:func:`_reference`,
+    started from the logged state at engagement), relative to the initial error norm."""
     names = [f"follower{f.id}" for f in sc.formation.followers]
     f_rows = [r for r in rows if r["phase"] == "formation"]
     if len(f_rows) < 2:
@@ -188,27 +208,21 @@ def reference_rms(sc, rows, velocity_lag_s: float | None = None) -> float:
                   for r in f_rows])
     E = np.array([[[float(r[f"{nm}_{k}"]) for k in ("dx_m", "dy_m", "zx_m_s", "zy_m_s")] for nm in names]
                   for r in f_rows])
-    offs = np.array([f.offset_m for f in sc.formation.followers])
-    ft = simulate_formation([(f.gains_x, f.gains_y) for f in sc.formation.followers], offs,
-                            np.array(sc.formation.leader_velocity_m_s), P[0, 1:], V[0, 1:], t[-1], 1e-3,
-                            leader_pos0_m=P[0, 0], accel_max_m_s2=sc.bridge.accel_max_m_s2)
+    ft = _reference(sc, P[0], V[0], t[-1], response)
     idx = np.clip(np.round(t / 1e-3).astype(int), 0, len(ft.t_s) - 1)
     ref = np.concatenate([ft.spacing_error_m[idx], ft.velocity_error_m_s[idx]], axis=2)
     return float(np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / max(np.linalg.norm(E[0]), 1e-9))
 
 
-def reference_settling_s(sc, rows) -> float:
-    """Settling time (0.2 m / 0.1 m/s, raw) of the reference simulator from the logged engagement state."""
+def reference_settling_s(sc, rows, response: dict | None = None) -> float:
+    """Settling time (0.2 m / 0.1 m/s) of the reference simulator from the logged engagement state."""
     names = [f"follower{f.id}" for f in sc.formation.followers]
     r0 = next((r for r in rows if r["phase"] == "formation"), None)
     if r0 is None:
         return math.nan
     P = np.array([[float(r0[f"{nm}_n_m"]), float(r0[f"{nm}_e_m"])] for nm in ["leader", *names]])
     V = np.array([[float(r0[f"{nm}_vn_m_s"]), float(r0[f"{nm}_ve_m_s"])] for nm in ["leader", *names]])
-    offs = np.array([f.offset_m for f in sc.formation.followers])
-    ft = simulate_formation([(f.gains_x, f.gains_y) for f in sc.formation.followers], offs,
-                            np.array(sc.formation.leader_velocity_m_s), P[1:], V[1:], 60.0, 1e-3,
-                            leader_pos0_m=P[0], accel_max_m_s2=sc.bridge.accel_max_m_s2)
+    ft = _reference(sc, P, V, 60.0, response)
     bad = (np.abs(ft.spacing_error_m).max(axis=(1, 2)) >= 0.2) | (np.abs(ft.velocity_error_m_s).max(axis=(1, 2)) >= 0.1)
     return float(ft.t_s[np.flatnonzero(bad)[-1]]) if bad.any() else 0.0
 
@@ -268,9 +282,52 @@ def fly_draw(autopilot: str, binary: Path, spots, run_dir: Path, args) -> dict:
     row.update(outcome=s["outcome"], settling_time_s=s["settling_time_s"],
                worst_spacing_error_m=s["worst_spacing_error_m"], min_separation_m=s["min_separation_m"],
                assembly_min_separation_m=assembly_min_separation(ticks),
-               reference_rms=reference_rms(sc, ticks), reference_settling_s=reference_settling_s(sc, ticks),
+               reference_rms=reference_rms(sc, ticks, RESPONSE[autopilot]),
+               reference_settling_s=reference_settling_s(sc, ticks, RESPONSE[autopilot]),
+               ideal_settling_s=reference_settling_s(sc, ticks),
                run_dir=str(runs[-1].parent))
     return row
+
+
+def figure(ticks_csv: Path, path: Path, title: str) -> Path:
+    """Two panels of one flight: the ground tracks (take-off, assembly, run-up, formation) and the
+    formation's spacing and velocity errors over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_ticks(ticks_csv)
+    names = [c[:-4] for c in rows[0] if c.endswith("_n_m")]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.8))
+    ln = np.array([float(r["leader_n_m"]) for r in rows])
+    le = np.array([float(r["leader_e_m"]) for r in rows])
+    for nm in names[1:]:
+        n = np.array([float(r[f"{nm}_n_m"]) for r in rows]) - ln
+        e = np.array([float(r[f"{nm}_e_m"]) for r in rows]) - le
+        ax1.plot(e, n, lw=0.8, label=nm)
+        ax1.plot(e[0], n[0], "o", ms=5, color=ax1.lines[-1].get_color())
+    ax1.plot(0.0, 0.0, "k^", ms=7, label="leader")
+    ax1.set(xlabel="east of the leader (m)", ylabel="north of the leader (m)", aspect="equal",
+            title="followers relative to the leader: take-off (dots) to the slots")
+    ax1.legend(fontsize=8)
+    f_rows = [r for r in rows if r["phase"] == "formation"]
+    t = np.array([float(r["t_s"]) for r in f_rows])
+    t -= t[0]
+    for nm in names[1:]:
+        for k, ls in (("dx_m", "-"), ("dy_m", "--")):
+            ax2.plot(t, [float(r[f"{nm}_{k}"]) for r in f_rows], ls, lw=1, label=f"{nm} {k[:2]} (m)")
+        for k, ls in (("zx_m_s", "-"), ("zy_m_s", "--")):
+            ax2.plot(t, [float(r[f"{nm}_{k}"]) for r in f_rows], ls, lw=0.7, alpha=0.6, label=f"{nm} {k[:2]} (m/s)")
+    ax2.axhline(0.2, color="k", lw=0.5, ls=":")
+    ax2.axhline(-0.2, color="k", lw=0.5, ls=":")
+    ax2.set(xlabel="formation time (s)", ylabel="error", title="spacing (δ) and velocity (z) errors; ±0.2 dotted")
+    ax2.legend(fontsize=7, ncol=2)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def campaign(autopilot: str, binary: Path, args) -> dict:
@@ -310,6 +367,8 @@ def main() -> int:
     ap.add_argument("--out", default=str(REPO / "runs" / f"sitl-{time.strftime('%Y%m%d-%H%M%S')}"))
     ap.add_argument("--bridge", action="append", default=[], metavar="KEY=VALUE",
                     help="override a bridge: key of the autopilot's config (repeatable; for experiments)")
+    ap.add_argument("--figure", default=None, metavar="PNG",
+                    help="also draw the first crossing draw that flew to the end (else the first draw) into PNG")
     ap.add_argument("--netns", default=None, help="make this loopback-only network namespace and run inside it")
     args = ap.parse_args()
     if not 1 <= args.draws <= 1000 or not args.duration > 0 or not 0 < args.speedup <= 20:
@@ -333,6 +392,14 @@ def main() -> int:
            "speedup": args.speedup, "square_m": SQUARE_M, "min_apart_m": MIN_APART_M, "bridge_overrides": args.bridge}
     for a in args.autopilot:
         out[a] = campaign(a, Path(binaries[a]), args)
+        if args.figure:
+            flown = [r for r in out[a]["rows"] if r.get("run_dir") and r.get("worst_spacing_error_m") is not None]
+            pick = next((r for r in flown if r["joins_cross"]), flown[0] if flown else None)
+            if pick is not None:
+                png = Path(args.figure.replace("{autopilot}", a))
+                figure(Path(pick["run_dir"]) / "ticks.csv", png, f"{a}: {pick['outcome']}, take-off spots "
+                       f"{pick['spots_ne_m']}" + (" (joins cross)" if pick["joins_cross"] else ""))
+                out[a]["figure"] = str(png)
     print(json.dumps(out, indent=2))
     return 0
 

@@ -13,7 +13,11 @@ vehicles:
     - {id: 3, connection: "tcp:127.0.0.1:5780", system_id: 3}
 bridge:
   rate_hz: 20                       # well inside GUID_TIMEOUT (3 s)
-  velocity_time_constant_s: 0.6
+  # identified here (mavswarm identify, ArduCopter SITL 4.7-dev): lag 0.50 s, pure delay 0.29 s,
+  # 2.5 m/s^2. The set-point rule v + T*u wants T = lag + delay: with T = 0.6 the reference simulator
+  # on that response settles in 9.6 s and brings the followers to 0.93 m (a real flight aborted at
+  # 0.99 m); with T = 0.8, 7.8 s and 1.24 m
+  velocity_time_constant_s: 0.8
   accel_max_m_s2: 1.6               # measured: 0 -> 5 m/s reaches 4.9 m/s after ~4 s
   min_separation_m: 1.0
   lost_link_timeout_s: 1.0

@@ -11,7 +11,7 @@ vehicles:
     - {id: 3, connection: "udpin:127.0.0.1:14542", system_id: 3}
 bridge:
   rate_hz: 20                       # OFFBOARD needs > 2 Hz; the bridge streams before the switch
-  velocity_time_constant_s: 0.6
+  velocity_time_constant_s: 0.57
   accel_max_m_s2: 1.6
   min_separation_m: 1.0
   lost_link_timeout_s: 0.5          # PX4's own offboard-loss failsafe fires after COM_OF_LOSS_T = 1 s
@@ -19,10 +19,11 @@ bridge:
   geofence_radius_m: 1000
   runup_s: 25
   # PX4 SIH's velocity loop is a P gain (MPC_XY_VEL_P_ACC 1.8) against the airframe's drag (SIH_KDV 1 N
-  # per m/s on 1 kg) with a slow integrator: a set-point change is 64 % realised at once, the rest over ~7 s
-  # (a (5, 5) m/s set-point held 3 m/s for 3 s on the leader). The bridge divides the change out
-  # (bridge/setpoint.py); the slow shortfall bias stays gentle (it fights the integrator otherwise).
-  velocity_gain: 0.64
-  velocity_gain_tau_s: 7.0
+  # per m/s on 1 kg) with a slow integrator: identified here, 70 % of a set-point change is realised
+  # with a lag of 0.35 s after 0.22 s, the other 30 % over 5.9 s (a (5, 5) m/s set-point held 3 m/s for
+  # 3 s on the leader). The bridge divides the change out (bridge/setpoint.py), T = lag + delay; the
+  # slow shortfall bias stays gentle (it fights the integrator otherwise).
+  velocity_gain: 0.70
+  velocity_gain_tau_s: 5.9
   shortfall_gain_1_s: 0.3
   on_exit: hold                     # AUTO.LOITER

@@ -397,6 +397,9 @@ def simulate_formation(
     neighbours: Sequence[Sequence[int]] | None = None,
     leader_pos0_m: np.ndarray | None = None,
     accel_max_m_s2: float | None = None,
+    vehicle_lag_s: float | None = None,
+    setpoint_time_constant_s: float | None = None,
+    vehicle_delay_s: float = 0.0,
 ) -> FormationTrajectory:
     """Simulate leader and followers at position level with per-link delays.
 
@@ -427,6 +430,14 @@ def simulate_formation(
     accel_max_m_s2 : float, optional
         Horizontal acceleration limit of the followers (the autopilot's); the
         commanded acceleration is scaled down to this norm. ``None``: unlimited.
+    vehicle_lag_s, setpoint_time_constant_s, vehicle_delay_s : float, optional
+        With ``vehicle_lag_s``, each follower is not a double integrator but a
+        velocity loop of that first-order lag that acts on the bridge's
+        set-point ``v + T·u`` ``vehicle_delay_s`` late (telemetry and command
+        latency; T: ``setpoint_time_constant_s``, default the lag): the
+        vehicle's measured response in the loop, as the bridge flies it. With no
+        delay and T equal to the lag it is the double integrator again.
+        ``accel_max_m_s2`` then limits the vehicle's acceleration too.
 
     Returns
     -------
@@ -446,6 +457,9 @@ def simulate_formation(
     vel[0, 0] = vl(0.0)
     pos[0, 1:] = np.asarray(follower_pos0_m, float)
     vel[0, 1:] = np.asarray(follower_vel0_m_s, float)
+    T_sp = vehicle_lag_s if setpoint_time_constant_s is None else setpoint_time_constant_s
+    d_steps = int(round(vehicle_delay_s / dt_s))
+    cmd = np.empty((steps + 1, n, 2)) if vehicle_lag_s is not None else None
     ga = np.array([[g[ax].a for ax in (0, 1)] for g in gains_xy])  # (n, 2)
     gb = np.array([[g[ax].b for ax in (0, 1)] for g in gains_xy])
     gah = np.array([[g[ax].a_hat for ax in (0, 1)] for g in gains_xy])
@@ -480,7 +494,16 @@ def simulate_formation(
                     u = u * (accel_max_m_s2 / norm)
             acc[k, i] = u
         # semi-implicit Euler on followers, exact on the leader
-        vel[k + 1, 1:] = vel[k, 1:] + dt_s * acc[k]
+        if vehicle_lag_s is None:
+            vel[k + 1, 1:] = vel[k, 1:] + dt_s * acc[k]
+        else:  # the autopilot's velocity loop on the set-point v + T·u, vehicle_delay_s late
+            cmd[k] = vel[k, 1:] + T_sp * acc[k]
+            kd = max(k - d_steps, 0)
+            a_veh = (cmd[kd] - vel[k, 1:]) / vehicle_lag_s
+            if accel_max_m_s2 is not None:
+                norm = np.hypot(a_veh[:, 0], a_veh[:, 1])[:, None]
+                a_veh = np.where(norm > accel_max_m_s2, a_veh * (accel_max_m_s2 / np.maximum(norm, 1e-12)), a_veh)
+            vel[k + 1, 1:] = vel[k, 1:] + dt_s * a_veh
         pos[k + 1, 1:] = pos[k, 1:] + dt_s * vel[k + 1, 1:]
         vel[k + 1, 0] = vl(t + dt_s)
         pos[k + 1, 0] = pos[k, 0] + dt_s * 0.5 * (vel[k, 0] + vel[k + 1, 0])
