@@ -176,3 +176,34 @@ def test_vectorised_law_equals_the_scalar_law(rng):
                 dji = [pos[j, ax] - pos[i, ax] - (offs[i, ax] - offs[j, ax]) for j in nb[i]]
                 ref = control_accel(gains[i][ax], d1, dji, v1v[i, ax], [vjv[i, j, ax] for j in nb[i]], vel[i, ax])
                 assert u[i, ax] == pytest.approx(float(ref), abs=1e-12)
+
+
+def test_the_vehicle_response_in_the_reference_simulator():
+    """vehicle_lag_s: a lag equal to the bridge's T with no delay is the double integrator again
+    (the set-point rule's premise); a pure delay makes the same loop ring longer, and a T that
+    covers lag + delay brings it back (what the SITL profiles set)."""
+    from mavswarm.config import load_scenario
+    from pathlib import Path
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "configs" / "paper-triangle.yaml")
+    g = [(f.gains_x, f.gains_y) for f in sc.formation.followers]
+    offs = np.array([f.offset_m for f in sc.formation.followers])
+    ics = {c.follower_id: c for c in sc.simulation.initial_conditions}
+    p0 = np.array([-np.array(f.offset_m) - ics[f.id].spacing_error_m for f in sc.formation.followers])
+    vbar = np.array(sc.formation.leader_velocity_m_s)
+    v0 = np.array([vbar + ics[f.id].velocity_error_m_s for f in sc.formation.followers])
+
+    def run(**kw):
+        return simulate_formation(g, offs, vbar, p0, v0, 20.0, 1e-3, accel_max_m_s2=1.6, **kw)
+
+    def settle(ft):
+        bad = (np.abs(ft.spacing_error_m).max(axis=(1, 2)) >= 0.2) | (np.abs(ft.velocity_error_m_s).max(axis=(1, 2)) >= 0.1)
+        return float(ft.t_s[np.flatnonzero(bad)[-1]])
+
+    ideal = run()
+    same = run(vehicle_lag_s=0.6)
+    assert np.abs(ideal.pos_m - same.pos_m).max() < 1e-9
+    delayed = run(vehicle_lag_s=0.5, vehicle_delay_s=0.29, setpoint_time_constant_s=0.6)
+    matched = run(vehicle_lag_s=0.5, vehicle_delay_s=0.29, setpoint_time_constant_s=0.8)
+    assert settle(delayed) > settle(ideal) + 1.5
+    assert settle(matched) < settle(delayed) - 1.0
