@@ -152,6 +152,7 @@ def instances_free(autopilot: str, count: int = 3) -> str:
                         return f"PX4 instance {i} is already running (lock {path})"
         else:
             with socket.socket() as sk:
+                sk.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a closed run's TIME_WAIT is no user
                 try:
                     sk.bind(("127.0.0.1", 5760 + 10 * i))
                 except OSError:

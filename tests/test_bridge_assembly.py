@@ -126,3 +126,18 @@ def test_a_follower_that_takes_off_at_its_slot_joins_at_once():
     assert plan.stage[1] == "descend" and plan.altitude_for(1) == 10.0
     plan.update([10.0, 10.1], [0.0, 0.5], 1.5)
     assert plan.done
+
+
+def test_formation_layers_stagger_the_followers_in_height_and_the_plan_counts_them(tmp_path):
+    """bridge.formation_layer_m: follower i flies the formation i layers higher; the assembly's layers
+    sit above the highest, and the planned separation of the descent counts the height."""
+    summary, bridge, true_min = fly("ardupilot", CROSSING_SPOTS_NE_M, tmp_path, duration_s=20.0,
+                                    formation_layer_m=1.5)
+    assert summary.outcome == "converged", summary.outcome
+    assert bridge.assembly.layers_m == [14.5, 17.5]
+    alts = [v.state.relative_alt_m for v in bridge.vehicles]
+    assert alts[0] == pytest.approx(10.0, abs=0.3) and alts[1] == pytest.approx(10.0, abs=0.3)
+    assert alts[2] == pytest.approx(11.5, abs=0.3)
+    plan = next(e for _, e in summary.events if e.startswith("assembly: followers climb"))
+    assert "descend 2.06 m" in plan  # hypot(1.41, 1.5): the slots are 1.41 m apart and 1.5 m in height
+    assert true_min["all"] >= 1.5  # never less than the layer: the height difference holds throughout

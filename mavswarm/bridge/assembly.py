@@ -67,12 +67,17 @@ class AssemblyPlan:
 
     STAGES = ("climb", "transit", "descend", "joined")
 
-    def __init__(self, n: int, altitude_m: float, min_separation_m: float):
+    def __init__(self, n: int, altitude_m: float, min_separation_m: float,
+                 formation_altitudes_m: Sequence[float] | None = None):
         self.n = n
-        self.altitude_m = float(altitude_m)
+        self.altitude_m = float(altitude_m)  # the leader's
+        #: where each follower flies in the formation (``bridge.formation_layer_m`` staggers them)
+        self.formation_altitudes_m = ([self.altitude_m] * n if formation_altitudes_m is None
+                                      else [float(a) for a in formation_altitudes_m])
         self.min_separation_m = float(min_separation_m)
         self.layer_step_m = max(STAGGER_M, self.min_separation_m + 2.0 * LAYER_TOL_M + 0.5)
-        self.layers_m = [self.altitude_m + self.layer_step_m * (i + 1) for i in range(n)]
+        top = max([self.altitude_m, *self.formation_altitudes_m])
+        self.layers_m = [top + self.layer_step_m * (i + 1) for i in range(n)]
         self.stage = ["climb"] * n
         self.spots_m: list[tuple[float, float]] = []  # where each follower took off (NE)
         self.planned_m: dict[str, float] = {}
@@ -96,9 +101,10 @@ class AssemblyPlan:
         climb = _min_pairwise(pos) if movers else math.inf
         # in transit: one follower per layer, the leader and joined followers at the formation altitude
         transit = (self.layer_step_m - 2.0 * LAYER_TOL_M) if movers else math.inf
-        # descending and joined: over the slots (converging on them), the leader at its place: what the
-        # formation itself keeps
-        at_slots = _min_pairwise([pos[0]] + slots)
+        # descending and joined: over the slots (converging on them), each at its formation altitude, the
+        # leader at its place: what the formation itself keeps
+        at_slots = _min_pairwise([(*pos[0], self.altitude_m)]
+                                 + [(*sl, a) for sl, a in zip(slots, self.formation_altitudes_m)])
         self.planned_m = {"climb": climb, "transit": transit, "descend": at_slots}
         worst = min(self.planned_m, key=self.planned_m.get)
         if self.planned_m[worst] < self.min_separation_m:
@@ -131,7 +137,7 @@ class AssemblyPlan:
                     and all(self.stage[j] == "joined" for j in range(i))):
                 self.stage[i] = "descend"
             elif (self.stage[i] == "descend" and slot_errors_m[i] < JOIN_RADIUS_M
-                  and abs(altitudes_m[i] - self.altitude_m) < JOIN_ALT_TOL_M):
+                  and abs(altitudes_m[i] - self.formation_altitudes_m[i]) < JOIN_ALT_TOL_M):
                 self.stage[i] = "joined"
         return out
 
@@ -141,7 +147,7 @@ class AssemblyPlan:
 
     def altitude_for(self, i: int) -> float:
         """The altitude follower ``i`` flies at in its stage."""
-        return self.layers_m[i] if self.stage[i] in ("climb", "transit") else self.altitude_m
+        return self.layers_m[i] if self.stage[i] in ("climb", "transit") else self.formation_altitudes_m[i]
 
     @property
     def done(self) -> bool:
@@ -152,7 +158,7 @@ class AssemblyPlan:
         return ", ".join(f"{s} {d:.2f} m" for s, d in self.kept_m.items() if math.isfinite(d))
 
 
-def _min_pairwise(points: Sequence[tuple[float, float]]) -> float:
+def _min_pairwise(points: Sequence[tuple[float, ...]]) -> float:
     return min((math.dist(a, b) for k, a in enumerate(points) for b in points[k + 1:]), default=math.inf)
 
 

@@ -114,7 +114,10 @@ class Bridge:
         self.records = TickRecorder(self.log_dir)
         self.t_engage_s = math.nan
         self.tick_latency_s = array.array("d")  # per tick, wall seconds (a compact array: copied whole)
-        self.assembly = AssemblyPlan(n, scenario.formation.altitude_m, self.cfg.min_separation_m)
+        alt = scenario.formation.altitude_m
+        #: where each vehicle flies the run-up and the formation (leader first; bridge.formation_layer_m)
+        self.altitudes_m = [alt] + [alt + self.cfg.formation_layer_m * i for i in range(n)]
+        self.assembly = AssemblyPlan(n, alt, self.cfg.min_separation_m, self.altitudes_m[1:])
         # one set-point compensator per vehicle (leader first): see setpoint.py
         self.compensators = [ShortfallCompensator(self.cfg.velocity_time_constant_s, self.cfg.accel_max_m_s2,
                                                   self.cfg.shortfall_gain_1_s, self.cfg.shortfall_max_m_s)
@@ -206,7 +209,7 @@ class Bridge:
                 raise NotReady(f"takeoff to {alt:g} m did not complete: {', '.join(low)}")
             for v in self.vehicles:
                 if v.dialect == "px4" or v.state.relative_alt_m > alt - 0.5:
-                    v.send_velocity_ned(0.0, 0.0, self._vd(v))
+                    v.send_velocity_ned(0.0, 0.0, self._vd(v, alt))
             if self.stop_requested():
                 raise FormationAborted("interrupted during takeoff")
             self.clock.sleep(period)
@@ -265,8 +268,8 @@ class Bridge:
             v.poll()
 
     def _vd(self, v: Vehicle, altitude_m: float | None = None) -> float:
-        """Down velocity that holds ``altitude_m`` (default: the formation altitude)."""
-        target = self.sc.formation.altitude_m if altitude_m is None else altitude_m
+        """Down velocity that holds ``altitude_m`` (default: the vehicle's formation altitude)."""
+        target = self.altitudes_m[self._k(v)] if altitude_m is None else altitude_m
         err = v.state.relative_alt_m - target
         if math.isnan(err):
             return 0.0
@@ -344,7 +347,7 @@ class Bridge:
         cfg = self.cfg
         v = self.vehicles[k]
         i = k - 1
-        alt = self.sc.formation.altitude_m
+        alt = self.altitudes_m[k]  # its formation altitude
         join_alt = self.assembly.layers_m[i]
         period = 1.0 / cfg.rate_hz
         stage = ["waiting for its heartbeat"]
