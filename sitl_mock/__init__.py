@@ -17,7 +17,9 @@ from .clock import VirtualClock, WallClock
 from .config import ConfigError, MockConfig, load_config
 from .fleet import DEFAULT_HOME, Fleet, MemoryLink, signing_key_from_text
 from .server import UdpFleetServer
-from .vehicle import ArduPilotVehicle, MockVehicle, PX4Vehicle, px4_custom_mode, px4_mode_name
+from .ardupilot import ArduPilotVehicle
+from .px4 import PX4Vehicle, px4_custom_mode, px4_mode_name
+from .vehicle import MockVehicle
 
 __version__ = "0.1.0"
 

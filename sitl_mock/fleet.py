@@ -10,7 +10,8 @@ from .clock import VirtualClock
 from .config import MockConfig
 from .faults import BurstLoss, LossModel, Outages
 from .geo import LocalFrame
-from .vehicle import MockVehicle, make_vehicle
+from .personalities import make_vehicle
+from .vehicle import MockVehicle
 
 __all__ = ["Fleet", "MemoryLink", "DEFAULT_HOME", "signing_key_from_text"]
 
