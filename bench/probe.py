@@ -64,7 +64,7 @@ TABLE = {
     "ardupilot": {"source": "issue 13 table (ArduCopter SITL 4.7-dev)", "climb_1_9_s": 4.23, "t50_s": 1.35,
                   "t90_s": 2.35, "held_mean_m_s": 5.02, "held_sd_m_s": 0.016, "stop_s": 2.5},
     "px4": {"source": "issue 13 table (PX4 SITL, SIH)", "climb_1_9_s": None, "t50_s": 0.80, "t90_s": 9.05,
-            "held_mean_m_s": 4.36, "held_sd_m_s": 0.115, "stop_s": None},
+            "held_mean_m_s": 4.36, "held_sd_m_s": 0.115, "stop_s": None, "stop_window_s": 8.0},
 }
 TOLERANCE = {"ardupilot": 0.15, "px4": 0.20}
 NOISE_FACTOR = 1.5
@@ -439,8 +439,11 @@ def compare(measured: dict, ref: dict, personality: str) -> dict:
     for k in ("climb_1_9_s", "t50_s", "t90_s", "held_mean_m_s", "stop_s"):
         a, b = measured.get(k), ref.get(k)
         if b is None:
-            # the reference did not reach it in its window: the mock must not either
-            res[k] = a is None if k in ("stop_s", "t90_s") else None
+            if k == "stop_s":
+                # the reference did not stop within its window: the mock must not either
+                res[k] = a is None or a > ref.get("stop_window_s", 0.0)
+            else:
+                res[k] = None if k == "climb_1_9_s" else a is None
             continue
         res[k] = a is not None and abs(a - b) <= tol * abs(b)
     a, b = measured.get("held_sd_m_s"), ref.get("held_sd_m_s")

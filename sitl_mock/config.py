@@ -12,6 +12,12 @@ from typing import Any
 __all__ = ["MockConfig", "ConfigError", "load_config"]
 
 
+#: fields whose default (None) is the personality's calibrated value (or, with ``ideal``, the ideal one)
+RESPONSE_FIELDS = ("velocity_tau_s", "velocity_tau_z_s", "accel_max_m_s2", "accel_max_z_m_s2", "climb_speed_m_s",
+                   "xy_fast_gain", "xy_creep_tau_s", "gps_noise_m", "gps_noise_tau_s", "velocity_noise_m_s",
+                   "velocity_noise_tau_s")
+
+
 class ConfigError(ValueError):
     """A configuration value or file is invalid (message is one clear line)."""
 
@@ -21,23 +27,50 @@ class MockConfig:
     """Behaviour of every mock vehicle in a fleet.
 
     All quantities are SI; names carry units.  Defaults reproduce what was
-    measured on ArduCopter SITL / PX4 SIH on this project's machine, except
+    measured on ArduCopter SITL / PX4 SIH on this project's machine (the
+    response and noise fields per personality, fitted to the step responses
+    of ``tests/data``), except
     ``ekf_ready_delay_s`` which defaults small for tests (real ArduCopter
     SITL: about 43 s).
 
     Parameters
     ----------
-    velocity_tau_s : float
-        Time constant of the first-order lag from commanded to actual velocity.
-    accel_max_m_s2 : float
-        Horizontal acceleration limit.  With ``velocity_tau_s = 0.6`` a
-        0 -> 5 m/s step reaches 4.9 m/s after 3.9 s (ArduCopter: ~4 s).
-    accel_max_z_m_s2 : float
+    velocity_tau_s : float or None
+        Time constant of the first-order lag from commanded to actual
+        horizontal velocity.  ``None`` (the default, like every response and
+        noise field below): the personality's calibrated value
+        (:data:`sitl_mock.ardupilot.CALIBRATED`, :data:`sitl_mock.px4.CALIBRATED`),
+        or with ``ideal`` the ideal vehicle's (:data:`sitl_mock.dynamics.IDEAL`).
+    velocity_tau_z_s : float or None
+        The same for vertical velocity.
+    accel_max_m_s2 : float or None
+        Horizontal acceleration limit.
+    accel_max_z_m_s2 : float or None
         Vertical acceleration limit.
+    climb_speed_m_s : float or None
+        Vertical speed limit up (WPNAV_SPEED_UP / MPC_Z_VEL_MAX_UP).
+    xy_fast_gain : float or None
+        Fraction of a horizontal velocity set-point the fast loop delivers
+        (1: all of it).  Below 1 the rest comes from a slow integrator with
+        time constant ``xy_creep_tau_s``: PX4 SIH's steady-state shortfall and
+        slow stop (it holds 4.36 of 5 m/s after 10 s and takes > 8 s to stop).
+    xy_creep_tau_s : float or None
+        Time constant of that integrator.
+    gps_noise_m, gps_noise_tau_s : float or None
+        Standard deviation and correlation time of the noise on the reported
+        position (first-order Gauss-Markov, seeded; vertical sd 1.5 times the
+        horizontal; tau 0: white).
+    velocity_noise_m_s, velocity_noise_tau_s : float or None
+        The same for the reported velocity.
+    ideal : bool
+        The ideal vehicle: every response and noise field left at ``None``
+        takes the ideal value (a first-order lag of 0.6 s with a 1.6 m/s²
+        limit, no shortfall, no noise).  For tests that need a vehicle kinder
+        than the real ones, each saying why.
     speed_max_m_s : float
         Horizontal speed limit (WPNAV_SPEED / MPC_XY_VEL_MAX).
-    climb_speed_m_s, descent_speed_m_s : float
-        Vertical speed limits up and down (WPNAV_SPEED_UP/DN, MPC_Z_VEL_MAX_UP/DN).
+    descent_speed_m_s : float
+        Vertical speed limit down (WPNAV_SPEED_DN, MPC_Z_VEL_MAX_DN).
     land_speed_m_s : float
         Final descent speed when landing (LAND_SPEED / MPC_LAND_SPEED).
     land_slow_alt_m : float
@@ -76,10 +109,6 @@ class MockConfig:
         After a GPS jump (:meth:`MockVehicle.gps_jump`), how long the
         estimator rejects the fix before it resets its position to it
         (ArduPilot EKF3: about 10 s).
-    gps_noise_m : float
-        Standard deviation of white noise on reported horizontal position.
-    velocity_noise_m_s : float
-        Standard deviation of white noise on reported velocity.
     wind_ned_m_s : tuple of float
         Constant wind.
     wind_tracking_error : float
@@ -105,11 +134,19 @@ class MockConfig:
         duration_s: 1.5, period_s: 20, count: 3}``. See :mod:`sitl_mock.faults`.
     """
 
-    velocity_tau_s: float = 0.6
-    accel_max_m_s2: float = 1.6
-    accel_max_z_m_s2: float = 2.5
+    velocity_tau_s: float | None = None
+    velocity_tau_z_s: float | None = None
+    accel_max_m_s2: float | None = None
+    accel_max_z_m_s2: float | None = None
+    climb_speed_m_s: float | None = None
+    xy_fast_gain: float | None = None
+    xy_creep_tau_s: float | None = None
+    gps_noise_m: float | None = None
+    gps_noise_tau_s: float | None = None
+    velocity_noise_m_s: float | None = None
+    velocity_noise_tau_s: float | None = None
+    ideal: bool = False
     speed_max_m_s: float = 10.0
-    climb_speed_m_s: float = 2.5
     descent_speed_m_s: float = 1.5
     land_speed_m_s: float = 0.5
     land_slow_alt_m: float = 10.0
@@ -126,8 +163,6 @@ class MockConfig:
     land_disarm_delay_s: float = 2.0
     instance_offset_ned_m: tuple = (0.0, 5.0, 0.0)
     gps_glitch_reset_s: float = 10.0
-    gps_noise_m: float = 0.0
-    velocity_noise_m_s: float = 0.0
     wind_ned_m_s: tuple = (0.0, 0.0, 0.0)
     wind_tracking_error: float = 0.1
     battery_capacity_mah: float = 5000.0
@@ -143,15 +178,20 @@ class MockConfig:
 
     def validate(self) -> None:
         """Check every field; raise :class:`ConfigError` naming the first bad one."""
-        positive = ("velocity_tau_s", "accel_max_m_s2", "accel_max_z_m_s2", "speed_max_m_s",
-                    "climb_speed_m_s", "descent_speed_m_s", "land_speed_m_s", "position_gain_1_s",
+        positive = ("velocity_tau_s", "velocity_tau_z_s", "accel_max_m_s2", "accel_max_z_m_s2", "speed_max_m_s",
+                    "climb_speed_m_s", "xy_fast_gain", "xy_creep_tau_s", "descent_speed_m_s", "land_speed_m_s", "position_gain_1_s",
                     "takeoff_alt_m", "guided_timeout_s", "offboard_loss_timeout_s",
                     "offboard_min_rate_hz", "battery_capacity_mah", "physics_dt_s", "peer_timeout_s")
         non_negative = ("land_slow_alt_m", "rtl_alt_m", "boot_delay_s", "ekf_ready_delay_s", "disarm_delay_s",
-                        "land_disarm_delay_s", "gps_noise_m", "gps_glitch_reset_s", "velocity_noise_m_s",
+                        "land_disarm_delay_s", "gps_noise_m", "gps_noise_tau_s", "gps_glitch_reset_s",
+                        "velocity_noise_m_s", "velocity_noise_tau_s",
                         "wind_tracking_error", "hover_current_a")
+        if not isinstance(self.ideal, bool):
+            raise ConfigError(f"ideal: expected true or false, got {self.ideal!r}")
         for name in positive + non_negative:
             v = getattr(self, name)
+            if v is None and name in RESPONSE_FIELDS:
+                continue  # the personality's calibrated value (or the ideal one)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"{name}: expected a finite number, got {v!r}")
             if name in positive and v <= 0:
@@ -159,6 +199,8 @@ class MockConfig:
             if v < 0:
                 raise ConfigError(f"{name}: expected >= 0, got {v!r}")
             setattr(self, name, float(v))
+        if self.xy_fast_gain is not None and self.xy_fast_gain > 1.0:
+            raise ConfigError(f"xy_fast_gain: expected a fraction in (0, 1], got {self.xy_fast_gain!r}")
         if self.physics_dt_s > 0.1:
             raise ConfigError(f"physics_dt_s: expected <= 0.1, got {self.physics_dt_s!r}")
         if isinstance(self.offboard_loss_action, bool) or self.offboard_loss_action not in range(8):
@@ -188,6 +230,23 @@ class MockConfig:
             self.faults = [check_fault(k, f) for k, f in enumerate(self.faults)]
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
+
+    def resolved(self, calibrated: dict) -> "MockConfig":
+        """A copy with every response/noise field left at ``None`` filled in.
+
+        Parameters
+        ----------
+        calibrated : dict
+            The personality's calibrated values (used unless ``ideal``).
+
+        Returns
+        -------
+        MockConfig
+            ``ideal``: the :data:`sitl_mock.dynamics.IDEAL` values, else ``calibrated``.
+        """
+        from .dynamics import IDEAL
+        base = IDEAL if self.ideal else calibrated
+        return dataclasses.replace(self, **{k: base[k] for k in RESPONSE_FIELDS if getattr(self, k) is None})
 
     def replace(self, **changes: Any) -> "MockConfig":
         """Return a copy with some fields changed (validated)."""

@@ -8,7 +8,7 @@ from typing import Any
 from .vehicle import (M, MockVehicle, _EPS_S, _FORCE_MAGIC, _Param, _f32_from_i32, _i32_from_f32, _ival,
                       _latlon_from_params)
 
-__all__ = ["PX4Vehicle", "px4_custom_mode", "px4_mode_name"]
+__all__ = ["PX4Vehicle", "CALIBRATED", "px4_custom_mode", "px4_mode_name"]
 
 
 PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
@@ -37,6 +37,15 @@ def px4_mode_name(main: int, sub: int) -> str | None:
     return m
 
 
+#: The response and noise this personality reproduces (PX4 SITL (SIH), fitted with bench/probe.py to the
+#: step response in tests/data; see tests/data/README.md).  MockConfig fields left at None take these.
+CALIBRATED = {
+    "velocity_tau_s": 0.1, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 4.0, "accel_max_z_m_s2": 2.5,
+    "climb_speed_m_s": 2.5, "xy_fast_gain": 0.40, "xy_creep_tau_s": 5.0,
+    "gps_noise_m": 0.0, "gps_noise_tau_s": 0.0, "velocity_noise_m_s": 0.02, "velocity_noise_tau_s": 0.2,
+}
+
+
 class PX4Vehicle(MockVehicle):
     """PX4 multicopter personality.
 
@@ -48,6 +57,7 @@ class PX4Vehicle(MockVehicle):
     """
 
     personality = "px4"
+    calibrated = CALIBRATED
     autopilot_type = M.MAV_AUTOPILOT_PX4
     MODES = ("MANUAL", "ALTCTL", "POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "AUTO.RTL", "AUTO.LAND",
              "OFFBOARD", "STABILIZED", "ACRO", "AUTO.READY")

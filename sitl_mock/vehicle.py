@@ -28,7 +28,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 import mavwire
 
+from .dynamics import IDEAL, VelocityResponse
 from .geo import LocalFrame
+from .noise import GaussMarkov3
 
 __all__ = ["MockVehicle", "TELEMETRY_MESSAGES"]
 
@@ -162,6 +164,8 @@ class MockVehicle:
 
     personality = "base"
     autopilot_type = M.MAV_AUTOPILOT_GENERIC
+    #: response and noise values this personality reproduces (see :mod:`sitl_mock.dynamics`)
+    calibrated: dict = IDEAL
 
     def __init__(self, index: int, sysid: int, home: LocalFrame, config: Any, clock: Any,
                  seed: int = 0, signing_key: bytes | None = None, t_s: float = 0.0) -> None:
@@ -169,7 +173,7 @@ class MockVehicle:
         self.sysid = int(sysid)
         self.compid = 1
         self.home = home
-        self.cfg = dataclasses.replace(config)
+        self.cfg = config.resolved(self.calibrated)
         self.clock = clock
         self.seed = int(seed)
         self.signing_key = signing_key
@@ -198,6 +202,7 @@ class MockVehicle:
             self.mav.signing.link_id = 0
             self.mav.signing.timestamp = self._signing_timestamp()
         self._parsers.clear()
+        self.response = VelocityResponse(self.cfg)
         self.reseed(self.seed)
         self.pn = self.pe = self.pd = 0.0
         self.vn = self.ve = self.vd = 0.0
@@ -517,18 +522,7 @@ class MockVehicle:
                 cn += w[0] * k
                 ce += w[1] * k
                 cd += w[2] * k
-            alpha = 1.0 - math.exp(-dt / cfg.velocity_tau_s)
-            dvn = (cn - self.vn) * alpha
-            dve = (ce - self.ve) * alpha
-            dvd = (cd - self.vd) * alpha
-            lim = cfg.accel_max_m_s2 * dt
-            h = math.hypot(dvn, dve)
-            if h > lim:
-                k = lim / h
-                dvn *= k
-                dve *= k
-            limz = cfg.accel_max_z_m_s2 * dt
-            dvd = _clamp(dvd, -limz, limz)
+            dvn, dve, dvd = self.response.step(cn, ce, cd, self.vn, self.ve, self.vd, dt)
             self.an, self.ae, self.ad = dvn / dt, dve / dt, dvd / dt
             self.vn += dvn
             self.ve += dve
@@ -536,6 +530,7 @@ class MockVehicle:
             if self.landed and cd >= -0.1:
                 self.vn = self.ve = self.vd = 0.0
                 self.an = self.ae = self.ad = 0.0
+                self.response.reset()
         self.pn += self.vn * dt
         self.pe += self.ve * dt
         self.pd += self.vd * dt
@@ -665,15 +660,17 @@ class MockVehicle:
         """Restart the noise generator (GPS and velocity noise) from ``seed``."""
         self.seed = int(seed)
         self.rng = random.Random(self.seed * 1000003 + self.index)
+        cfg = self.cfg
+        self.position_noise = GaussMarkov3(self.rng, cfg.gps_noise_m, cfg.gps_noise_tau_s, sd_d_factor=1.5)
+        self.velocity_noise = GaussMarkov3(self.rng, cfg.velocity_noise_m_s, cfg.velocity_noise_tau_s)
 
     # ------------------------------------------------------------ messages
     def _noisy_position(self, offset: tuple[float, float, float] | None = None) -> tuple[float, float, float]:
         """Reported position: the truth plus the EKF's offset (default) or another one, plus noise."""
         on, oe, od = self.ekf_offset_ned_m if offset is None else offset
-        s = self.cfg.gps_noise_m
-        if s > 0.0:
-            g = self.rng.gauss
-            return (self.pn + on + g(0.0, s), self.pe + oe + g(0.0, s), self.pd + od + g(0.0, s * 1.5))
+        if self.position_noise.sd > 0.0:
+            xn, xe, xd = self.position_noise.sample(self.t_s)
+            return (self.pn + on + xn, self.pe + oe + xe, self.pd + od + xd)
         return (self.pn + on, self.pe + oe, self.pd + od)
 
     # ------------------------------------------------------------ GPS jumps
@@ -726,10 +723,9 @@ class MockVehicle:
             self.statustext(M.MAV_SEVERITY_CRITICAL, "Glitch cleared")
 
     def _noisy_velocity(self) -> tuple[float, float, float]:
-        s = self.cfg.velocity_noise_m_s
-        if s > 0.0:
-            g = self.rng.gauss
-            return (self.vn + g(0.0, s), self.ve + g(0.0, s), self.vd + g(0.0, s))
+        if self.velocity_noise.sd > 0.0:
+            xn, xe, xd = self.velocity_noise.sample(self.t_s)
+            return (self.vn + xn, self.ve + xe, self.vd + xd)
         return (self.vn, self.ve, self.vd)
 
     def system_status(self) -> int:
