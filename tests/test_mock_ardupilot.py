@@ -139,16 +139,17 @@ def test_guided_velocity_step_response_and_guid_timeout():
         c.step(0.05, 2)  # set-points at 10 Hz
         if reach is None and v.vn >= 4.9:
             reach = fleet.clock.now() - t0
-    # measured on ArduCopter SITL: 0 -> 5 m/s reaches 4.9 m/s after about 4 s
-    assert reach is not None and 3.5 <= reach <= 4.5, reach
+    # calibrated to ArduCopter SITL (bench/probe.py): an acceleration-limited ramp, 90 % after 2.35 s,
+    # so 98 % after about 2.6 s
+    assert reach is not None and 2.2 <= reach <= 3.0, reach
     assert 4.95 <= v.vn <= 5.0 + 1e-9
     # set-points stop: velocity held for GUID_TIMEOUT (3 s), then brake
     t_stop = fleet.clock.now()
     c.run_until(lambda: fleet.clock.now() - t_stop >= 2.9, 5.0, 0.05)
     assert v.vn > 4.9  # still flying the last target
     t_slow = c.run_until(lambda: v.vn < 0.3, 10.0, 0.05) + 2.9
-    # measured: below 0.3 m/s about 6 s after the last set-point
-    assert 5.5 <= t_slow <= 7.0, t_slow
+    # GUID_TIMEOUT (3 s) then the calibrated brake (below 0.3 m/s 2.5 s after a zero set-point)
+    assert 5.0 <= t_slow <= 6.2, t_slow
     assert v.counters["guided_timeouts"] == 1
     c.step(0.1, 50)
     assert math.hypot(v.vn, v.ve) < 0.05 and v.mode == "GUIDED" and v.armed

@@ -100,7 +100,8 @@ def test_offboard_requires_setpoint_stream():
     for _ in range(80):
         c.velocity(1.0, 0.0, 0.0)
         c.step(0.05)
-    assert v.vn == pytest.approx(1.0, abs=0.02)
+    # flown, with PX4's calibrated shortfall: ~0.4 at once, then a slow creep (74 % after 4 s)
+    assert 0.65 <= v.vn <= 0.85, v.vn
     # a stale stream (last set-point older than 0.5 s = 2 Hz) no longer allows entering OFFBOARD
     assert px4_set_mode(c, "AUTO.LOITER") == M.MAV_RESULT_ACCEPTED
     c.step(0.05, 12)

@@ -1,0 +1,153 @@
+"""The mock's calibrated response against the recorded real autopilots (bench/probe.py's manoeuvre).
+
+The reference of each personality is its recorded SITL trace in tests/data
+(re-analysed by the probe's own analysis), or issue 13's table until one is
+recorded.  Every figure within 15 % (ArduPilot) / 20 % (PX4), noise within a
+factor of 1.5.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import random
+import statistics
+import sys
+from pathlib import Path
+
+import pytest
+
+from sitl_mock import ConfigError, Fleet, MockConfig, VirtualClock
+from sitl_mock.dynamics import IDEAL
+from sitl_mock.noise import GaussMarkov3
+
+_spec = importlib.util.spec_from_file_location("probe", Path(__file__).resolve().parents[1] / "bench" / "probe.py")
+probe = importlib.util.module_from_spec(_spec)
+sys.modules.setdefault("probe", probe)
+_spec.loader.exec_module(probe)
+
+
+@pytest.fixture(scope="module", params=["ardupilot", "px4"])
+def flown(request):
+    personality = request.param
+    got, rows = probe.probe(f"mock:{personality}", seed=1)
+    assert got == personality
+    return personality, probe.analyse(rows), probe.reference(personality)
+
+
+def test_step_response_within_tolerance_of_the_recorded_autopilot(flown):
+    personality, measured, ref = flown
+    verdict = probe.compare(measured, ref, personality)
+    failed = {k: (measured.get(k), ref.get(k)) for k, ok in verdict.items() if ok is False}
+    assert not failed, f"{personality} outside tolerance of {ref['source']}: {failed}"
+    # every figure the reference has was compared (none silently skipped)
+    assert {"t50_s", "t90_s", "held_mean_m_s", "held_sd_m_s", "stop_s"} <= set(verdict)
+    assert all(verdict[k] is True for k in ("t50_s", "t90_s", "held_mean_m_s", "stop_s"))
+
+
+def test_the_personalities_move_differently(flown):
+    """PX4 falls short and creeps (90 % only after seconds, slow stop); ArduPilot ramps and holds."""
+    personality, m, _ = flown
+    if personality == "px4":
+        assert m["t50_s"] < 1.0 and m["t90_s"] > 6.0 and m["held_mean_m_s"] < 4.6
+        assert m["stop_s"] is None or m["stop_s"] > 8.0
+    else:
+        assert 1.1 < m["t50_s"] < 1.6 and m["t90_s"] < 2.8 and abs(m["held_mean_m_s"] - 5.0) < 0.05
+        assert m["stop_s"] < 3.0
+
+
+def test_ideal_vehicle_is_the_old_kind_response():
+    """MockConfig(ideal=True): first-order lag 0.6 s, 1.6 m/s², no shortfall, no noise, on both personalities."""
+    for personality in ("ardupilot", "px4"):
+        _, rows = probe.probe(f"mock:{personality}", ideal=True)
+        m = probe.analyse(rows)
+        assert m["t50_s"] == pytest.approx(1.55, abs=0.1) and m["t90_s"] == pytest.approx(2.9, abs=0.1)
+        assert m["held_mean_m_s"] == pytest.approx(5.0, abs=1e-3) and m["held_sd_m_s"] < 1e-3
+        assert m["stop_s"] == pytest.approx(3.2, abs=0.15)
+
+
+def test_each_effect_switches_off_alone():
+    """PX4 with the full fast loop holds 5 m/s; without noise the held speed has no spread."""
+    clock = VirtualClock()
+    f = Fleet(1, "px4", clock=clock, config=MockConfig(xy_fast_gain=1.0, velocity_noise_m_s=0.0))
+    v = f.vehicles[0]
+    assert v.cfg.xy_fast_gain == 1.0 and v.cfg.velocity_tau_s == probe_calibrated("px4")["velocity_tau_s"]
+    assert v.response.cfg is v.cfg
+    # the response step alone: 5 m/s held after 5 s with the integrator off
+    vn = 0.0
+    for _ in range(250):
+        dvn, _, _ = v.response.step(5.0, 0.0, 0.0, vn, 0.0, 0.0, 0.02)
+        vn += dvn
+    assert vn == pytest.approx(5.0, abs=1e-6)
+    # with the calibrated integrator: short of it
+    g = Fleet(1, "px4", clock=VirtualClock()).vehicles[0]
+    vn = 0.0
+    for _ in range(250):
+        dvn, _, _ = g.response.step(5.0, 0.0, 0.0, vn, 0.0, 0.0, 0.02)
+        vn += dvn
+    assert 3.5 < vn < 4.7
+
+
+def probe_calibrated(personality):
+    from sitl_mock import ardupilot, px4
+    return (px4 if personality == "px4" else ardupilot).CALIBRATED
+
+
+def test_explicit_fields_win_over_the_calibration_and_ideal():
+    cfg = MockConfig(ideal=True, velocity_tau_s=0.3)
+    v = Fleet(1, "ardupilot", clock=VirtualClock(), config=cfg).vehicles[0]
+    assert v.cfg.velocity_tau_s == 0.3 and v.cfg.accel_max_m_s2 == IDEAL["accel_max_m_s2"]
+    assert cfg.velocity_tau_s == 0.3 and cfg.accel_max_m_s2 is None  # the given config is not changed
+    w = Fleet(1, "ardupilot", clock=VirtualClock()).vehicles[0]
+    assert w.cfg.velocity_tau_s == probe_calibrated("ardupilot")["velocity_tau_s"]
+    assert w.get_param("MOCK_VEL_TAU") == pytest.approx(w.cfg.velocity_tau_s)
+
+
+@pytest.mark.parametrize("bad", [{"xy_fast_gain": 1.5}, {"xy_fast_gain": 0}, {"xy_creep_tau_s": -1},
+                                 {"velocity_noise_tau_s": -0.1}, {"ideal": "yes"}, {"velocity_tau_z_s": math.nan}])
+def test_bad_response_settings_are_refused(bad):
+    with pytest.raises(ConfigError, match=next(iter(bad))):
+        MockConfig(**bad)
+
+
+def test_gauss_markov_noise_has_its_sd_and_correlation_time():
+    gm = GaussMarkov3(random.Random(3), sd=0.2, tau_s=0.5, sd_d_factor=1.5)
+    dt = 0.05
+    xs = [gm.sample(k * dt) for k in range(40000)]
+    n = [x[0] for x in xs]
+    d = [x[2] for x in xs]
+    assert statistics.pstdev(n) == pytest.approx(0.2, rel=0.08)
+    assert statistics.pstdev(d) == pytest.approx(0.3, rel=0.08)
+    # lag-one autocorrelation = exp(-dt / tau)
+    mu = statistics.fmean(n)
+    num = sum((a - mu) * (b - mu) for a, b in zip(n, n[1:]))
+    den = sum((a - mu) ** 2 for a in n)
+    assert num / den == pytest.approx(math.exp(-dt / 0.5), abs=0.01)
+    # two messages at the same instant report the same estimate
+    assert gm.sample(40000 * dt) == gm.sample(40000 * dt)
+    assert GaussMarkov3(random.Random(1), 0.0, 1.0).sample(1.0) == (0.0, 0.0, 0.0)
+
+
+def test_noise_is_seeded_and_only_in_the_telemetry():
+    def run(seed):
+        _, rows = probe.probe("mock:ardupilot", seed=seed)
+        return [r[2] for r in rows[-200:]]
+    a, b, c = run(5), run(5), run(6)
+    assert a == b and a != c
+    # the vehicle itself flies the truth: with noise off its telemetry is smooth
+    _, rows = probe.probe("mock:ardupilot", ideal=True)
+    held = [r[2] for r in rows if 6.0 <= r[0] <= 10.0]
+    assert max(held) - min(held) < 5e-3  # the lag's tail only (the noise alone spans ~0.08)
+
+
+def test_probe_reads_back_what_it_writes(tmp_path):
+    _, rows = probe.probe("mock:px4", seed=2)
+    p = tmp_path / "t.csv"
+    with open(p, "w", newline="") as fh:
+        probe.write_csv(rows, fh, "recorded by a test\nsecond line")
+    back = probe.read_csv(p)
+    assert len(back) == len(rows)
+    m1, m2 = probe.analyse(rows), probe.analyse(back)
+    for k in ("t50_s", "t90_s", "held_mean_m_s"):
+        assert m1[k] == pytest.approx(m2[k], abs=0.01)  # t is rounded to 1 ms in the file
+    assert p.read_text().startswith("# recorded by a test\n# second line\nt_s,")
