@@ -38,9 +38,9 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 class MockProcess:
     """A ``sitl-mock`` subprocess and the connection strings its ready lines announced."""
 
-    def __init__(self, count: int, personality: str, speedup: float, timeout_s: float = 20.0):
+    def __init__(self, count: int, personality: str, speedup: float, timeout_s: float = 20.0, ideal: bool = False):
         cmd = [sys.executable, "-m", "sitl_mock.cli", "--count", str(count), "--personality", personality,
-               "--base-port", "0", "--speedup", f"{speedup:g}", "--quiet"]
+               "--base-port", "0", "--speedup", f"{speedup:g}", "--quiet"] + (["--ideal"] if ideal else [])
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      start_new_session=True)
         self.connections: list[str] = []
@@ -90,9 +90,10 @@ class MockProcess:
                 f.close()
 
 
-def start_mock(count: int = 3, personality: str = "ardupilot", speedup: float = 1.0) -> MockProcess:
-    """Start sitl-mock and wait for its ready lines."""
-    return MockProcess(count, personality, speedup)
+def start_mock(count: int = 3, personality: str = "ardupilot", speedup: float = 1.0,
+               ideal: bool = False) -> MockProcess:
+    """Start sitl-mock and wait for its ready lines (``ideal``: its ideal vehicle, ``--ideal``)."""
+    return MockProcess(count, personality, speedup, ideal=ideal)
 
 
 def _demo_scenario(connections: list[str], density: float):

@@ -13,7 +13,7 @@ __all__ = ["ArduPilotVehicle", "CALIBRATED"]
 #: The response and noise this personality reproduces (ArduCopter SITL 4.7-dev, fitted with bench/probe.py to the
 #: step response in tests/data; see tests/data/README.md).  MockConfig fields left at None take these.
 CALIBRATED = {
-    "velocity_tau_s": 0.1, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 1.9, "accel_max_z_m_s2": 2.5,
+    "velocity_tau_s": 0.45, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 2.0, "accel_max_z_m_s2": 2.5,
     "climb_speed_m_s": 2.5, "xy_fast_gain": 1.0, "xy_creep_tau_s": 5.0,
     "gps_noise_m": 0.0, "gps_noise_tau_s": 0.0, "velocity_noise_m_s": 0.016, "velocity_noise_tau_s": 0.2,
 }

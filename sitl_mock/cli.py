@@ -111,6 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--home", type=_home, default=None, help="LAT,LON[,ALT] of vehicle 0")
     p.add_argument("--config", default=None, help="YAML/JSON/TOML file of MockConfig settings")
     p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--ideal", action="store_true",
+                   help="the ideal vehicle: no calibrated response or noise (fields a --config sets still win)")
     p.add_argument("--signing-key-file", default=None,
                    help=f"file holding the MAVLink 2 signing secret (64 hex digits or a passphrase); "
                         f"or set {ENV_SIGNING_KEY}")
@@ -145,6 +147,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
         config = load_config(args.config) if args.config else MockConfig()
+        if args.ideal:
+            config = config.replace(ideal=True)
         key = _load_signing_key(args)
         fleet = Fleet(count=args.count, personality=args.personality, clock=WallClock(speedup=args.speedup),
                       home=args.home or DEFAULT_HOME, config=config, seed=args.seed, signing_key=key)
