@@ -128,7 +128,6 @@ class PymavlinkLink(_Link):
         os.environ.setdefault("MAVLINK20", "1")
         self.conn = mavutil.mavlink_connection(url, source_system=255, source_component=190, dialect="ardupilotmega")
         self.mav = self.conn.mav
-        self._offset: float | None = None
 
     def now(self) -> float:
         return time.monotonic()
@@ -145,16 +144,9 @@ class PymavlinkLink(_Link):
                 continue
             if m.get_srcSystem() != self.target and m.get_type() != "HEARTBEAT":
                 continue
-            t_rx = time.monotonic()
-            tb = getattr(m, "time_boot_ms", None)
-            if tb is not None:
-                # vehicle time mapped to ours by the smallest receive delay seen so far
-                off = t_rx - tb / 1000.0
-                if self._offset is None or off < self._offset or off > self._offset + 1.0:
-                    self._offset = off
-                out.append((tb / 1000.0 + self._offset, m))
-            else:
-                out.append((t_rx, m))
+            # receive time, not time_boot_ms: SITL's clock drifts from ours (PX4 SIH by ~50 ms per 10 s),
+            # and the set-points are timed by ours; loopback latency is well under a millisecond
+            out.append((time.monotonic(), m))
 
     def send(self, msg: Any) -> None:
         self.conn.write(msg.pack(self.mav))
@@ -304,7 +296,10 @@ class Probe:
             self._try(lambda: self.command(M.MAV_CMD_DO_SET_MODE, 1, 9))
         else:
             self._try(lambda: self.command(M.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan))
-        return self.rows()
+        rows = self.rows()
+        # wait for the touchdown (disarm), so that the next probe starts from the ground
+        self._try(lambda: self.until(lambda: not self.armed, 60.0, "landed and disarmed", every=keepalive) or True)
+        return rows
 
     def _try(self, f: Callable[[], bool]) -> bool:
         try:
@@ -368,9 +363,10 @@ def analyse(rows: list[tuple], step_s: float = STEP_S) -> dict:
     t = [r[0] for r in rows]
     vn = [r[2] for r in rows]
     speed = [math.hypot(r[2], r[3]) for r in rows]
-    alt = [r[8] for r in rows]
     out: dict[str, Any] = {}
-    # climb: the first crossings of 1 m and 9 m above home
+    # climb: the first crossings of 1 m and 9 m above the local origin (LOCAL_POSITION_NED; PX4's
+    # GLOBAL_POSITION_INT.relative_alt carries the simulated GPS's metre-size altitude noise)
+    alt = [-r[7] for r in rows]
     t1 = _cross(t, alt, 1.0, -math.inf)
     t9 = _cross(t, alt, 9.0, -math.inf)
     out["climb_1_9_s"] = None if t1 is None or t9 is None else round(t9 - t1, 3)

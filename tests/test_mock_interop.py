@@ -1,4 +1,4 @@
-"""Interop with real clients from PyPI: MAVProxy (ArduPilot personality) and MAVSDK 4.x (PX4 personality).
+"""Interop with real clients from PyPI: MAVProxy (ArduPilot personality) and MAVSDK 4.x (both personalities).
 
 These are hard requirements, not optional checks: if MAVProxy or mavsdk is
 missing the tests fail (install the ``test`` extra).
@@ -186,6 +186,61 @@ def test_mavsdk_px4_arm_takeoff_offboard_velocity():
         wait_for(lambda: abs(tel.velocity_ned().north_m_s) < 0.3, 10, "stopped")
         act.land()
         wait_for(lambda: not tel.armed(), 30, "landed and disarmed")
+        assert v.counters["handler_errors"] == 0 and v.counters["bad_data"] == 0
+    finally:
+        m.destroy()
+        srv.stop()
+
+
+def test_mavsdk_ardupilot_health_arm_takeoff_offboard_velocity_and_a_parameter():
+    """MAVSDK 4.1 on the ArduPilot personality, as on ArduCopter SITL 4.7-dev (measured over its TCP port).
+
+    MAVSDK derives is_global_position_ok from SYS_STATUS (GPS present and healthy; GPS_RAW_INT only
+    as a fallback) and is_home_position_ok from any HOME_POSITION, which it requests itself.  Copter
+    streams nothing unasked (SRx / MAVx_ rates 0) and MAVSDK asks only for HOME_POSITION, so on real
+    SITL as on the mock the global flag stays false until the script asks for the health stream
+    (``set_rate_health``: SYS_STATUS); then both flags come within 2 s.
+    """
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.action import Action
+    from mavsdk.plugins.offboard import Offboard, VelocityNedYaw
+    from mavsdk.plugins.param import Param
+    from mavsdk.plugins.telemetry import FlightMode, Telemetry
+
+    fleet = Fleet(1, "ardupilot", clock=WallClock(speedup=2.0), config=MockConfig(ekf_ready_delay_s=2.0))
+    srv = UdpFleetServer(fleet, base_port=0).start()
+    m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    v = fleet.vehicles[0]
+    try:
+        assert int(m.add_any_connection(f"udpout://127.0.0.1:{srv.udp_ports[0]}")) == 0
+        system = m.first_autopilot(10.0)
+        assert system is not None
+        tel, act, off, par = Telemetry(system), Action(system), Offboard(system), Param(system)
+        # home comes unasked (MAVSDK requests HOME_POSITION); the global flag needs SYS_STATUS
+        wait_for(lambda: tel.health().is_home_position_ok, 10, "MAVSDK home position ok")
+        assert not tel.health().is_global_position_ok
+        tel.set_rate_health(2.0)
+        tel.set_rate_position(10.0)  # GLOBAL_POSITION_INT: position and velocity_ned (Copter streams nothing unasked)
+        wait_for(lambda: (h := tel.health()).is_global_position_ok and h.is_home_position_ok and h.is_armable,
+                 10, "MAVSDK health ok after set_rate_health")
+        assert par.get_param_float("WPNAV_SPEED") == pytest.approx(v.get_param("WPNAV_SPEED"))
+        assert par.get_param_float("GUID_TIMEOUT") == pytest.approx(3.0)
+        act.set_takeoff_altitude(5.0)
+        act.arm()
+        wait_for(lambda: tel.armed(), 10, "armed in telemetry")
+        act.takeoff()
+        wait_for(lambda: tel.position().relative_altitude_m > 4.0, 20,
+                 f"takeoff to 5 m (mock: {v.mode}, armed {v.armed}, alt {-v.pd:.1f} m)")
+        off.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
+        off.start()  # GUIDED velocity set-points, streamed by MAVSDK
+        wait_for(lambda: tel.velocity_ned().north_m_s > 1.9, 10, "north velocity 2 m/s")
+        assert v.mode == "GUIDED" and v.vn == pytest.approx(2.0, abs=0.1)
+        off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+        wait_for(lambda: abs(tel.velocity_ned().north_m_s) < 0.3, 10, "stopped")
+        off.stop()
+        act.land()
+        wait_for(lambda: not tel.armed(), 40, "landed and disarmed")
+        assert tel.flight_mode() in (FlightMode.LAND, FlightMode.HOLD, FlightMode.UNKNOWN) or not tel.armed()
         assert v.counters["handler_errors"] == 0 and v.counters["bad_data"] == 0
     finally:
         m.destroy()
