@@ -51,9 +51,11 @@ class MockConfig:
         Vertical speed limit up (WPNAV_SPEED_UP / MPC_Z_VEL_MAX_UP).
     xy_fast_gain : float or None
         Fraction of a horizontal velocity set-point the fast loop delivers
-        (1: all of it).  Below 1 the rest comes from a slow integrator with
-        time constant ``xy_creep_tau_s``: PX4 SIH's steady-state shortfall and
-        slow stop (it holds 4.36 of 5 m/s after 10 s and takes > 8 s to stop).
+        (1: all of it, and no integrator).  Otherwise a slow integrator with
+        time constant ``xy_creep_tau_s`` makes up the difference: below 1,
+        PX4 SIH's steady-state shortfall and slow stop (it holds 4.4 of 5 m/s
+        after 10 s and takes > 8 s to stop); a little above 1, ArduCopter's
+        slow overshoot of about 2 %.
     xy_creep_tau_s : float or None
         Time constant of that integrator.
     gps_noise_m, gps_noise_tau_s : float or None
@@ -199,8 +201,8 @@ class MockConfig:
             if v < 0:
                 raise ConfigError(f"{name}: expected >= 0, got {v!r}")
             setattr(self, name, float(v))
-        if self.xy_fast_gain is not None and self.xy_fast_gain > 1.0:
-            raise ConfigError(f"xy_fast_gain: expected a fraction in (0, 1], got {self.xy_fast_gain!r}")
+        if self.xy_fast_gain is not None and self.xy_fast_gain > 1.5:
+            raise ConfigError(f"xy_fast_gain: expected a gain in (0, 1.5], got {self.xy_fast_gain!r}")
         if self.physics_dt_s > 0.1:
             raise ConfigError(f"physics_dt_s: expected <= 0.1, got {self.physics_dt_s!r}")
         if isinstance(self.offboard_loss_action, bool) or self.offboard_loss_action not in range(8):

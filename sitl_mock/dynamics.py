@@ -3,7 +3,8 @@
 Horizontal: a fast loop (first-order lag ``velocity_tau_s`` whose change is
 limited to ``accel_max_m_s2``) that delivers ``xy_fast_gain`` of the command,
 plus a slow integrator of the remaining error (time constant
-``xy_creep_tau_s``).  With ``xy_fast_gain = 1`` the integrator is off and the
+``xy_creep_tau_s``; it runs only while the fast loop is not at its
+acceleration limit, the usual anti-windup).  With ``xy_fast_gain = 1`` the integrator is off and the
 response is the plain rate-limited lag (ArduCopter: its GUIDED velocity
 shaping is an acceleration-limited ramp).  Below 1 the vehicle falls short of
 the command at first and creeps towards it, and when the command drops to
@@ -67,11 +68,8 @@ class VelocityResponse:
             self._alpha = 1.0 - math.exp(-dt / tau)
             self._alpha_z = 1.0 - math.exp(-dt / tau_z)
         k = cfg.xy_fast_gain
-        if k < 1.0:
-            # fast partial loop plus a slow integrator of the remaining error
-            g = dt / cfg.xy_creep_tau_s
-            self.sn += (cn - vn) * g
-            self.se += (ce - ve) * g
+        if k != 1.0:
+            # fast partial loop (or, above 1, an overshooting one) plus a slow integrator of the remaining error
             tn = k * cn + self.sn
             te = k * ce + self.se
         else:
@@ -85,6 +83,12 @@ class VelocityResponse:
             s = lim / math.sqrt(h)
             dvn *= s
             dve *= s
+        elif k != 1.0:
+            # conditional integration (anti-windup): the integrator runs only while the fast loop is
+            # not at its acceleration limit
+            g = dt / cfg.xy_creep_tau_s
+            self.sn += (cn - vn) * g
+            self.se += (ce - ve) * g
         dvd = (cd - vd) * self._alpha_z
         limz = cfg.accel_max_z_m_s2 * dt
         if dvd > limz:

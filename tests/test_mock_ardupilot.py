@@ -142,7 +142,7 @@ def test_guided_velocity_step_response_and_guid_timeout():
     # calibrated to ArduCopter SITL (bench/probe.py): an acceleration-limited ramp, 90 % after 2.35 s,
     # so 98 % after about 2.6 s
     assert reach is not None and 2.2 <= reach <= 3.0, reach
-    assert 4.95 <= v.vn <= 5.0 + 1e-9
+    assert 4.95 <= v.vn <= 5.2  # ArduCopter overshoots its set-point by ~2 % and settles slowly
     # set-points stop: velocity held for GUID_TIMEOUT (3 s), then brake
     t_stop = fleet.clock.now()
     c.run_until(lambda: fleet.clock.now() - t_stop >= 2.9, 5.0, 0.05)
@@ -223,7 +223,8 @@ def test_position_target_does_not_time_out_and_accel_target_does():
 
 
 def test_global_int_target_flies_to_latlon():
-    fleet, c = ap_airborne(5.0)
+    # ideal vehicle: exact kinematics, no overshoot or telemetry noise (the calibrated response is tested in test_mock_response.py)
+    fleet, c = ap_airborne(5.0, ideal=True)
     v = fleet.vehicles[0]
     lat, lon, _ = v.home.to_geodetic(30.0, -20.0, 0.0)
     c.send(c.mav.set_position_target_global_int_encode(0, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0x0DF8,

@@ -48,7 +48,8 @@ def test_step_advances_clock_and_nothing_moves_without_it():
 
 
 def test_three_vehicles_distinct_sysids_homes_and_local_frames():
-    fleet, clock = make_fleet(3, "ardupilot")
+    # ideal vehicle: exact kinematics, no overshoot or telemetry noise (the calibrated response is tested in test_mock_response.py)
+    fleet, clock = make_fleet(3, "ardupilot", ideal=True)
     clients = [MemClient(fleet, i) for i in range(3)]
     for c in clients:
         c.send(c.mav.request_data_stream_encode(c.target, 1, M.MAV_DATA_STREAM_POSITION, 5, 1))
@@ -118,7 +119,8 @@ def test_seeded_noise_is_reproducible_and_sized():
 
 
 def test_wind_leaves_a_tracking_error():
-    fleet, c = ready_vehicle("ardupilot", wind_ned_m_s=(0.0, 5.0, 0.0))
+    # ideal vehicle: exact kinematics, no overshoot or telemetry noise (the calibrated response is tested in test_mock_response.py)
+    fleet, c = ready_vehicle("ardupilot", wind_ned_m_s=(0.0, 5.0, 0.0), ideal=True)
     from mockutil import ap_set_mode
     ap_set_mode(c, "GUIDED")
     c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)

@@ -52,7 +52,7 @@ def test_the_personalities_move_differently(flown):
         assert m["t50_s"] < 1.0 and m["t90_s"] > 6.0 and m["held_mean_m_s"] < 4.6
         assert m["stop_s"] is None or m["stop_s"] > 8.0
     else:
-        assert 1.1 < m["t50_s"] < 1.6 and m["t90_s"] < 2.8 and abs(m["held_mean_m_s"] - 5.0) < 0.05
+        assert 1.1 < m["t50_s"] < 1.6 and m["t90_s"] < 2.8 and abs(m["held_mean_m_s"] - 5.0) < 0.08
         assert m["stop_s"] < 3.0
 
 
@@ -103,7 +103,7 @@ def test_explicit_fields_win_over_the_calibration_and_ideal():
     assert w.get_param("MOCK_VEL_TAU") == pytest.approx(w.cfg.velocity_tau_s)
 
 
-@pytest.mark.parametrize("bad", [{"xy_fast_gain": 1.5}, {"xy_fast_gain": 0}, {"xy_creep_tau_s": -1},
+@pytest.mark.parametrize("bad", [{"xy_fast_gain": 1.6}, {"xy_fast_gain": 0}, {"xy_creep_tau_s": -1},
                                  {"velocity_noise_tau_s": -0.1}, {"ideal": "yes"}, {"velocity_tau_z_s": math.nan}])
 def test_bad_response_settings_are_refused(bad):
     with pytest.raises(ConfigError, match=next(iter(bad))):

@@ -15,7 +15,8 @@ def _latest(c, t):
 
 
 def test_telemetry_fields_while_accelerating_north():
-    fleet, c = ap_airborne(10.0)
+    # ideal vehicle: exact kinematics, no overshoot or telemetry noise (the calibrated response is tested in test_mock_response.py)
+    fleet, c = ap_airborne(10.0, ideal=True)
     v = fleet.vehicles[0]
     c.send(c.mav.request_data_stream_encode(1, 1, M.MAV_DATA_STREAM_ALL, 10, 1))
     c.step(0.1, 5)
@@ -73,7 +74,8 @@ def test_condition_yaw_and_heading_fields():
 
 
 def test_do_change_speed_limits_velocity():
-    fleet, c = ap_airborne(5.0)
+    # ideal vehicle: exact kinematics, no overshoot or telemetry noise (the calibrated response is tested in test_mock_response.py)
+    fleet, c = ap_airborne(5.0, ideal=True)
     v = fleet.vehicles[0]
     c.command_long(M.MAV_CMD_DO_CHANGE_SPEED, 1, 2.0, -1)
     assert c.ack(M.MAV_CMD_DO_CHANGE_SPEED) == M.MAV_RESULT_ACCEPTED
