@@ -5,7 +5,8 @@
   each streaming GLOBAL_POSITION_INT, LOCAL_POSITION_NED and ATTITUDE at
   50 Hz (plus HEARTBEAT) to one UDP peer; reports process CPU per vehicle and
   whether the server kept up with real time (messages actually sent vs due).
-* ``virtual``: 3 vehicles stepped on the virtual clock through memory links,
+* ``virtual``: 3 vehicles (calibrated defaults: every response and noise
+  effect on) stepped on the virtual clock through memory links,
   every frame encoded by the vehicles and decoded by a pymavlink client;
   reports simulated seconds per wall second for several telemetry loads.
 
@@ -172,6 +173,7 @@ def bench_closed_loop(sim_s: float) -> dict:
         best = w if best is None else min(best, w)
     return {"case": "closed loop: 3 PX4 vehicles in OFFBOARD, velocity set-points in and GLOBAL_POSITION_INT "
                     "out at 20 Hz, all encoded and decoded", "vehicles": 3, "step_s": 0.05,
+            "response": "calibrated defaults: every effect on (PX4 response model, telemetry noise)",
             "simulated_s": sim_s, "speed_x_real_time": round(sim_s / best, 1)}
 
 

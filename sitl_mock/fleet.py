@@ -122,11 +122,15 @@ class Fleet:
         ``seed`` and ``i``).
     signing_key : bytes, optional
         32-byte MAVLink 2 signing key for every vehicle.
+    homes_ned_m : sequence of (n, e, d), optional
+        Each vehicle's home as an offset from ``home`` (metres, NED), instead of
+        ``i * config.instance_offset_ned_m``: take-off spots as a real field has them.
     """
 
     def __init__(self, count: int = 1, personality: str = "ardupilot", clock: Any = None,
                  home: tuple[float, float, float] = DEFAULT_HOME, config: MockConfig | None = None,
-                 seed: int = 0, signing_key: bytes | None = None) -> None:
+                 seed: int = 0, signing_key: bytes | None = None,
+                 homes_ned_m: Sequence[Sequence[float]] | None = None) -> None:
         if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 250:
             raise ValueError(f"count: expected an integer 1..250, got {count!r}")
         if personality not in ("ardupilot", "px4"):
@@ -143,9 +147,15 @@ class Fleet:
         self.seed = int(seed)
         base = LocalFrame(lat, lon, alt)
         on, oe, od = self.config.instance_offset_ned_m
+        if homes_ned_m is None:
+            offsets = [(on * i, oe * i, od * i) for i in range(count)]
+        else:
+            offsets = [tuple(float(x) for x in h) for h in homes_ned_m]
+            if len(offsets) != count or any(len(h) != 3 or not all(math.isfinite(x) for x in h) for h in offsets):
+                raise ValueError(f"homes_ned_m: expected {count} finite (n, e, d) offsets, got {homes_ned_m!r}")
         t0 = self.clock.now()
         self.vehicles: list[MockVehicle] = [
-            make_vehicle(personality, index=i, sysid=i + 1, home=base.offset(on * i, oe * i, od * i) if i else base,
+            make_vehicle(personality, index=i, sysid=i + 1, home=base.offset(*offsets[i]) if any(offsets[i]) else base,
                          config=self.config, clock=self.clock, seed=self.seed, signing_key=signing_key, t_s=t0)
             for i in range(count)
         ]
