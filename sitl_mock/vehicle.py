@@ -6,9 +6,11 @@ A vehicle never touches a socket.  Transports feed it bytes with
 is called.  The same pymavlink encoder/decoder is used whatever the
 transport (memory link, UDP or TCP).
 
-Two personalities share the physics and the protocol services:
-:class:`ArduPilotVehicle` (ArduCopter conventions) and :class:`PX4Vehicle`
-(PX4 multicopter conventions).
+This module holds what both personalities share: the physics, telemetry
+scheduling and the protocol services.  The personalities are
+:class:`sitl_mock.ardupilot.ArduPilotVehicle` (ArduCopter conventions) and
+:class:`sitl_mock.px4.PX4Vehicle` (PX4 multicopter conventions);
+:func:`sitl_mock.personalities.make_vehicle` picks one by name.
 """
 
 from __future__ import annotations
@@ -26,9 +28,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 import mavwire
 
+from .dynamics import IDEAL, VelocityResponse
 from .geo import LocalFrame
+from .noise import GaussMarkov3
 
-__all__ = ["MockVehicle", "ArduPilotVehicle", "PX4Vehicle", "TELEMETRY_MESSAGES", "make_vehicle"]
+__all__ = ["MockVehicle", "TELEMETRY_MESSAGES"]
 
 M = mavlink
 G_M_S2 = 9.80665
@@ -160,6 +164,8 @@ class MockVehicle:
 
     personality = "base"
     autopilot_type = M.MAV_AUTOPILOT_GENERIC
+    #: response and noise values this personality reproduces (see :mod:`sitl_mock.dynamics`)
+    calibrated: dict = IDEAL
 
     def __init__(self, index: int, sysid: int, home: LocalFrame, config: Any, clock: Any,
                  seed: int = 0, signing_key: bytes | None = None, t_s: float = 0.0) -> None:
@@ -167,7 +173,7 @@ class MockVehicle:
         self.sysid = int(sysid)
         self.compid = 1
         self.home = home
-        self.cfg = dataclasses.replace(config)
+        self.cfg = config.resolved(self.calibrated)
         self.clock = clock
         self.seed = int(seed)
         self.signing_key = signing_key
@@ -196,6 +202,7 @@ class MockVehicle:
             self.mav.signing.link_id = 0
             self.mav.signing.timestamp = self._signing_timestamp()
         self._parsers.clear()
+        self.response = VelocityResponse(self.cfg)
         self.reseed(self.seed)
         self.pn = self.pe = self.pd = 0.0
         self.vn = self.ve = self.vd = 0.0
@@ -515,18 +522,7 @@ class MockVehicle:
                 cn += w[0] * k
                 ce += w[1] * k
                 cd += w[2] * k
-            alpha = 1.0 - math.exp(-dt / cfg.velocity_tau_s)
-            dvn = (cn - self.vn) * alpha
-            dve = (ce - self.ve) * alpha
-            dvd = (cd - self.vd) * alpha
-            lim = cfg.accel_max_m_s2 * dt
-            h = math.hypot(dvn, dve)
-            if h > lim:
-                k = lim / h
-                dvn *= k
-                dve *= k
-            limz = cfg.accel_max_z_m_s2 * dt
-            dvd = _clamp(dvd, -limz, limz)
+            dvn, dve, dvd = self.response.step(cn, ce, cd, self.vn, self.ve, self.vd, dt)
             self.an, self.ae, self.ad = dvn / dt, dve / dt, dvd / dt
             self.vn += dvn
             self.ve += dve
@@ -534,6 +530,7 @@ class MockVehicle:
             if self.landed and cd >= -0.1:
                 self.vn = self.ve = self.vd = 0.0
                 self.an = self.ae = self.ad = 0.0
+                self.response.reset()
         self.pn += self.vn * dt
         self.pe += self.ve * dt
         self.pd += self.vd * dt
@@ -663,15 +660,17 @@ class MockVehicle:
         """Restart the noise generator (GPS and velocity noise) from ``seed``."""
         self.seed = int(seed)
         self.rng = random.Random(self.seed * 1000003 + self.index)
+        cfg = self.cfg
+        self.position_noise = GaussMarkov3(self.rng, cfg.gps_noise_m, cfg.gps_noise_tau_s, sd_d_factor=1.5)
+        self.velocity_noise = GaussMarkov3(self.rng, cfg.velocity_noise_m_s, cfg.velocity_noise_tau_s)
 
     # ------------------------------------------------------------ messages
     def _noisy_position(self, offset: tuple[float, float, float] | None = None) -> tuple[float, float, float]:
         """Reported position: the truth plus the EKF's offset (default) or another one, plus noise."""
         on, oe, od = self.ekf_offset_ned_m if offset is None else offset
-        s = self.cfg.gps_noise_m
-        if s > 0.0:
-            g = self.rng.gauss
-            return (self.pn + on + g(0.0, s), self.pe + oe + g(0.0, s), self.pd + od + g(0.0, s * 1.5))
+        if self.position_noise.sd > 0.0:
+            xn, xe, xd = self.position_noise.sample(self.t_s)
+            return (self.pn + on + xn, self.pe + oe + xe, self.pd + od + xd)
         return (self.pn + on, self.pe + oe, self.pd + od)
 
     # ------------------------------------------------------------ GPS jumps
@@ -724,10 +723,9 @@ class MockVehicle:
             self.statustext(M.MAV_SEVERITY_CRITICAL, "Glitch cleared")
 
     def _noisy_velocity(self) -> tuple[float, float, float]:
-        s = self.cfg.velocity_noise_m_s
-        if s > 0.0:
-            g = self.rng.gauss
-            return (self.vn + g(0.0, s), self.ve + g(0.0, s), self.vd + g(0.0, s))
+        if self.velocity_noise.sd > 0.0:
+            xn, xe, xd = self.velocity_noise.sample(self.t_s)
+            return (self.vn + xn, self.ve + xe, self.vd + xd)
         return (self.vn, self.ve, self.vd)
 
     def system_status(self) -> int:
@@ -1194,633 +1192,7 @@ MockVehicle._commands = {
 }
 
 
-# ============================================================== ArduPilot
-class ArduPilotVehicle(MockVehicle):
-    """ArduCopter personality.
-
-    Copter flight modes (custom_mode numbers): STABILIZE 0, ALT_HOLD 2,
-    GUIDED 4, LOITER 5, RTL 6, LAND 9, BRAKE 17.  Streams nothing but
-    HEARTBEAT until a client asks (REQUEST_DATA_STREAM / SET_MESSAGE_INTERVAL),
-    like Copter with SRx_ parameters at 0.
-    """
-
-    personality = "ardupilot"
-    autopilot_type = M.MAV_AUTOPILOT_ARDUPILOTMEGA
-    MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
-    MODE_NAMES = {v: k for k, v in MODES.items()}
-    _NEEDS_POSITION = ("GUIDED", "LOITER", "RTL", "BRAKE")
-    _ARMABLE = ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER")
-
-    def initial_mode(self) -> str:
-        """Flight mode after boot."""
-        return "STABILIZE"
-
-    def default_rates_hz(self) -> dict[str, float]:
-        """Telemetry streamed without any request, by message name -> Hz."""
-        return {}
-
-    def _define_params(self) -> None:
-        def set_sysid(v: float) -> None:
-            self._next_sysid = int(v)  # takes effect at reboot, as on Copter
-        self._next_sysid = self.sysid
-        self._add_param("SYSID_THISMAV", M.MAV_PARAM_TYPE_INT16, lambda: self._next_sysid, set_sysid, 1, 255)
-        self._add_param("FRAME_CLASS", M.MAV_PARAM_TYPE_INT8, lambda: 1.0, lambda v: None, 1, 1)
-        self._add_param("ARMING_CHECK", M.MAV_PARAM_TYPE_INT32, lambda: self._arming_check,
-                        lambda v: setattr(self, "_arming_check", int(v)), 0, 0x7FFFFFFF)
-        self._arming_check = 1
-        self._cfg_param("GUID_TIMEOUT", "guided_timeout_s", lo=0.1, hi=5.0)
-        self._cfg_param("WPNAV_SPEED", "speed_max_m_s", 0.01, lo=10, hi=2000)
-        self._cfg_param("WPNAV_SPEED_UP", "climb_speed_m_s", 0.01, lo=10, hi=1000)
-        self._cfg_param("WPNAV_SPEED_DN", "descent_speed_m_s", 0.01, lo=10, hi=500)
-        self._cfg_param("LAND_SPEED", "land_speed_m_s", 0.01, M.MAV_PARAM_TYPE_INT16, lo=30, hi=200)
-        self._cfg_param("LAND_ALT_LOW", "land_slow_alt_m", 0.01, M.MAV_PARAM_TYPE_INT16, lo=100, hi=10000)
-        self._cfg_param("RTL_ALT", "rtl_alt_m", 0.01, M.MAV_PARAM_TYPE_INT32, lo=0, hi=800000)
-        self._cfg_param("DISARM_DELAY", "disarm_delay_s", 1.0, M.MAV_PARAM_TYPE_INT8, lo=0, hi=127)
-        self._cfg_param("MOCK_VEL_TAU", "velocity_tau_s", lo=0.01, hi=10)
-        self._cfg_param("MOCK_ACCEL_MAX", "accel_max_m_s2", lo=0.1, hi=50)
-        # SR0_* stream rates (Hz) of the one link: the same groups as REQUEST_DATA_STREAM
-        for pname, stream in (("SR0_RAW_SENS", M.MAV_DATA_STREAM_RAW_SENSORS),
-                              ("SR0_EXT_STAT", M.MAV_DATA_STREAM_EXTENDED_STATUS),
-                              ("SR0_RC_CHAN", M.MAV_DATA_STREAM_RC_CHANNELS),
-                              ("SR0_RAW_CTRL", M.MAV_DATA_STREAM_RAW_CONTROLLER),
-                              ("SR0_POSITION", M.MAV_DATA_STREAM_POSITION),
-                              ("SR0_EXTRA1", M.MAV_DATA_STREAM_EXTRA1),
-                              ("SR0_EXTRA2", M.MAV_DATA_STREAM_EXTRA2),
-                              ("SR0_EXTRA3", M.MAV_DATA_STREAM_EXTRA3)):
-            self._add_param(pname, M.MAV_PARAM_TYPE_INT16,
-                            (lambda st=stream: self._stream_group_hz(st)),
-                            (lambda v, st=stream: self._set_stream_group(st, v)), 0, 50)
-
-    def _stream_group_hz(self, stream: int) -> float:
-        names = _AP_STREAMS.get(stream, ())
-        if not names:
-            return float(self._empty_group_hz.get(stream, 0))
-        iv = self._stream_interval_s.get(TELEMETRY_MESSAGES[names[0]], 0.0)
-        return float(round(1.0 / iv)) if iv > 0 else 0.0
-
-    def _set_stream_group(self, stream: int, hz: float) -> None:
-        names = _AP_STREAMS.get(stream, ())
-        if not names:
-            self._empty_group_hz[stream] = int(hz)
-        for name in names:
-            self._set_interval(TELEMETRY_MESSAGES[name], 1.0 / hz if hz > 0 else 0.0)
-
-    def boot(self, t_s: float) -> None:
-        self._empty_group_hz: dict[int, int] = {}
-        if getattr(self, "_next_sysid", None) is not None:
-            self.sysid = self._next_sysid
-        super().boot(t_s)
-        self._missions[0] = self._empty_mission(0)
-
-    def _empty_mission(self, mission_type: int) -> list:
-        if mission_type != 0:
-            return []
-        h = self.home
-        return [{"frame": M.MAV_FRAME_GLOBAL, "command": M.MAV_CMD_NAV_WAYPOINT, "params": (0.0, 0.0, 0.0, 0.0),
-                 "x": int(round(h.lat_deg * 1e7)), "y": int(round(h.lon_deg * 1e7)), "z": h.alt_m}]
-
-    def heartbeat_modes(self) -> tuple[int, int]:
-        """Return ``(base_mode, custom_mode)`` for HEARTBEAT (armed flag added by the caller)."""
-        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-        if self.mode in ("GUIDED", "LOITER", "RTL", "BRAKE"):
-            base |= M.MAV_MODE_FLAG_GUIDED_ENABLED
-        return base, self.MODES[self.mode]
-
-    def global_position_not_ready(self, hdg: int) -> Any:
-        # Copter streams GLOBAL_POSITION_INT with a zero position until the EKF has an origin.
-        return self.mav.global_position_int_encode(self.time_boot_ms, 0, 0, 0, 0, 0, 0, 0, hdg)
-
-    def on_ready(self) -> None:
-        self.statustext(M.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
-
-    def _msg_autopilot_version(self) -> Any:
-        caps = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
-                | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
-                | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
-        version = (4 << 24) | (5 << 16) | (7 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL
-        return self.mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                 0x1209, 0x5740, 0x4D4F434B00000000 | self.sysid)
-
-    # ---- modes
-    def set_mode(self, name: str) -> tuple[bool, str]:
-        """Try to switch flight mode; return (ok, reason)."""
-        if name not in self.MODES:
-            return False, "Unknown mode"
-        if name == self.mode:  # Copter::set_mode returns early: the current target is kept
-            return True, ""
-        if name in self._NEEDS_POSITION and not self.ready:
-            return False, f"Mode change to {name} failed: requires position"
-        self.mode = name
-        if name == "GUIDED":
-            self._ctl = ("hold", self.pn, self.pe, self.pd) if not self.landed else ("idle",)
-        elif name == "LOITER":
-            self._ctl = ("hold", self.pn, self.pe, self.pd) if not self.landed else ("idle",)
-        elif name == "BRAKE":
-            self._ctl = ("brake",) if not self.landed else ("idle",)
-        elif name == "LAND":
-            self._ctl = ("land", self.pn, self.pe) if not self.landed else ("idle",)
-        elif name == "RTL":
-            if self.landed:
-                self._ctl = ("idle",)
-            else:
-                self._ctl = ("rtl", "climb", min(self.pd, -self.cfg.rtl_alt_m))
-        else:  # STABILIZE / ALT_HOLD without sticks: hover in place
-            self._ctl = ("brake",) if not self.landed else ("idle",)
-        return True, ""
-
-    def _cmd_do_set_mode(self, p: tuple, frame: Any, m: Any) -> Any:
-        if not _ival(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return M.MAV_RESULT_UNSUPPORTED
-        return self._mode_result(_ival(p[1]))
-
-    def _mode_result(self, number: int) -> int:
-        name = self.MODE_NAMES.get(number)
-        if name is None:
-            self.statustext(M.MAV_SEVERITY_WARNING, f"Mode change to {number} failed: unknown mode")
-            return M.MAV_RESULT_FAILED
-        ok, reason = self.set_mode(name)
-        if not ok:
-            self.statustext(M.MAV_SEVERITY_WARNING, reason)
-            # ArduPilot's _set_mode_common answers FAILED when set_mode() refuses.
-            return M.MAV_RESULT_FAILED
-        return M.MAV_RESULT_ACCEPTED
-
-    def _h_set_mode(self, m: Any) -> None:
-        # Copter acks the SET_MODE *message* with COMMAND_ACK.command = 11 (its message id)
-        if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            result = self._mode_result(int(m.custom_mode))
-        else:
-            result = M.MAV_RESULT_UNSUPPORTED
-        self._ack(m, M.MAVLINK_MSG_ID_SET_MODE, result)
-
-    def _cmd_arm_disarm(self, p: tuple, frame: Any, m: Any) -> Any:
-        force = _ival(p[1]) == _FORCE_MAGIC
-        if p[0] == 1.0:
-            if self.armed:
-                return M.MAV_RESULT_ACCEPTED
-            if not force:
-                if self.mode not in self._ARMABLE:
-                    self.statustext(M.MAV_SEVERITY_CRITICAL, "Arm: Mode not armable")
-                    return M.MAV_RESULT_FAILED
-                if not self.ready and self._arming_check:
-                    self.statustext(M.MAV_SEVERITY_CRITICAL, "PreArm: Need Position Estimate")
-                    return M.MAV_RESULT_FAILED
-                if not self.ready and self.mode in self._NEEDS_POSITION:
-                    self.statustext(M.MAV_SEVERITY_CRITICAL, "Arm: Mode requires position")
-                    return M.MAV_RESULT_FAILED
-            self.arm()
-            self.statustext(M.MAV_SEVERITY_INFO, "Arming motors")
-            return M.MAV_RESULT_ACCEPTED
-        if p[0] == 0.0:
-            if not self.armed:
-                return M.MAV_RESULT_ACCEPTED
-            if not self.landed and not force:
-                self.statustext(M.MAV_SEVERITY_CRITICAL, "Disarm: not landed")
-                return M.MAV_RESULT_FAILED
-            self.disarm("gcs")
-            return M.MAV_RESULT_ACCEPTED
-        return M.MAV_RESULT_DENIED
-
-    def disarm(self, reason: str = "") -> None:
-        was = self.armed
-        super().disarm(reason)
-        if was:
-            self.statustext(M.MAV_SEVERITY_INFO, "Disarming motors")
-
-    def _cmd_takeoff(self, p: tuple, frame: Any, m: Any) -> Any:
-        alt = p[6]
-        if self.mode != "GUIDED" or not self.armed or not self.landed or not math.isfinite(alt) or alt <= 0:
-            # Copter: do_user_takeoff() false -> MAV_RESULT_FAILED
-            return M.MAV_RESULT_FAILED
-        self._ctl = ("takeoff", self.pn, self.pe, -float(alt))
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_land(self, p: tuple, frame: Any, m: Any) -> Any:
-        return self._mode_result(self.MODES["LAND"])
-
-    def _cmd_rtl(self, p: tuple, frame: Any, m: Any) -> Any:
-        return self._mode_result(self.MODES["RTL"])
-
-    def _cmd_change_speed(self, p: tuple, frame: Any, m: Any) -> Any:
-        if p[1] > 0:
-            self.cfg.speed_max_m_s = float(p[1])
-            return M.MAV_RESULT_ACCEPTED
-        return M.MAV_RESULT_FAILED
-
-    def _cmd_condition_yaw(self, p: tuple, frame: Any, m: Any) -> Any:
-        if self.mode != "GUIDED":
-            return M.MAV_RESULT_FAILED
-        angle = math.radians(p[0])
-        if p[3]:
-            angle = self.yaw_rad + angle * (-1.0 if p[2] < 0 else 1.0)
-        self.yaw_target_rad = _wrap_pi(angle)
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_reposition(self, p: tuple, frame: Any, m: Any) -> Any:
-        if self.mode != "GUIDED" or not self.armed or self.landed:
-            return M.MAV_RESULT_FAILED
-        lat, lon = _latlon_from_params(p, frame)
-        n, e, d = self.home.to_ned(lat, lon, self.home.alt_m + p[6] if math.isfinite(p[6]) else self.alt_m)
-        self._ctl = ("hold", n, e, d)
-        return M.MAV_RESULT_ACCEPTED
-
-    def _h_request_data_stream(self, m: Any) -> None:
-        rate = m.req_message_rate if m.start_stop else 0
-        streams = list(_AP_STREAMS) if m.req_stream_id == M.MAV_DATA_STREAM_ALL else [m.req_stream_id]
-        for st in streams:
-            if st in _AP_STREAMS:
-                self._set_stream_group(st, rate)
-
-    # ---- set-points and timeouts
-    def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
-                    yaw_t: float | None, yaw_r: float | None) -> None:
-        """Act on a decoded SET_POSITION_TARGET_* (already converted to local NED)."""
-        if self.mode != "GUIDED" or not self.armed or self.landed:
-            self.counters["setpoint_ignored"] += 1
-            return
-        self._last_setpoint_s = self.t_s
-        self._apply_setpoint(use_pos, use_vel, use_acc, pos, vel, acc, yaw_t, yaw_r)
-
-    def _logic(self) -> None:
-        c = self._ctl
-        if (c[0] == "vel" or c[0] == "posvel") and self.t_s - c[-1] > self.cfg.guided_timeout_s:
-            # GUID_TIMEOUT: velocity / acceleration target dropped, brake to a stop and hover
-            if c[0] == "vel":
-                self._ctl = ("brake",)
-            else:
-                _, n, e, d, vn, ve, vd, _t0 = c
-                t = self.cfg.guided_timeout_s
-                self._ctl = ("hold", n + vn * t, e + ve * t, d + vd * t)
-            self.counters["guided_timeouts"] += 1
-        super()._logic()
-
-
-ArduPilotVehicle._handlers = {**MockVehicle._handlers, "SET_MODE": ArduPilotVehicle._h_set_mode,
-                              "REQUEST_DATA_STREAM": ArduPilotVehicle._h_request_data_stream}
-ArduPilotVehicle._commands = {
-    **MockVehicle._commands,
-    M.MAV_CMD_DO_SET_MODE: ArduPilotVehicle._cmd_do_set_mode,
-    M.MAV_CMD_COMPONENT_ARM_DISARM: ArduPilotVehicle._cmd_arm_disarm,
-    M.MAV_CMD_NAV_TAKEOFF: ArduPilotVehicle._cmd_takeoff,
-    M.MAV_CMD_NAV_LAND: ArduPilotVehicle._cmd_land,
-    M.MAV_CMD_NAV_RETURN_TO_LAUNCH: ArduPilotVehicle._cmd_rtl,
-    M.MAV_CMD_DO_CHANGE_SPEED: ArduPilotVehicle._cmd_change_speed,
-    M.MAV_CMD_CONDITION_YAW: ArduPilotVehicle._cmd_condition_yaw,
-    M.MAV_CMD_DO_REPOSITION: ArduPilotVehicle._cmd_reposition,
-}
-
-
 def _latlon_from_params(p: tuple, frame: Any) -> tuple[float, float]:
     if frame is None:  # COMMAND_LONG: degrees as float
         return float(p[4]), float(p[5])
     return p[4] * 1e-7, p[5] * 1e-7
-
-
-# ============================================================== PX4
-PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
-PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
-
-
-def px4_custom_mode(name: str) -> int:
-    """Pack a PX4 mode name (``"OFFBOARD"``, ``"AUTO.LOITER"`` ...) into HEARTBEAT.custom_mode.
-
-    PX4's ``px4_custom_mode`` union: bits 16-23 main mode, bits 24-31 sub mode.
-    """
-    main, _, sub = name.partition(".")
-    return (PX4_MAIN[main] << 16) | ((PX4_AUTO_SUB[sub] if sub else 0) << 24)
-
-
-def px4_mode_name(main: int, sub: int) -> str | None:
-    """Inverse of :func:`px4_custom_mode` from main and sub mode numbers (None if unknown)."""
-    mains = {v: k for k, v in PX4_MAIN.items()}
-    subs = {v: k for k, v in PX4_AUTO_SUB.items()}
-    m = mains.get(main)
-    if m is None:
-        return None
-    if m == "AUTO":
-        s = subs.get(sub)
-        return None if s is None else f"AUTO.{s}"
-    return m
-
-
-class PX4Vehicle(MockVehicle):
-    """PX4 multicopter personality.
-
-    Modes: MANUAL, ALTCTL, POSCTL, AUTO.{TAKEOFF, LOITER, MISSION, RTL, LAND},
-    OFFBOARD; custom_mode packs main mode in bits 16-23 and sub mode in
-    24-31.  Telemetry streams by default.  OFFBOARD requires a live
-    set-point stream (> ``offboard_min_rate_hz``); losing it for
-    COM_OF_LOSS_T triggers COM_OBL_RC_ACT.
-    """
-
-    personality = "px4"
-    autopilot_type = M.MAV_AUTOPILOT_PX4
-    MODES = ("MANUAL", "ALTCTL", "POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "AUTO.RTL", "AUTO.LAND",
-             "OFFBOARD", "STABILIZED", "ACRO", "AUTO.READY")
-    _ARMABLE = ("MANUAL", "ALTCTL", "POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "OFFBOARD",
-                "STABILIZED", "ACRO", "AUTO.READY")
-    _NEEDS_POSITION = ("POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "AUTO.RTL", "OFFBOARD")
-
-    def initial_mode(self) -> str:
-        """Flight mode after boot."""
-        return "AUTO.LOITER"
-
-    def default_rates_hz(self) -> dict[str, float]:
-        """Telemetry streamed without any request, by message name -> Hz."""
-        return {"SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "GPS_RAW_INT": 1.0, "GLOBAL_POSITION_INT": 5.0,
-                "LOCAL_POSITION_NED": 5.0, "ATTITUDE": 10.0, "VFR_HUD": 4.0, "BATTERY_STATUS": 0.5,
-                "HOME_POSITION": 0.5, "SYSTEM_TIME": 1.0}
-
-    def _define_params(self) -> None:
-        I32 = M.MAV_PARAM_TYPE_INT32
-        self._add_param("MAV_SYS_ID", I32, lambda: self.sysid, lambda v: None, 1, 255)
-        self._cfg_param("COM_OF_LOSS_T", "offboard_loss_timeout_s", lo=0.0, hi=60.0)
-        self._cfg_param("COM_OBL_RC_ACT", "offboard_loss_action", ptype=I32, lo=0, hi=7)
-        self._cfg_param("COM_DISARM_LAND", "land_disarm_delay_s", lo=0, hi=20)
-        self._cfg_param("COM_DISARM_PRFLT", "disarm_delay_s", lo=0, hi=20)
-        self._cfg_param("MIS_TAKEOFF_ALT", "takeoff_alt_m", lo=0, hi=80)
-        self._cfg_param("MPC_XY_VEL_MAX", "speed_max_m_s", lo=0, hi=20)
-        self._cfg_param("MPC_Z_VEL_MAX_UP", "climb_speed_m_s", lo=0.5, hi=8)
-        self._cfg_param("MPC_Z_VEL_MAX_DN", "descent_speed_m_s", lo=0.5, hi=4)
-        self._cfg_param("MPC_LAND_SPEED", "land_speed_m_s", lo=0.6, hi=4)
-        self._cfg_param("RTL_RETURN_ALT", "rtl_alt_m", lo=0, hi=150)
-        self._cfg_param("MOCK_VEL_TAU", "velocity_tau_s", lo=0.01, hi=10)
-        self._cfg_param("MOCK_ACCEL_MAX", "accel_max_m_s2", lo=0.1, hi=50)
-
-    def _cfg_param(self, name: str, attr: str, scale: float = 1.0, ptype: int = M.MAV_PARAM_TYPE_REAL32,
-                   lo: float = 0.0, hi: float = math.inf) -> None:
-        if ptype == M.MAV_PARAM_TYPE_INT32:
-            def get() -> float:
-                return float(getattr(self.cfg, attr))
-
-            def set_(v: float) -> None:
-                setattr(self.cfg, attr, int(v))
-            self._add_param(name, ptype, get, set_, lo, hi)
-        else:
-            super()._cfg_param(name, attr, scale, ptype, lo, hi)
-
-    # PX4 encodes integer parameters bytewise in the float field
-    def _encode_param_value(self, p: _Param) -> float:
-        if p.ptype == M.MAV_PARAM_TYPE_REAL32:
-            return float(p.get())
-        return _f32_from_i32(int(p.get()))
-
-    def _decode_param_value(self, p: _Param, raw: float) -> float:
-        if p.ptype == M.MAV_PARAM_TYPE_REAL32:
-            return float(raw)
-        return float(_i32_from_f32(raw))
-
-    def heartbeat_modes(self) -> tuple[int, int]:
-        """Return ``(base_mode, custom_mode)`` for HEARTBEAT (armed flag added by the caller)."""
-        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.mode in ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED"):
-            base |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
-        elif self.mode.startswith("AUTO") or self.mode == "OFFBOARD":
-            base |= M.MAV_MODE_FLAG_AUTO_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
-        return base, px4_custom_mode(self.mode)
-
-    def _msg_autopilot_version(self) -> Any:
-        caps = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
-                | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
-                | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
-        version = (1 << 24) | (15 << 16) | (0 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL
-        return self.mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                 0x26AC, 0x0011, 0x50583400000000 | self.sysid)
-
-    # ---- offboard stream
-    def offboard_stream_live(self) -> bool:
-        """True if the last set-point is younger than ``1 / offboard_min_rate_hz`` (0.5 s at 2 Hz).
-
-        PX4's offboard check only looks at the age of the last set-point, so a
-        client may send one set-point and switch at once while it keeps
-        streaming (MAVSDK's ``set_velocity_ned(); start()`` does exactly that).
-        """
-        return self.t_s - self._last_setpoint_s <= 1.0 / self.cfg.offboard_min_rate_hz + _EPS_S
-
-    def on_setpoint(self, use_pos: bool, use_vel: bool, use_acc: bool, pos: tuple, vel: tuple, acc: tuple,
-                    yaw_t: float | None, yaw_r: float | None) -> None:
-        """Act on a decoded SET_POSITION_TARGET_* (already converted to local NED)."""
-        self._last_setpoint_s = self.t_s
-        self._setpoint_times.append(self.t_s)
-        self._offboard_sp = (use_pos, use_vel, use_acc, pos, vel, acc, yaw_t, yaw_r)
-        if self.mode == "OFFBOARD":
-            self._apply_offboard()
-
-    def _apply_offboard(self) -> None:
-        sp = getattr(self, "_offboard_sp", None)
-        if sp is None:
-            return
-        if self.landed and self.armed:
-            use_pos, use_vel, _, pos, vel, _, _, _ = sp
-            climbing = (use_vel and vel[2] < -0.1) or (use_pos and pos[2] < self.pd - 0.3)
-            if not climbing:
-                self._ctl = ("idle",)
-                return
-        self._apply_setpoint(*sp)
-        if self._ctl[0] == "vel":  # PX4 holds the last set-point, no GUID_TIMEOUT
-            c = self._ctl
-            self._ctl = (*c[:-1], self.t_s)
-
-    # ---- modes
-    def set_mode(self, name: str) -> tuple[bool, str]:
-        """Try to switch flight mode; return (ok, reason)."""
-        if name not in self.MODES:
-            return False, "Mode not supported"
-        if name == self.mode and name != "AUTO.TAKEOFF":  # no state change: keep the current target
-            return True, ""
-        if name in self._NEEDS_POSITION and not self.ready:
-            return False, "Switching to mode failed: no valid global position"
-        if name == "OFFBOARD" and not self.offboard_stream_live():
-            return False, "Switching to Offboard is currently not available"
-        self._enter_mode(name)
-        return True, ""
-
-    def _enter_mode(self, name: str) -> None:
-        self.mode = name
-        self._failsafe = False
-        hold = ("hold", self.pn, self.pe, self.pd) if not self.landed else ("idle",)
-        if name == "OFFBOARD":
-            self._ctl = hold
-            self._apply_offboard()
-        elif name == "AUTO.TAKEOFF":
-            alt = self._pending_takeoff_alt_m if getattr(self, "_pending_takeoff_alt_m", None) else self.cfg.takeoff_alt_m
-            self._pending_takeoff_alt_m = None
-            self._ctl = ("takeoff_wait", self.pn, self.pe, -alt)
-            if self.armed:
-                self._start_takeoff()
-        elif name == "AUTO.LAND":
-            self._ctl = ("land", self.pn, self.pe) if not self.landed else ("idle",)
-        elif name == "AUTO.RTL":
-            self._ctl = ("rtl", "climb", min(self.pd, -self.cfg.rtl_alt_m)) if not self.landed else ("idle",)
-        else:
-            self._ctl = hold
-
-    def _start_takeoff(self) -> None:
-        c = self._ctl
-        if c[0] == "takeoff_wait":
-            self._ctl = ("takeoff", c[1], c[2], c[3])
-
-    def on_takeoff_complete(self) -> None:
-        super().on_takeoff_complete()
-        self.mode = "AUTO.LOITER"
-
-    def _mode_from_numbers(self, main: int, sub: int) -> int:
-        name = px4_mode_name(main, sub)
-        if name is None and main == PX4_MAIN["AUTO"] and sub == 0:
-            name = "AUTO.LOITER"
-        if name is None:
-            return M.MAV_RESULT_UNSUPPORTED
-        ok, reason = self.set_mode(name)
-        if not ok:
-            self.statustext(M.MAV_SEVERITY_CRITICAL, reason)
-            return M.MAV_RESULT_TEMPORARILY_REJECTED
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_do_set_mode(self, p: tuple, frame: Any, m: Any) -> Any:
-        if not _ival(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return M.MAV_RESULT_UNSUPPORTED
-        return self._mode_from_numbers(_ival(p[1]), _ival(p[2]))
-
-    def _h_set_mode(self, m: Any) -> None:
-        # PX4 turns SET_MODE into a DO_SET_MODE vehicle command, which commander acks
-        if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            cm = int(m.custom_mode)
-            result = self._mode_from_numbers((cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
-        else:
-            result = M.MAV_RESULT_UNSUPPORTED
-        self._ack(m, M.MAV_CMD_DO_SET_MODE, result)
-
-    def _cmd_arm_disarm(self, p: tuple, frame: Any, m: Any) -> Any:
-        force = _ival(p[1]) == _FORCE_MAGIC
-        if p[0] == 1.0:
-            if self.armed:
-                return M.MAV_RESULT_ACCEPTED
-            if not force:
-                reason = None
-                if not self.ready:
-                    reason = "Arming denied: Resolve system health failures first"
-                elif self.mode not in self._ARMABLE:
-                    reason = "Arming denied: not available in this mode"
-                elif self.mode == "OFFBOARD" and not self.offboard_stream_live():
-                    reason = "Arming denied: offboard signal lost"
-                if reason:
-                    self.statustext(M.MAV_SEVERITY_CRITICAL, reason)
-                    return M.MAV_RESULT_TEMPORARILY_REJECTED
-            self.arm()
-            if self._ctl[0] == "takeoff_wait":
-                self._start_takeoff()
-            elif self.mode == "OFFBOARD":
-                self._apply_offboard()
-            return M.MAV_RESULT_ACCEPTED
-        if p[0] == 0.0:
-            if not self.armed:
-                return M.MAV_RESULT_ACCEPTED
-            if not self.landed and not force:
-                self.statustext(M.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
-                return M.MAV_RESULT_TEMPORARILY_REJECTED
-            self.disarm("gcs")
-            return M.MAV_RESULT_ACCEPTED
-        return M.MAV_RESULT_DENIED
-
-    def _cmd_takeoff(self, p: tuple, frame: Any, m: Any) -> Any:
-        if not self.ready:
-            self.statustext(M.MAV_SEVERITY_CRITICAL, "Takeoff denied: no valid global position")
-            return M.MAV_RESULT_TEMPORARILY_REJECTED
-        if not self.landed:
-            return M.MAV_RESULT_TEMPORARILY_REJECTED
-        alt_amsl = p[6]
-        if math.isfinite(alt_amsl):
-            rel = alt_amsl - self.home.alt_m
-            self._pending_takeoff_alt_m = rel if rel > 0.5 else self.cfg.takeoff_alt_m
-        else:
-            self._pending_takeoff_alt_m = self.cfg.takeoff_alt_m
-        self._enter_mode("AUTO.TAKEOFF")
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_land(self, p: tuple, frame: Any, m: Any) -> Any:
-        self._enter_mode("AUTO.LAND")
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_rtl(self, p: tuple, frame: Any, m: Any) -> Any:
-        ok, reason = self.set_mode("AUTO.RTL")
-        return M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_TEMPORARILY_REJECTED
-
-    def _cmd_reposition(self, p: tuple, frame: Any, m: Any) -> Any:
-        if not self.ready or self.landed or not self.armed:
-            return M.MAV_RESULT_TEMPORARILY_REJECTED
-        lat, lon = _latlon_from_params(p, frame)
-        alt = p[6] if math.isfinite(p[6]) else self.alt_m
-        n, e, d = self.home.to_ned(lat, lon, alt)
-        self.mode = "AUTO.LOITER"
-        self._ctl = ("hold", n, e, d)
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_change_speed(self, p: tuple, frame: Any, m: Any) -> Any:
-        if p[1] > 0:
-            self.cfg.speed_max_m_s = float(p[1])
-            return M.MAV_RESULT_ACCEPTED
-        return M.MAV_RESULT_DENIED
-
-    def _logic(self) -> None:
-        if self.mode == "OFFBOARD" and self.armed and not self.landed:
-            if self.t_s - self._last_setpoint_s > self.cfg.offboard_loss_timeout_s:
-                self._offboard_failsafe()
-        super()._logic()
-
-    def _offboard_failsafe(self) -> None:
-        act = int(self.cfg.offboard_loss_action)
-        self.counters["offboard_failsafes"] += 1
-        self.statustext(M.MAV_SEVERITY_CRITICAL, "Failsafe activated: No offboard signal")
-        if act == 3:
-            self._enter_mode("AUTO.RTL")
-        elif act == 4:
-            self._enter_mode("AUTO.LAND")
-        elif act == 5:
-            self._enter_mode("AUTO.LOITER")
-        elif act in (6, 7):
-            self.mode = "AUTO.LOITER"
-            self.disarm("failsafe")
-        else:
-            # Position / Altitude / Manual with no RC sticks: PX4 descends (measured on SIH).
-            self._enter_mode({0: "POSCTL", 1: "ALTCTL", 2: "MANUAL"}[act])
-            self._ctl = ("land", self.pn, self.pe)
-        self._failsafe = True
-
-    def _touchdown_disarms(self, kind: str) -> bool:
-        # PX4's land detector disarms COM_DISARM_LAND after any touchdown
-        return True
-
-    def landed_state(self) -> int:
-        if self._ctl[0] == "takeoff_wait":
-            return M.MAV_LANDED_STATE_ON_GROUND
-        return super().landed_state()
-
-
-PX4Vehicle._handlers = {**MockVehicle._handlers, "SET_MODE": PX4Vehicle._h_set_mode}
-PX4Vehicle._commands = {
-    **MockVehicle._commands,
-    M.MAV_CMD_DO_SET_MODE: PX4Vehicle._cmd_do_set_mode,
-    M.MAV_CMD_COMPONENT_ARM_DISARM: PX4Vehicle._cmd_arm_disarm,
-    M.MAV_CMD_NAV_TAKEOFF: PX4Vehicle._cmd_takeoff,
-    M.MAV_CMD_NAV_LAND: PX4Vehicle._cmd_land,
-    M.MAV_CMD_NAV_RETURN_TO_LAUNCH: PX4Vehicle._cmd_rtl,
-    M.MAV_CMD_DO_REPOSITION: PX4Vehicle._cmd_reposition,
-    M.MAV_CMD_DO_CHANGE_SPEED: PX4Vehicle._cmd_change_speed,
-}
-
-
-def make_vehicle(personality: str, **kwargs: Any) -> MockVehicle:
-    """Create a vehicle of the given personality (``"ardupilot"`` or ``"px4"``)."""
-    if personality == "ardupilot":
-        return ArduPilotVehicle(**kwargs)
-    if personality == "px4":
-        return PX4Vehicle(**kwargs)
-    raise ValueError(f"personality: expected 'ardupilot' or 'px4', got {personality!r}")
