@@ -4,8 +4,9 @@ The crossing case is the one real ArduCopter and PX4 SITL showed (issue 12): fol
 about 6 m south and 2 m west of the leader, follower 3 about 2 m south and 7 m west, and their
 straight paths to their slots (3, 4) and (4, 3) m behind the leader cross. The assembly that
 translated while it climbed aborted there at 0.95-0.96 m on both autopilots; on this test's mock
-it aborted too: `aborted: minimum separation 0.96 m < 1 m (follower2-follower3, assembly)`
-(ArduPilot personality) and 0.99 m (PX4), flown with the bridge of commit de74989.
+(calibrated to them, sitl_mock's defaults) it aborts too: `aborted: minimum separation 0.94 m < 1 m
+(follower2-follower3, assembly)` on the ArduPilot personality and 0.93 m on PX4, flown with the
+bridge of commit de74989 (0.96 m and 0.99 m on the mock before its calibration).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from mavswarm.vehicle import MemoryTransport, TlogWriter, Vehicle
 from sitl_mock import Fleet
 from sitl_mock import VirtualClock as MockClock
 from sitl_mock.fleet import LocalFrame
-from sitl_mock.vehicle import make_vehicle
+from sitl_mock.personalities import make_vehicle
 from test_bridge import NAMES, mock_scenario
 
 CROSSING_SPOTS_NE_M = [(0.0, 0.0), (-6.0, -2.0), (-2.0, -7.0)]  # leader, follower 2, follower 3

@@ -42,8 +42,9 @@ def test_the_formation_converges_on_calibrated_px4(tmp_path):
     assert_converged_within_30_s(E)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12: the followers' straight assembly paths cross before the stagger")
 def test_assembly_from_crossing_take_off_spots_keeps_separation(tmp_path):
+    # fixed in the bridge (mavswarm/bridge/assembly.py: climb, then transit, then descend in order); the
+    # bridge of de74989 aborted here at 0.94 m (see tests/test_bridge_assembly.py)
     # issue 12's field: follower 2 took off ~6 m south and 2 m west of the leader, follower 3 ~2 m south and
     # 7 m west; their straight paths to the slots cross
     _, summary = _fly("ardupilot", tmp_path, homes_ned_m=[(0, 0, 0), (-6, -2, 0), (-2, -7, 0)])
