@@ -14,8 +14,10 @@ bridge:
   velocity_time_constant_s: 0.57
   accel_max_m_s2: 1.6
   min_separation_m: 1.0
-  # 1.41 m slots against a 1 m guard: PX4 SIH's positions wander 0.15-0.35 m (see configs/ardupilot-sitl.yaml)
-  formation_layer_m: 1.5
+  # 1.41 m slots against a 1 m guard: PX4 SIH's positions wander 0.15-0.35 m and its altitude estimates
+  # 0.4-0.56 m (sd, whether the bridge or PX4 holds the altitude): with a 1.5 m layer three of ten
+  # campaign draws met the guard at 0.98-1.00 m; the layer is the guard plus 3 sd of two altitudes
+  formation_layer_m: 2.5
   lost_link_timeout_s: 0.5          # PX4's own offboard-loss failsafe fires after COM_OF_LOSS_T = 1 s
   lost_link_abort_s: 3.0
   geofence_radius_m: 1000

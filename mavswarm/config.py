@@ -414,6 +414,7 @@ class BridgeConfig:
     velocity_gain_tau_s: float = 7.0  # ... before its own slow integrator realises the rest (bridge/setpoint.py)
     shortfall_gain_1_s: float = 0.5  # set-point bias integrator against a tracking shortfall (0: off; bridge/setpoint.py)
     shortfall_max_m_s: float = 2.0  # ... and its largest bias
+    altitude_hold: str = "bridge"  # bridge (climb-rate set-points) | autopilot (PX4: a z position set-point)
     formation_layer_m: float = 0.0  # follower i (0-based) flies the formation this much higher per index
     settle_window_s: float = 1.0  # the settle rule judges each error's mean over this window (0: the raw errors)
     origin: tuple[float, float, float] | None = None  # None: the leader's first fix
@@ -731,6 +732,7 @@ def _bridge(node: Node) -> BridgeConfig:
         velocity_gain_tau_s=node.get_float("velocity_gain_tau_s", d.velocity_gain_tau_s, gt=0.0, le=600.0),
         shortfall_gain_1_s=node.get_float("shortfall_gain_1_s", d.shortfall_gain_1_s, ge=0.0, le=10.0),
         shortfall_max_m_s=node.get_float("shortfall_max_m_s", d.shortfall_max_m_s, ge=0.0, le=20.0),
+        altitude_hold=node.get_str("altitude_hold", d.altitude_hold, choices=("bridge", "autopilot")),
         formation_layer_m=node.get_float("formation_layer_m", d.formation_layer_m, ge=0.0, le=50.0),
         settle_window_s=node.get_float("settle_window_s", d.settle_window_s, ge=0.0, le=30.0),
         origin=origin,

@@ -96,6 +96,8 @@ JUMP_ACCEL_MARGIN_M_S2 = 5.0
 
 #: SET_POSITION_TARGET_* type_mask: velocity only (ignore position, acceleration, yaw, yaw rate).
 VELOCITY_TYPE_MASK = 0x0DC7
+#: horizontal velocity and a z position (PX4 holds the altitude itself; ArduPilot does not take this mix)
+VELOCITY_XY_Z_TYPE_MASK = 0x0DE3
 
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
 #: PX4 (main mode, sub mode) as packed into custom_mode bytes 2 and 3.
@@ -405,6 +407,7 @@ class Vehicle:
         #: (receive time, step NED m, autopilot time step s) of every position jump seen
         self.position_jumps: list[tuple[float, tuple[float, float, float], float]] = []
         self.last_setpoint: tuple[float, float, float] | None = None
+        self.last_setpoint_z_m: float | None = None  # the z position of the last set-point, when it had one
         self.last_setpoint_s = -math.inf
 
     # ------------------------------------------------------------ receive
@@ -612,7 +615,10 @@ class Vehicle:
         after GUID_TIMEOUT; commands that wait for an ACK must not starve them.
         """
         if self.last_setpoint is not None and self.clock.now() - self.last_setpoint_s >= period_s:
-            self.send_velocity_ned(*self.last_setpoint)
+            if self.last_setpoint_z_m is not None:
+                self.send_velocity_xy_z(self.last_setpoint[0], self.last_setpoint[1], self.last_setpoint_z_m)
+            else:
+                self.send_velocity_ned(*self.last_setpoint)
 
     def wait_heartbeat(self, timeout_s: float = 10.0) -> None:
         """Wait for the first heartbeat from the vehicle (sends ours meanwhile, for udpout peers)."""
@@ -781,10 +787,25 @@ class Vehicle:
         now = self.clock.now()
         t_ms = int(now * 1000) & 0xFFFFFFFF
         self.last_setpoint = (vn_m_s, ve_m_s, vd_m_s)
+        self.last_setpoint_z_m = None
         self.last_setpoint_s = now
         self.mav.set_position_target_local_ned_send(
             t_ms, self.target_system or 1, self.target_component, mavlink.MAV_FRAME_LOCAL_NED,
             VELOCITY_TYPE_MASK, 0, 0, 0, vn_m_s, ve_m_s, vd_m_s, 0, 0, 0, 0, 0,
+        )
+
+    def send_velocity_xy_z(self, vn_m_s: float, ve_m_s: float, z_m: float) -> None:
+        """Horizontal velocity with a z position in the vehicle's own LOCAL_NED frame (type_mask 0x0DE3):
+        the autopilot holds the altitude with its own controller. PX4 takes the mix per axis (unused
+        fields NaN); ArduPilot does not, so the bridge uses it on PX4 only (``bridge.altitude_hold``)."""
+        now = self.clock.now()
+        t_ms = int(now * 1000) & 0xFFFFFFFF
+        self.last_setpoint = (vn_m_s, ve_m_s, 0.0)
+        self.last_setpoint_z_m = z_m
+        self.last_setpoint_s = now
+        self.mav.set_position_target_local_ned_send(
+            t_ms, self.target_system or 1, self.target_component, mavlink.MAV_FRAME_LOCAL_NED,
+            VELOCITY_XY_Z_TYPE_MASK, 0, 0, z_m, vn_m_s, ve_m_s, 0, 0, 0, 0, 0, 0,
         )
 
     def readiness(self) -> str:

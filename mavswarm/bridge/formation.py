@@ -484,7 +484,12 @@ class Bridge:
             vn, ve = comp.command(self.clock.now(), vn, ve, float(vel[0]), float(vel[1]), clamped=sp > top)
         if self.cfg.velocity_gain != 1.0:
             vn, ve = self.gain_filters[self._k(v)].command(self.clock.now(), vn, ve)
-        v.send_velocity_ned(vn, ve, self._vd(v, altitude_m))
+        if self.cfg.altitude_hold == "autopilot" and v.dialect == "px4":
+            # PX4 holds the altitude itself: z in its local frame, whose origin is (about) its home
+            target = self.altitudes_m[self._k(v)] if altitude_m is None else altitude_m
+            v.send_velocity_xy_z(vn, ve, -target)
+        else:
+            v.send_velocity_ned(vn, ve, self._vd(v, altitude_m))
 
     def hold_all(self, reason: str) -> None:
         """Command every reachable vehicle to stop and hold (zero velocity, then BRAKE/LOITER)."""
