@@ -48,6 +48,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from .clock import Clock
 from .config import BridgeConfig, Scenario
 from .control import FormationLaw
+from .taps import Tap, Taps, TickRecord  # taps (issue 16)
 from .vehicle import NotReady, Vehicle, VehicleError
 
 __all__ = [
@@ -201,19 +202,11 @@ def make_links(scenario: Scenario, clock: Clock | None = None) -> NeighbourLinks
 
 
 def link_lines(links: dict) -> list[str]:
-    """One line per delayed link of a run summary: delays, observed reliability, Lemma 1 beside it."""
-    out = []
-    for name, s in links.items():
-        if isinstance(s, dict) and s.get("count"):
-            lem = s.get("lemma1") or {}
-            line = (f"  link {name}: {s['count']} states, mean delay {s['mean_delay_s'] * 1e3:.2f} ms, within "
-                    f"{s['tau_max_s'] * 1e3:.1f} ms: {s['observed_reliability']:.4f} ± "
-                    f"{s['observed_reliability_stderr']:.4f}")
-            if lem:
-                line += (f" (Lemma 1 at {lem['distance_m']:.2f} m: approx {lem['approx']:.4f}, "
-                         f"exact {lem['exact']:.4f})")
-            out.append(line)
-    return out
+    """One line per delayed link of a run summary: median and p95 delay, the fraction within τ beside
+    Lemma 1, drops and late arrivals, the worst delay (:func:`mavswarm.linkstats.headline_line`)."""
+    from .linkstats import headline_line  # issue 16: lead with what a reader can trust
+
+    return [headline_line(name, s) for name, s in links.items() if isinstance(s, dict) and s.get("count")]
 
 
 @dataclass
@@ -299,6 +292,7 @@ class Bridge:
         stop_requested: Callable[[], bool] | None = None,
         on_second: Callable[[str], None] | None = None,
         on_tick: Callable[[float, np.ndarray, np.ndarray], None] | None = None,
+        taps: Sequence[Tap] = (),  # taps (issue 16): read-only observers, see mavswarm.taps
     ):
         self.sc = scenario
         self.cfg: BridgeConfig = scenario.bridge
@@ -311,6 +305,9 @@ class Bridge:
         self.stop_requested = stop_requested or (lambda: False)
         self.on_second = on_second
         self.on_tick = on_tick
+        self.taps = Taps(taps)  # taps (issue 16)
+        for k, v in enumerate(self.vehicles if self.taps else ()):  # taps (issue 16)
+            v.listeners.append(self.taps.listener(k))  # taps (issue 16)
         self.n = n
         fs = scenario.formation.followers
         self.offsets = np.array([f.offset_m for f in fs], float)  # (n, 2): leader minus follower
@@ -492,6 +489,8 @@ class Bridge:
 
     def _event(self, text: str) -> None:
         self.summary.events.append((round(self.clock.now(), 3), text))
+        if self.taps:  # taps (issue 16)
+            self.taps.event(self.summary.events[-1][0], text)  # taps (issue 16)
 
     def _report_stale(self, stale_rows: np.ndarray, delays: np.ndarray, tele_age: np.ndarray, now: float) -> None:
         """Events when a follower starts and stops holding on stale information.
@@ -1063,6 +1062,9 @@ class Bridge:
                 settled = hold is not None and now - max(last_bad, self.t_engage_s) >= hold
             if self.on_tick is not None and phase == "formation":
                 self.on_tick(now - self.t_engage_s, pos.copy(), np.concatenate([e_spacing, e_vel], axis=1))
+            if self.taps:  # taps (issue 16)
+                self.taps.tick(TickRecord(now, phase, self.t_engage_s, pos.tolist(), vel.tolist(), e_spacing.tolist(),
+                                          e_vel.tolist(), delays.tolist(), dmin))  # taps (issue 16)
             if self._csv is not None:
                 row: list[Any] = [f"{now:.4f}", phase]
                 for i, v in enumerate(self.vehicles):

@@ -116,6 +116,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     from .bridge import Bridge, link_lines, make_links
     from .clock import WallClock
     from .vehicle import EndpointError, TlogWriter, Vehicle, exposed_address, load_signing_key, open_transport
+    from .watching import WatchError, close_taps, final_report, open_taps
 
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration must be > 0, got {args.duration:g}")
@@ -139,6 +140,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     vehicles = []
+    taps: list = []
     try:
         try:
             key = load_signing_key(None if sc.vehicles.signing_key_file is None else str(sc.vehicles.signing_key_file),
@@ -160,9 +162,15 @@ def _cmd_fly(args: argparse.Namespace) -> int:
                 raise ConfigError(args.config, f"{where}.connection", str(exc)) from None
             vehicles.append(Vehicle(ep.role, transport, clock, ep.system_id, sc.vehicles.dialect, tlog,
                                     signing_key=key))
-        bridge = Bridge(sc, vehicles, clock, links=make_links(sc, clock), log_dir=log_dir,
+        links = make_links(sc, clock)
+        try:  # --gcs / --view (issue 16)
+            taps = open_taps("mavswarm fly", sc, vehicles, links, args.gcs, args.view,
+                             lambda m: print(m, flush=True))
+        except WatchError as exc:
+            raise UsageError(str(exc)) from None
+        bridge = Bridge(sc, vehicles, clock, links=links, log_dir=log_dir,
                         stop_requested=lambda: stop["signal"] != 0,
-                        on_second=lambda line: print(line, flush=True))
+                        on_second=lambda line: print(line, flush=True), taps=taps)
         print(f"mavswarm fly: logs in {log_dir}", flush=True)
         failed = bridge.try_setup()
         if failed is not None:
@@ -174,10 +182,12 @@ def _cmd_fly(args: argparse.Namespace) -> int:
               f"{d['worst_spacing_error_m']} m, min separation {d['min_separation_m']} m", flush=True)
         for line in link_lines(d["links"]):
             print(line, flush=True)
+        final_report("mavswarm fly", log_dir, lambda m: print(m, flush=True))
         if stop["signal"]:
             return 128 + stop["signal"]
         return EXIT_OK if summary.converged else EXIT_FAILED
     finally:
+        close_taps(taps)
         tlog.close()
         for v in vehicles:
             v.close()
@@ -267,6 +277,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
                                                           file=sys.stderr, flush=True),
                    figures=not args.no_figures)
     written = write_report(rep, out, figures=not args.no_figures)
+    from .watching import final_report
+
+    final_report("mavswarm plan", out, lambda m: print(m, file=sys.stderr, flush=True))
     d = rep.to_dict()
     if args.json:
         print((out / "report.json").read_text())
@@ -286,6 +299,17 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         print(f"  report: {out / 'report.md'}" + (f"; figures skipped: {'; '.join(written['skipped'])}"
                                                  if written["skipped"] else ""))
     return EXIT_OK if rep.go else EXIT_FAILED
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from .report import ReportError, write_report
+
+    try:
+        path = write_report(args.run_dir)
+    except ReportError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"mavswarm report: {path}")
+    return EXIT_OK
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -334,6 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--log-dir", default="runs", metavar="DIR", help="where logs go (default: runs/)")
     f.add_argument("--speedup", type=float, default=1.0, metavar="N",
                    help="simulated seconds per wall second (only against sitl-mock --speedup N)")
+    f.add_argument("--gcs", default=None, metavar="CONNECTION",
+                   help="forward every vehicle's MAVLink to and from a ground station, e.g. udpout:127.0.0.1:14550")
+    f.add_argument("--view", default=None, metavar="[HOST:]PORT", help="serve a live view of the run (127.0.0.1 by default)")
     f.set_defaults(func=_cmd_fly)
     pl = sub.add_parser(
         "plan",
@@ -362,7 +389,16 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--density", type=float, default=5e-2, metavar="L", help="interferers per m^2 (default 0.05)")
     dm.add_argument("--log-dir", default="runs", metavar="DIR", help="where logs and figures go (default runs/)")
     dm.add_argument("--no-figures", action="store_true", help="skip the figures")
+    dm.add_argument("--gcs", default=None, metavar="CONNECTION",
+                   help="forward every vehicle's MAVLink to and from a ground station, e.g. udpout:127.0.0.1:14550")
+    dm.add_argument("--view", default=None, metavar="[HOST:]PORT", help="serve a live view of the run (127.0.0.1 by default)")
     dm.set_defaults(func=_cmd_demo)
+
+    rp = sub.add_parser("report", help="write a run's report.html (fly, demo or plan folder)",
+                        description="One self-contained, interactive report.html from a run's records "
+                        "(ticks.csv, summary.json; a plan's report.json).")
+    rp.add_argument("run_dir", metavar="RUN_DIR", help="a runs/fly-*, runs/demo-* or plan folder")
+    rp.set_defaults(func=_cmd_report)
 
     sh = sub.add_parser(
         "shim",

@@ -411,6 +411,8 @@ class BridgeConfig:
     runup_gain_1_s: float = 0.8
     runup_ic_s: float | None = None  # the initial errors come in over the run-up's last ... s (None: from their size)
     origin: tuple[float, float, float] | None = None  # None: the leader's first fix
+    gcs: str | None = None  # ground-station connection string the swarm's traffic is forwarded to (mavswarm.gcs)
+    view: str | None = None  # [HOST:]PORT of the live view (mavswarm.view)
 
 
 @dataclass(frozen=True)
@@ -722,6 +724,8 @@ def _bridge(node: Node) -> BridgeConfig:
         runup_ic_s=(None if node.child("runup_ic_s", None).value is None
                     else node.get_float("runup_ic_s", gt=0.0, le=600.0)),
         origin=origin,
+        gcs=None if node.child("gcs", None).value is None else node.get_str("gcs"),
+        view=None if node.child("view", None).value is None else str(node.child("view").value),
     )
     node.done()
     if out.lost_link_abort_s < out.lost_link_timeout_s:

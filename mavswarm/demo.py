@@ -114,12 +114,14 @@ def _demo_scenario(connections: list[str], density: float):
 
 
 def _delay_brief(links) -> str:
-    st = links.stats()
+    from .linkstats import headline
+
     parts = []
-    for name, s in st.items():
+    for name, s in links.stats(model=False).items():
         if isinstance(s, dict) and s.get("count"):
-            parts.append(f"{name} {s['mean_delay_s'] * 1e3:.1f} ms/{s['observed_reliability']:.0%}")
-    return ("  delay mean/within τ: " + ", ".join(parts)) if parts else ""
+            h = headline(s)
+            parts.append(f"{name} {h['median_delay_s'] * 1e3:.1f}/{h['p95_delay_s'] * 1e3:.1f} ms/{h['within_tau']:.0%}")
+    return ("  delay median/p95/within τ: " + ", ".join(parts)) if parts else ""
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -135,6 +137,7 @@ def run_demo(args: argparse.Namespace) -> int:
     mock = None
     vehicles: list[Vehicle] = []
     tlog = None
+    taps: list = []
     try:
         print(f"mavswarm demo: starting sitl-mock (3 {args.personality} vehicles, {args.speedup:g}x real time)",
               flush=True)
@@ -149,11 +152,20 @@ def run_demo(args: argparse.Namespace) -> int:
         for ep in (sc.vehicles.leader, *sc.vehicles.followers):
             vehicles.append(Vehicle(ep.role, open_transport(ep.connection), clock, ep.system_id, "auto", tlog))
         links = make_links(sc, clock)
+        from .watching import WatchError, open_taps
+
+        try:
+            taps += open_taps("mavswarm demo", sc, vehicles, links, getattr(args, "gcs", None),
+                              getattr(args, "view", None), lambda m: print(m, flush=True))
+        except WatchError as exc:
+            print(f"mavswarm demo: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         ticks: dict[str, list] = {"t": [], "pos": [], "err": []}
         bridge = Bridge(
             sc, vehicles, clock, links=links, log_dir=out, stop_requested=lambda: stop["signal"] != 0,
             on_second=lambda line: print(line + (_delay_brief(links) if line.startswith("t=") else ""), flush=True),
             on_tick=lambda t, p, e: (ticks["t"].append(t), ticks["pos"].append(p), ticks["err"].append(e)),
+            taps=taps,
         )
         print(f"mavswarm demo: delay shim = wireless model, λ = {args.density:g} UAV/m², "
               f"requirement {sc.stability.delay_requirement_s * 1e3:.1f} ms; logs in {out}", flush=True)
@@ -169,12 +181,18 @@ def run_demo(args: argparse.Namespace) -> int:
         for line in link_lines(d["links"]):
             print(line)
         if not args.no_figures and ticks["t"]:
-            _figures(sc, ticks, out)
+            _figures(sc, ticks, out, d["links"])
+        from .watching import final_report
+
+        final_report("mavswarm demo", out, lambda m: print(m, flush=True))
         print(f"mavswarm demo: logs in {out}")
         if stop["signal"]:
             return 128 + stop["signal"]
         return EXIT_OK if summary.converged else EXIT_FAILED
     finally:
+        from .watching import close_taps
+
+        close_taps(taps)
         for v in vehicles:
             v.close()
         if tlog is not None:
@@ -185,7 +203,7 @@ def run_demo(args: argparse.Namespace) -> int:
             signal.signal(sig, h)
 
 
-def _figures(sc, ticks, out: Path) -> None:
+def _figures(sc, ticks, out: Path, links: dict | None = None) -> None:
     try:
         from . import figures
     except ImportError:
@@ -194,8 +212,11 @@ def _figures(sc, ticks, out: Path) -> None:
     ids = [f.id for f in sc.formation.followers]
     figures.fig2(np.array(ticks["t"]), np.array(ticks["err"]), ids, out / "fig2_errors.png",
                  "Errors over time (this demo: delays from the wireless model)")
+    observed = [(name, s["mean_distance_m"], s["observed_reliability"], s["observed_reliability_stderr"])
+                for name, s in (links or {}).items()
+                if isinstance(s, dict) and s.get("count") and s.get("mean_distance_m") is not None]
     figures.fig3(sc.wireless.link, list(sc.wireless.interferer_densities_per_m2), sc.stability.delay_requirement_s,
-                 out / "fig3_reliability.png", target=sc.reliability.target)
+                 out / "fig3_reliability.png", target=sc.reliability.target, observed=observed)
     figures.trajectories(np.array(ticks["pos"]), ["leader"] + [f"follower{i}" for i in ids],
                          out / "trajectories.png")
     print(f"mavswarm demo: figures fig2_errors.png, fig3_reliability.png, trajectories.png in {out}")

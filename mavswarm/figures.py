@@ -50,8 +50,10 @@ def fig2(t_s: np.ndarray, err: np.ndarray, follower_ids: list[int], path: Path, 
 
 def fig3(link: rel.LinkParams, densities: list[float], requirement_s: float, path: Path,
          mc_points: dict[float, list[tuple[float, float, float]]] | None = None, spacing_max_m: float = 20.0,
-         target: float | None = None) -> Path:
-    """Reliability versus spacing per density; ``mc_points[λ] = [(d, p, stderr), ...]``."""
+         target: float | None = None, observed: list[tuple[str, float, float, float]] | None = None) -> Path:
+    """Reliability versus spacing per density; ``mc_points[λ] = [(d, p, stderr), ...]`` (Monte Carlo of
+    the Poisson field), ``observed = [(label, d, p, stderr), ...]`` (a run's links at their mean distance).
+    The title names only what is drawn."""
     d = np.linspace(0.25, spacing_max_m, 300)
     fig, ax = plt.subplots(figsize=(7, 5))
     for lam in densities:
@@ -60,6 +62,10 @@ def fig3(link: rel.LinkParams, densities: list[float], requirement_s: float, pat
                 label=f"Lemma 1, λ={lam:g}")
         for dd, p, se in (mc_points or {}).get(lam, []):
             ax.errorbar(dd, p, yerr=3 * se, fmt="o", color=line.get_color(), ms=4)
+    for k, (label, dd, p, se) in enumerate(observed or []):
+        ax.errorbar(dd, p, yerr=3 * se, fmt="s", color="k", mfc="none", ms=6, capsize=3,
+                    label="this run's links (± 3σ)" if k == 0 else None)
+        ax.annotate(label, (dd, p), textcoords="offset points", xytext=(5, -12), fontsize=7)
     if target is not None:
         ax.axhline(target, color="k", lw=0.8, ls=":", label=f"target {target:g}")
     ax.set_xlabel("follower spacing (m)")
@@ -67,7 +73,12 @@ def fig3(link: rel.LinkParams, densities: list[float], requirement_s: float, pat
     ax.set_ylim(0, 1.02)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title("Fig. 3: reliability vs spacing (lines: analysis; dots: Monte Carlo ± 3σ)")
+    shown = ["lines: analysis"]
+    if any((mc_points or {}).get(lam) for lam in densities):
+        shown.append("dots: Monte Carlo ± 3σ")
+    if observed:
+        shown.append("squares: this run's links ± 3σ")
+    ax.set_title(f"Fig. 3: reliability vs spacing ({'; '.join(shown)})", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,0 +1,152 @@
+// mavswarm live view and report: one renderer, two sources (a polling server, or data embedded in the page).
+(function () {
+  "use strict";
+  var MAXPTS = 6000, TRAIL_S = 20.0, POLL_MS = 100;
+  var COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf"];
+  var GUARD = /hold|abort|lost|jump|stale|reboot|separation|geofence|interrupt/i;
+  var S = { meta: null, seq: 0, t: [], phase: [], pos: [], err: [], minsep: [], events: [], links: {},
+            tEngage: null, summary: null, live: true };
+  var view = window.mavswarmView = { updates: 0, errors: 0, lastT: null, state: S };
+
+  function fmt(x, d) { return (x === null || x === undefined || !isFinite(x)) ? "n/a" : x.toFixed(d); }
+  function ms(x) {
+    if (x === null || x === undefined) return "n/a";
+    return x < 10 ? (x * 1e3).toFixed(1) + " ms" : x.toFixed(1) + " s";
+  }
+  function el(id) { return document.getElementById(id); }
+
+  function merge(d) {
+    if (d.meta) S.meta = d.meta;
+    var k = d.ticks;
+    for (var i = 0; i < k.t.length; i++) {
+      S.t.push(k.t[i]); S.phase.push(k.phase[i]); S.pos.push(k.pos[i]); S.err.push(k.err[i]);
+      S.minsep.push(k.min_sep[i]);
+    }
+    if (S.t.length > MAXPTS) {
+      var cut = S.t.length - MAXPTS;
+      ["t", "phase", "pos", "err", "minsep"].forEach(function (f) { S[f].splice(0, cut); });
+    }
+    if (k.t_engage_s !== undefined && k.t_engage_s !== null) S.tEngage = k.t_engage_s;
+    if (d.seq !== undefined) S.seq = d.seq;
+    S.events = d.events || S.events;
+    S.links = d.links || S.links;
+    S.summary = d.summary || S.summary;
+    S.live = d.live;
+  }
+
+  function formation() {
+    var m = S.meta, n = S.pos.length, traces = [];
+    if (!n) return;
+    var last = S.pos[n - 1], tLast = S.t[n - 1];
+    var i0 = 0;
+    if (S.live) { while (i0 < n - 1 && S.t[i0] < tLast - TRAIL_S) i0++; }
+    var slotsX = m.slots_m.map(function (s) { return s[1]; }), slotsY = m.slots_m.map(function (s) { return s[0]; });
+    traces.push({ x: slotsX, y: slotsY, mode: "markers", name: "target slots", hoverinfo: "name",
+                  marker: { symbol: "circle-open", size: 16, color: "#555", line: { width: 2 } } });
+    m.names.forEach(function (name, v) {
+      var xs = [], ys = [];
+      for (var i = i0; i < n; i++) {
+        var p = S.pos[i], l = p[0];
+        if (p[v] && l && p[v][0] !== null && l[0] !== null) { xs.push(p[v][1] - l[1]); ys.push(p[v][0] - l[0]); }
+      }
+      var c = COLORS[v % COLORS.length];
+      traces.push({ x: xs, y: ys, mode: "lines", name: name + " trail", showlegend: false,
+                    line: { color: c, width: 1.5 }, opacity: 0.6, hoverinfo: "skip" });
+      traces.push({ x: [last[v][1] - last[0][1]], y: [last[v][0] - last[0][0]], mode: "markers+text", name: name,
+                    text: [name], textposition: "top center",
+                    marker: { size: 12, color: c, symbol: v === 0 ? "diamond" : "circle" } });
+    });
+    Plotly.react("formation", traces, {
+      title: { text: "formation (relative to the leader), t = " + fmt(tLast, 1) + " s", font: { size: 13 } },
+      margin: { l: 45, r: 10, t: 30, b: 35 }, xaxis: { title: "east (m)", zeroline: false },
+      yaxis: { title: "north (m)", scaleanchor: "x", zeroline: false }, legend: { orientation: "h", y: -0.2 },
+      uirevision: "formation" }, { displaylogo: false, responsive: true });
+  }
+
+  function errors(div, base, unit, what) {
+    var m = S.meta, traces = [];
+    m.follower_ids.forEach(function (fid, i) {
+      ["x", "y"].forEach(function (ax, a) {
+        var ys = S.err.map(function (e) { return e[i] ? e[i][base + a] : null; });
+        traces.push({ x: S.t, y: ys, mode: "lines", name: what + fid + " " + ax,
+                      line: { color: COLORS[(i + 1) % COLORS.length], dash: a ? "dash" : "solid", width: 1.3 } });
+      });
+    });
+    var shapes = [];
+    if (S.tEngage !== null && isFinite(S.tEngage)) {
+      shapes.push({ type: "line", x0: S.tEngage, x1: S.tEngage, yref: "paper", y0: 0, y1: 1,
+                    line: { dash: "dot", color: "#888", width: 1 } });
+    }
+    Plotly.react(div, traces, {
+      title: { text: (base ? "velocity" : "spacing") + " error (" + unit + ") per follower; dotted: formation engaged",
+               font: { size: 12 } },
+      margin: { l: 45, r: 10, t: 26, b: 30 }, xaxis: { title: "run time (s)" }, shapes: shapes,
+      legend: { font: { size: 9 } }, uirevision: div }, { displaylogo: false, responsive: true });
+  }
+
+  function links() {
+    var names = Object.keys(S.links).sort(), body = el("linktable").tBodies[0];
+    var obs = [], se = [], apx = [], ex = [];
+    var rows = names.map(function (nm) {
+      var h = S.links[nm], l1 = h.lemma1;
+      obs.push(h.within_tau); se.push(3 * (h.within_tau_stderr || 0));
+      apx.push(l1 ? l1.approx : null); ex.push(l1 ? l1.exact : null);
+      return "<tr><td>" + nm + "</td><td>" + h.count + "</td><td>" + ms(h.median_delay_s) + "</td><td>" +
+        ms(h.p95_delay_s) + "</td><td>" + fmt(h.within_tau, 4) + " ± " + fmt(h.within_tau_stderr, 4) + "</td><td>" +
+        (l1 ? fmt(l1.approx, 4) + " / " + fmt(l1.exact, 4) + " at " + fmt(l1.distance_m, 2) + " m" : "n/a") +
+        "</td><td>" + h.dropped + "</td><td>" + h.late + "</td><td>" + ms(h.worst_delay_s) + "</td></tr>";
+    });
+    body.innerHTML = rows.join("") || "<tr><td colspan=9>no delayed links in this run (pass-through)</td></tr>";
+    var tau = S.meta.tau_max_s;
+    Plotly.react("links", [
+      { type: "bar", x: names, y: obs, name: "observed (± 3σ)", error_y: { type: "data", array: se, visible: true } },
+      { type: "bar", x: names, y: apx, name: "Lemma 1" },
+      { type: "bar", x: names, y: ex, name: "exact (Nakagami)" }
+    ], { title: { text: "per link: P[delay ≤ " + (tau ? (tau * 1e3).toFixed(1) + " ms" : "τ") + "]",
+                  font: { size: 12 } },
+         barmode: "group", yaxis: { range: [0, 1.05] }, margin: { l: 40, r: 10, t: 26, b: 30 },
+         legend: { orientation: "h", y: -0.15 }, uirevision: "links" }, { displaylogo: false, responsive: true });
+  }
+
+  function status() {
+    var n = S.t.length;
+    if (n) {
+      el("phase").textContent = S.summary ? S.summary.outcome : S.phase[n - 1];
+      el("clock").textContent = fmt(S.t[n - 1], 2);
+      el("minsep").textContent = fmt(S.minsep[n - 1], 2);
+    }
+    el("events").innerHTML = S.events.map(function (e) {
+      var txt = String(e[1]).replace(/&/g, "&amp;").replace(/</g, "&lt;");
+      return "<li" + (GUARD.test(txt) ? ' class="guard"' : "") + ">t=" + fmt(e[0], 2) + " s: " + txt + "</li>";
+    }).join("");
+    if (S.summary) {
+      var s = S.summary, keys = Object.keys(s).filter(function (k) { return typeof s[k] !== "object" || s[k] === null; });
+      el("summary").innerHTML = "<b>Summary</b><table id='summarytable'>" + keys.map(function (k) {
+        var v = s[k];
+        return "<tr><td>" + k + "</td><td>" + (typeof v === "number" ? fmt(v, 3) : (v === null ? "n/a" : v)) + "</td></tr>";
+      }).join("") + "</table>";
+    }
+  }
+
+  function draw() {
+    if (!S.meta) return;
+    formation();
+    errors("spacing", 0, "m", "δ1");
+    errors("velocity", 2, "m/s", "z");
+    links();
+    status();
+    view.updates += 1;
+    view.lastT = S.t.length ? S.t[S.t.length - 1] : null;
+  }
+
+  function poll() {
+    fetch("/api/state?since=" + S.seq, { cache: "no-store" })
+      .then(function (r) { if (!r.ok) throw new Error("HTTP " + r.status); return r.json(); })
+      .then(function (d) { merge(d); draw(); el("conn").textContent = "live"; })
+      .catch(function (e) { view.errors += 1; el("conn").textContent = "not connected (" + e.message + ")"; })
+      .then(function () { setTimeout(poll, POLL_MS); });
+  }
+
+  if (window.MAVSWARM_DATA) { merge(window.MAVSWARM_DATA); draw(); el("conn").textContent = "report"; }
+  else { poll(); }
+})();
