@@ -9,14 +9,22 @@ udpout:127.0.0.1:14550`` (or the config's ``bridge.gcs``):
 * every frame the ground station sends is routed, unchanged, to the vehicle
   its ``target_system`` names (to all of them when it names none or 0), so it
   can change a mode or take over; it goes out through the vehicle's own link
-  (its .tlog records it);
+  (its .tlog records it). Telemetry rates stay the bridge's: a ground
+  station's REQUEST_DATA_STREAM and MAV_CMD_SET_MESSAGE_INTERVAL are not passed
+  on (counted as ``filtered``; MAVProxy asks for 4 Hz streams, the bridge flies on 40 Hz);
 * the bridge publishes its own state there as MAVLink, from its own component
-  (system 255, component 191, ``MAV_COMP_ID_ONBOARD_COMPUTER``; a HEARTBEAT of
-  type ONBOARD_CONTROLLER once a second): NAMED_VALUE_FLOAT per follower
-  ``f<id>dx``/``f<id>dy`` (spacing error, m), ``f<id>zx``/``f<id>zy``
-  (velocity error, m/s), ``f<id>age`` (age of the leader's state it acts on, s)
-  and ``min_sep`` (m), at ``publish_rate_hz``; STATUSTEXT for every phase
-  change and every event the bridge records (guards, holds).
+  id (191, ``MAV_COMP_ID_ONBOARD_COMPUTER``) under the system id of the vehicle
+  the values are about, as a companion computer on that vehicle would:
+  NAMED_VALUE_FLOAT per follower ``f<id>dx``/``f<id>dy`` (spacing error, m),
+  ``f<id>zx``/``f<id>zy`` (velocity error, m/s), ``f<id>age`` (age of the
+  leader's state it acts on, s) from the follower's system id, and ``min_sep``
+  (m) from the leader's, at ``publish_rate_hz``; STATUSTEXT for every phase
+  change and every event the bridge records (guards, holds), from the leader's.
+  Ground stations keep their state per system id (MAVProxy's ``status
+  NAMED_VALUE_FLOAT*`` shows the selected vehicle's; its graph module takes
+  them all, ``graph NAMED_VALUE_FLOAT[f2dx].value``). No HEARTBEAT from that
+  component: it would stand in for the vehicle's own in a ground station's
+  per-system cache.
 
 Nothing here runs on the control loop but a few deque appends: the socket is
 served by the forwarder's own thread; frames queued beyond ``queue_len``
@@ -45,9 +53,16 @@ from .vehicle import EndpointError, Vehicle, exposed_address, open_transport
 
 __all__ = ["GcsForwarder", "BRIDGE_SYSTEM_ID", "BRIDGE_COMPONENT_ID"]
 
-BRIDGE_SYSTEM_ID = 255
+BRIDGE_SYSTEM_ID = 255  # the bridge's system id towards the vehicles (and the ground-station endpoint's)
 BRIDGE_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191: not an autopilot (1), not MAVProxy (230)
 _STATUSTEXT_LEN = 50
+
+
+def _rate_request(m: Any) -> bool:
+    """A request that would change a vehicle's telemetry rates (the bridge's to set)."""
+    t = m.get_type()
+    return t == "REQUEST_DATA_STREAM" or (t in ("COMMAND_LONG", "COMMAND_INT")
+                                          and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)
 
 
 class _Null:
@@ -72,6 +87,8 @@ class GcsForwarder:
         NAMED_VALUE_FLOAT rate.
     queue_len : int
         Frames held for the ground station at most (older ones are dropped).
+    transport : Transport, optional
+        An open endpoint instead of ``connection`` (tests).
 
     Raises
     ------
@@ -80,21 +97,22 @@ class GcsForwarder:
     """
 
     def __init__(self, connection: str, vehicles: Sequence[Vehicle], follower_ids: Sequence[int],
-                 publish_rate_hz: float = 10.0, queue_len: int = 4096):
+                 publish_rate_hz: float = 10.0, queue_len: int = 4096, transport: Any = None):
         self.connection = connection
         self.exposed = exposed_address(connection)
         self.vehicles = list(vehicles)
         self.follower_ids = list(follower_ids)
         self.publish_period_s = 1.0 / publish_rate_hz
-        self._transport = open_transport(connection, source_system=BRIDGE_SYSTEM_ID)
+        self._transport = transport if transport is not None else open_transport(connection,
+                                                                                 source_system=BRIDGE_SYSTEM_ID)
         self._out: collections.deque = collections.deque(maxlen=queue_len)  # raw frames for the GCS
         self._in: collections.deque = collections.deque(maxlen=queue_len)  # (system id or 0, raw) for vehicles
         self._events: collections.deque = collections.deque(maxlen=256)
         self._latest: TickRecord | None = None
         self._phase: str | None = None
         self.counters = {"to_gcs": 0, "to_gcs_dropped": 0, "from_gcs": 0, "to_vehicles": 0, "unroutable": 0,
-                         "published": 0, "from_gcs_bad": 0}
-        self._enc = mavwire.MAVLink(_Null(), srcSystem=BRIDGE_SYSTEM_ID, srcComponent=BRIDGE_COMPONENT_ID)
+                         "published": 0, "from_gcs_bad": 0, "filtered": 0}
+        self._enc: dict[int, Any] = {}  # one encoder (one sequence number) per system id published as
         self._dec = mavwire.MAVLink(_Null(), srcSystem=BRIDGE_SYSTEM_ID, srcComponent=BRIDGE_COMPONENT_ID)
         self._dec.robust_parsing = True
         self._stop = threading.Event()
@@ -137,7 +155,7 @@ class GcsForwarder:
         fd = self._transport.fileno()
         if fd is not None:
             sel.register(fd, selectors.EVENT_READ)
-        next_pub = next_hb = time.monotonic()
+        next_pub = time.monotonic()
         try:
             while not self._stop.is_set():
                 if fd is not None:
@@ -149,11 +167,6 @@ class GcsForwarder:
                     self._transport.write(self._out.popleft())
                     self.counters["to_gcs"] += 1
                 now = time.monotonic()
-                if now >= next_hb:
-                    next_hb = now + 1.0
-                    self._send(self._enc.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                                                          mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                          mavlink.MAV_STATE_ACTIVE))
                 while self._events:
                     self._statustext(self._events.popleft())
                 if now >= next_pub:
@@ -176,10 +189,25 @@ class GcsForwarder:
                 self.counters["from_gcs_bad"] += 1
                 continue
             self.counters["from_gcs"] += 1
+            if _rate_request(m):
+                self.counters["filtered"] += 1
+                continue
             self._in.append((int(getattr(m, "target_system", 0) or 0), bytes(m.get_msgbuf())))
 
-    def _send(self, msg: Any) -> None:
-        self._transport.write(msg.pack(self._enc))
+    def _encoder(self, k: int) -> Any | None:
+        """The encoder for vehicle ``k``'s system id (None until its heartbeat named it)."""
+        sysid = self.vehicles[k].target_system if k < len(self.vehicles) else None
+        if sysid is None:
+            return None
+        if sysid not in self._enc:
+            self._enc[sysid] = mavwire.MAVLink(_Null(), srcSystem=sysid, srcComponent=BRIDGE_COMPONENT_ID)
+        return self._enc[sysid]
+
+    def _send(self, k: int, encode: str, *fields: Any) -> None:
+        enc = self._encoder(k)
+        if enc is None:
+            return
+        self._transport.write(getattr(enc, encode)(*fields).pack(enc))
         self.counters["published"] += 1
 
     def _statustext(self, text: str) -> None:
@@ -189,7 +217,7 @@ class GcsForwarder:
         chunks = [text[i:i + _STATUSTEXT_LEN] for i in range(0, len(text), _STATUSTEXT_LEN)][:8]
         msg_id = (self.counters["published"] % 65535) + 1 if len(chunks) > 1 else 0
         for seq, chunk in enumerate(chunks):
-            self._send(self._enc.statustext_encode(sev, chunk.encode("utf-8")[:_STATUSTEXT_LEN], msg_id, seq))
+            self._send(0, "statustext_encode", sev, chunk.encode("utf-8")[:_STATUSTEXT_LEN], msg_id, seq)
 
     def _publish(self, r: TickRecord | None) -> None:
         if r is None:
@@ -200,9 +228,9 @@ class GcsForwarder:
             for name, value in ((f"f{fid}dx", dx), (f"f{fid}dy", dy), (f"f{fid}zx", zx), (f"f{fid}zy", zy),
                                 (f"f{fid}age", r.delay_s[i][0])):
                 if math.isfinite(value):
-                    self._send(self._enc.named_value_float_encode(t_ms, name.encode(), float(value)))
+                    self._send(i + 1, "named_value_float_encode", t_ms, name.encode(), float(value))
         if math.isfinite(r.min_separation_m):
-            self._send(self._enc.named_value_float_encode(t_ms, b"min_sep", float(r.min_separation_m)))
+            self._send(0, "named_value_float_encode", t_ms, b"min_sep", float(r.min_separation_m))
 
     # ------------------------------------------------------------ lifetime
     def close(self) -> None:

@@ -40,6 +40,7 @@
     var last = S.pos[n - 1], tLast = S.t[n - 1];
     var i0 = 0;
     if (S.live) { while (i0 < n - 1 && S.t[i0] < tLast - TRAIL_S) i0++; }
+    else { while (i0 < n - 1 && S.phase[i0] === "assemble") i0++; }  // the report: tracks from the run-up on
     var slotsX = m.slots_m.map(function (s) { return s[1]; }), slotsY = m.slots_m.map(function (s) { return s[0]; });
     traces.push({ x: slotsX, y: slotsY, mode: "markers", name: "target slots", hoverinfo: "name",
                   marker: { symbol: "circle-open", size: 16, color: "#555", line: { width: 2 } } });
@@ -63,24 +64,23 @@
       uirevision: "formation" }, { displaylogo: false, responsive: true });
   }
 
+  function t0() { return (S.tEngage !== null && isFinite(S.tEngage)) ? S.tEngage : (S.t.length ? S.t[0] : 0); }
+
   function errors(div, base, unit, what) {
-    var m = S.meta, traces = [];
+    var m = S.meta, traces = [], z = t0(), xs = S.t.map(function (t) { return t - z; });
     m.follower_ids.forEach(function (fid, i) {
       ["x", "y"].forEach(function (ax, a) {
         var ys = S.err.map(function (e) { return e[i] ? e[i][base + a] : null; });
-        traces.push({ x: S.t, y: ys, mode: "lines", name: what + fid + " " + ax,
+        traces.push({ x: xs, y: ys, mode: "lines", name: what + fid + " " + ax,
                       line: { color: COLORS[(i + 1) % COLORS.length], dash: a ? "dash" : "solid", width: 1.3 } });
       });
     });
-    var shapes = [];
-    if (S.tEngage !== null && isFinite(S.tEngage)) {
-      shapes.push({ type: "line", x0: S.tEngage, x1: S.tEngage, yref: "paper", y0: 0, y1: 1,
-                    line: { dash: "dot", color: "#888", width: 1 } });
-    }
+    var engaged = S.tEngage !== null && isFinite(S.tEngage);
     Plotly.react(div, traces, {
-      title: { text: (base ? "velocity" : "spacing") + " error (" + unit + ") per follower; dotted: formation engaged",
-               font: { size: 12 } },
-      margin: { l: 45, r: 10, t: 26, b: 30 }, xaxis: { title: "run time (s)" }, shapes: shapes,
+      title: { text: (base ? "velocity" : "spacing") + " error (" + unit + ") per follower", font: { size: 12 } },
+      margin: { l: 45, r: 10, t: 26, b: 36 },
+      xaxis: { title: { text: engaged ? "time since the formation engaged (s); before 0: assembly and run-up"
+                                      : "time since the first record (s); assembling", font: { size: 10 } } },
       legend: { font: { size: 9 } }, uirevision: div }, { displaylogo: false, responsive: true });
   }
 
@@ -123,7 +123,8 @@
       var s = S.summary, keys = Object.keys(s).filter(function (k) { return typeof s[k] !== "object" || s[k] === null; });
       el("summary").innerHTML = "<b>Summary</b><table id='summarytable'>" + keys.map(function (k) {
         var v = s[k];
-        return "<tr><td>" + k + "</td><td>" + (typeof v === "number" ? fmt(v, 3) : (v === null ? "n/a" : v)) + "</td></tr>";
+        var txt = typeof v === "number" ? (Number.isInteger(v) ? String(v) : fmt(v, 3)) : (v === null ? "n/a" : v);
+        return "<tr><td>" + k + "</td><td>" + txt + "</td></tr>";
       }).join("") + "</table>";
     }
   }

@@ -1,0 +1,182 @@
+"""Ground-station forwarding (``fly --gcs``): MAVProxy attached during a mock flight sees every vehicle and the
+bridge's own values, and a mode change it sends reaches the vehicle. Plus the forwarder's never-block rule."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+import mavwire
+from mavswarm.gcs import BRIDGE_COMPONENT_ID, GcsForwarder
+from mockutil import free_udp_port, stop_process, wait_for
+from watchutil import Lines, MockFlight
+
+pytestmark = [pytest.mark.interop, pytest.mark.slow]
+
+
+def test_mavproxy_through_gcs_sees_the_swarm_and_commands_a_vehicle(tmp_path):
+    port = free_udp_port()
+    mp = subprocess.Popen(
+        [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpin:127.0.0.1:{port}", "--state-basedir",
+         str(tmp_path), "--default-modules=mode,cmdlong,misc"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+        cwd=str(tmp_path))
+    out = Lines(mp.stdout)
+
+    def cmd(line):
+        mp.stdin.write(line + "\n")
+        mp.stdin.flush()
+
+    flight = None
+    try:
+        flight = MockFlight(tmp_path, ["--gcs", f"udpout:127.0.0.1:{port}"], duration_s=60.0)
+        for sysid in (1, 2, 3):  # every vehicle, with its own system id, through the one endpoint
+            out.wait(rf"Detected vehicle {sysid}:1 on link", 40)
+        # the bridge's own values, from its component (191) under each vehicle's system id: MAVProxy keeps
+        # them per system, for the selected vehicle (1, the leader: the minimum separation) ...
+        cmd("status NAMED_VALUE_FLOAT*")
+        deadline = time.monotonic() + 60
+        while not out.seen(r"NAMED_VALUE_FLOAT \{time_boot_ms : \d+, name : min_sep, value : [\d.]+"):
+            assert time.monotonic() < deadline, "no min_sep from the bridge in MAVProxy's status"
+            cmd("status NAMED_VALUE_FLOAT*")
+        # ... and follower 2's spacing error once vehicle 2 is selected
+        cmd("vehicle 2")
+        deadline = time.monotonic() + 30
+        while not (m := out.seen(r"NAMED_VALUE_FLOAT \{time_boot_ms : \d+, name : f2dx, value : (-?[\d.e+-]+)")):
+            assert time.monotonic() < deadline, "no f2dx from the bridge in MAVProxy's status"
+            cmd("status NAMED_VALUE_FLOAT*")
+        assert abs(float(m.group(1))) < 100.0
+        v3 = flight.fleet.vehicles[2]
+        wait_for(lambda: v3.mode == "GUIDED", 30, "the bridge to fly vehicle 3 in GUIDED")
+        cmd("vehicle 3")
+        cmd("mode LOITER")
+        wait_for(lambda: v3.mode == "LOITER", 20, "MAVProxy's mode change to reach vehicle 3")
+        assert flight.fleet.vehicles[0].mode == "GUIDED"  # only the vehicle it named
+    finally:
+        stop_process(mp)
+        if flight is not None:
+            flight.stop()
+    # the ground station's command went out on the vehicle's own link: its .tlog has it
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(flight.run_dir / "flight.tlog"))
+    sources = set()
+    while (msg := log.recv_match(type=["COMMAND_LONG", "SET_MODE"])) is not None:
+        sources.add((msg.get_srcSystem(), msg.get_srcComponent(), msg.target_system))
+    assert (255, 230, 3) in sources  # MAVProxy's system and component, to vehicle 3
+
+
+class _StuckTransport:
+    """A ground-station endpoint whose writes block until released (a jammed socket)."""
+
+    name = "stuck"
+
+    def __init__(self):
+        self.release = threading.Event()
+        self.writes = 0
+
+    def recv(self):
+        return b""
+
+    def write(self, data):
+        self.release.wait(10.0)
+        self.writes += 1
+
+    def fileno(self):
+        return None
+
+    def close(self):
+        self.release.set()
+
+
+def test_a_jammed_ground_station_drops_frames_never_blocks_the_bridge():
+    mav = mavwire.MAVLink(None, srcSystem=1, srcComponent=1)
+    raw = mav.heartbeat_encode(2, 3, 0, 0, 4).pack(mav)
+    stuck = _StuckTransport()
+    fwd = GcsForwarder("udpout:127.0.0.1:9", [], [2, 3], queue_len=100, transport=stuck)
+    try:
+        wait_for(lambda: stuck.writes == 0 and fwd._thread.is_alive(), 5, "forwarder thread")
+        t0 = time.monotonic()
+        for _ in range(10_000):  # the bridge's thread: every call returns at once
+            fwd.on_packet(0, raw)
+        assert time.monotonic() - t0 < 5.0
+        assert len(fwd._out) <= 100
+        assert fwd.counters["to_gcs_dropped"] >= 10_000 - 100 - 1
+    finally:
+        fwd.close()
+    assert BRIDGE_COMPONENT_ID == 191
+
+
+def test_the_bridge_publishes_its_values_and_events_as_mavlink():
+    """NAMED_VALUE_FLOAT per follower from (its system id, 191), STATUSTEXT for phases and events from the leader's."""
+    from pymavlink import mavutil
+
+    from mavswarm.taps import TickRecord
+
+    class V:
+        def __init__(self, sysid):
+            self.target_system = sysid
+
+    port = free_udp_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+    fwd = GcsForwarder(f"udpout:127.0.0.1:{port}", [V(1), V(2), V(3)], [2, 3], publish_rate_hz=50)
+    seen: dict = {}
+    try:
+        rec = TickRecord(12.5, "formation", 10.0, [[0, 0], [-3, -4], [-4, -3]], [[7, 0], [7, 0], [7, 0]],
+                         [[0.25, -0.5], [1.0, 2.0]], [[0.1, 0.2], [-0.3, 0.4]], [[0.01, 0.0], [0.02, 0.0]], 1.41)
+        fwd.on_tick(rec)
+        fwd.on_event(12.5, "follower3: information 1.20 s old (> 1 s): holding its velocity")
+
+        def got_all():
+            while (m := gcs.recv_match(blocking=False)) is not None:
+                key = m.name if m.get_type() == "NAMED_VALUE_FLOAT" else m.text if m.get_type() == "STATUSTEXT" else None
+                if key is not None:
+                    seen.setdefault(key, (m.get_srcSystem(), m.get_srcComponent(), getattr(m, "value", m.get_type())))
+            return {"f2dx", "f3zy", "min_sep", "mavswarm: phase: formation"} <= set(seen) and any(
+                k.startswith("mavswarm: follower3: information") for k in seen)
+        wait_for(got_all, 10, "the bridge's values and events at the ground station")
+    finally:
+        fwd.close()
+        gcs.close()
+    assert seen["f2dx"] == (2, 191, pytest.approx(0.25))
+    assert seen["f2dy"] == (2, 191, pytest.approx(-0.5))
+    assert seen["f3zy"] == (3, 191, pytest.approx(0.4))
+    assert seen["f2age"] == (2, 191, pytest.approx(0.01))
+    assert seen["min_sep"] == (1, 191, pytest.approx(1.41))
+    assert seen["mavswarm: phase: formation"][:2] == (1, 191)
+
+
+def test_ground_station_frames_go_to_the_vehicle_they_name():
+    class FakeVehicle:
+        def __init__(self, sysid):
+            self.target_system = sysid
+            self.sent = []
+            self.mav = type("M", (), {"file": type("F", (), {"write": lambda _s, b: self.sent.append(b)})()})()
+
+    class Pipe(_StuckTransport):
+        def __init__(self, frames):
+            super().__init__()
+            self.frames = list(frames)
+            self.release.set()
+
+        def recv(self):
+            return self.frames.pop(0) if self.frames else b""
+
+    gcs = mavwire.MAVLink(None, srcSystem=255, srcComponent=230)
+    to3 = gcs.command_long_encode(3, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 5, 0, 0, 0, 0, 0).pack(gcs)
+    hb = gcs.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs)
+    rates = gcs.request_data_stream_encode(2, 1, 0, 4, 1).pack(gcs)
+    vs = [FakeVehicle(1), FakeVehicle(2), FakeVehicle(3)]
+    fwd = GcsForwarder("udpout:127.0.0.1:9", vs, [2, 3], transport=Pipe([to3 + hb + rates]))
+    try:
+        wait_for(lambda: fwd.counters["from_gcs"] == 3, 5, "the frames read")
+        fwd.on_packet(0, b"")  # the bridge's thread hands them on
+        assert vs[2].sent == [to3, hb] and vs[0].sent == [hb] and vs[1].sent == [hb]  # stream rates: the bridge's
+        assert fwd.counters["filtered"] == 1
+    finally:
+        fwd.close()
