@@ -1,12 +1,14 @@
 // mavswarm live view and report: one renderer, two sources (a polling server, or data embedded in the page).
 (function () {
   "use strict";
-  var MAXPTS = 6000, TRAIL_S = 20.0, POLL_MS = 100;
+  var ERRORS_MS = 400, lastErrors = -Infinity;
+  var MAXPTS = 6000, TRAIL_S = 20.0, POLL_MS = 100, LIVE_WINDOW_S = 90.0;
   var COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf"];
+  var eventsDrawn = -1;
   var GUARD = /hold|abort|lost|jump|stale|reboot|separation|geofence|interrupt/i;
-  var S = { meta: null, seq: 0, t: [], phase: [], pos: [], err: [], minsep: [], events: [], links: {},
+  var S = { meta: null, seq: 0, seqCount: 0, t: [], phase: [], pos: [], err: [], minsep: [], events: [], links: {},
             tEngage: null, summary: null, live: true };
-  var view = window.mavswarmView = { updates: 0, errors: 0, lastT: null, state: S };
+  var view = window.mavswarmView = { updates: 0, errors: 0, lastT: null, state: S, stamps: [] };
 
   function fmt(x, d) { return (x === null || x === undefined || !isFinite(x)) ? "n/a" : x.toFixed(d); }
   function ms(x) {
@@ -21,6 +23,7 @@
     for (var i = 0; i < k.t.length; i++) {
       S.t.push(k.t[i]); S.phase.push(k.phase[i]); S.pos.push(k.pos[i]); S.err.push(k.err[i]);
       S.minsep.push(k.min_sep[i]);
+      S.seqCount += 1;  // records received so far (the arrays keep the last MAXPTS)
     }
     if (S.t.length > MAXPTS) {
       var cut = S.t.length - MAXPTS;
@@ -58,7 +61,7 @@
                     marker: { size: 12, color: c, symbol: v === 0 ? "diamond" : "circle" } });
     });
     Plotly.react("formation", traces, {
-      title: { text: "formation (relative to the leader), t = " + fmt(tLast, 1) + " s", font: { size: 13 } },
+      title: { text: "formation (relative to the leader)", font: { size: 13 } },
       margin: { l: 45, r: 10, t: 30, b: 35 }, xaxis: { title: "east (m)", zeroline: false },
       yaxis: { title: "north (m)", scaleanchor: "x", zeroline: false }, legend: { orientation: "h", y: -0.2 },
       uirevision: "formation" }, { displaylogo: false, responsive: true });
@@ -66,25 +69,45 @@
 
   function t0() { return (S.tEngage !== null && isFinite(S.tEngage)) ? S.tEngage : (S.t.length ? S.t[0] : 0); }
 
+  // live: the new points are appended (Plotly.extendTraces, the last LIVE_POINTS kept); a full redraw only when the
+  // time origin moves (the formation engaged) or in the report
+  var LIVE_POINTS = 900, drawnUpTo = {}, drawnOrigin = {};
   function errors(div, base, unit, what) {
-    var m = S.meta, traces = [], z = t0(), xs = S.t.map(function (t) { return t - z; });
+    var m = S.meta, z = t0(), n = S.t.length, nf = m.follower_ids.length;
+    function column(from, i, a) { return S.err.slice(from).map(function (e) { return e[i] ? e[i][base + a] : null; }); }
+    var from = drawnUpTo[div] === undefined ? -1 : S.t.length - (S.seqCount - drawnUpTo[div]);
+    if (S.live && drawnOrigin[div] === z && from >= 0 && from <= n) {
+      if (from === n) return;
+      var xs = S.t.slice(from).map(function (t) { return t - z; }), X = [], Y = [], idx = [];
+      for (var i = 0; i < nf; i++) for (var a = 0; a < 2; a++) { X.push(xs); Y.push(column(from, i, a)); idx.push(2 * i + a); }
+      Plotly.extendTraces(div, { x: X, y: Y }, idx, LIVE_POINTS);
+      drawnUpTo[div] = S.seqCount;
+      return;
+    }
+    var i0 = S.live ? Math.max(0, n - LIVE_POINTS) : 0, traces = [];
+    var xs0 = S.t.slice(i0).map(function (t) { return t - z; });
     m.follower_ids.forEach(function (fid, i) {
       ["x", "y"].forEach(function (ax, a) {
-        var ys = S.err.map(function (e) { return e[i] ? e[i][base + a] : null; });
-        traces.push({ x: xs, y: ys, mode: "lines", name: what + fid + " " + ax,
+        traces.push({ x: xs0, y: column(i0, i, a), mode: "lines", name: what + fid + " " + ax,
                       line: { color: COLORS[(i + 1) % COLORS.length], dash: a ? "dash" : "solid", width: 1.3 } });
       });
     });
     var engaged = S.tEngage !== null && isFinite(S.tEngage);
     Plotly.react(div, traces, {
       title: { text: (base ? "velocity" : "spacing") + " error (" + unit + ") per follower", font: { size: 12 } },
-      margin: { l: 45, r: 10, t: 26, b: 36 },
+      margin: { l: 45, r: 10, t: 26, b: 40 }, autosize: true,
       xaxis: { title: { text: engaged ? "time since the formation engaged (s); before 0: assembly and run-up"
                                       : "time since the first record (s); assembling", font: { size: 10 } } },
       legend: { font: { size: 9 } }, uirevision: div }, { displaylogo: false, responsive: true });
+    drawnUpTo[div] = S.seqCount;
+    drawnOrigin[div] = z;
   }
 
+  var linksDrawn = null;
   function links() {
+    var key = JSON.stringify(S.links);
+    if (key === linksDrawn) return;  // the links' figures change about once a second
+    linksDrawn = key;
     var names = Object.keys(S.links).sort(), body = el("linktable").tBodies[0];
     var obs = [], se = [], apx = [], ex = [];
     var rows = names.map(function (nm) {
@@ -112,13 +135,17 @@
     var n = S.t.length;
     if (n) {
       el("phase").textContent = S.summary ? S.summary.outcome : S.phase[n - 1];
-      el("clock").textContent = fmt(S.t[n - 1], 2);
+      var eng = S.tEngage !== null && isFinite(S.tEngage);
+      el("clock").textContent = eng ? fmt(S.t[n - 1] - S.tEngage, 2) + " s since the formation engaged"
+                                    : fmt(S.t[n - 1] - S.t[0], 2) + " s (assembling)";
       el("minsep").textContent = fmt(S.minsep[n - 1], 2);
     }
-    el("events").innerHTML = S.events.map(function (e) {
+    var evKey = S.events.length + ":" + (S.events.length ? S.events[S.events.length - 1].join(" ") : "");
+    if (evKey !== eventsDrawn) el("events").innerHTML = S.events.map(function (e) {
       var txt = String(e[1]).replace(/&/g, "&amp;").replace(/</g, "&lt;");
       return "<li" + (GUARD.test(txt) ? ' class="guard"' : "") + ">t=" + fmt(e[0], 2) + " s: " + txt + "</li>";
     }).join("");
+    eventsDrawn = evKey;
     if (S.summary) {
       var s = S.summary, keys = Object.keys(s).filter(function (k) { return typeof s[k] !== "object" || s[k] === null; });
       el("summary").innerHTML = "<b>Summary</b><table id='summarytable'>" + keys.map(function (k) {
@@ -129,23 +156,37 @@
     }
   }
 
+  function timed(name, f) { var t = performance.now(); f(); view.parts[name] = Math.round(performance.now() - t); }
+
   function draw() {
     if (!S.meta) return;
-    formation();
-    errors("spacing", 0, "m", "δ1");
-    errors("velocity", 2, "m/s", "z");
-    links();
-    status();
+    var tDraw = performance.now();
+    view.parts = view.parts || {};
+    // live, on a busy machine's software-rendered browser a full redraw can take longer than a poll period: the
+    // formation and the status line redraw on every update (10 Hz), the error plots every ERRORS_MS, the links
+    // when their figures change
+    timed("formation", formation);
+    timed("status", status);
+    if (!S.live || tDraw - lastErrors >= ERRORS_MS) {
+      lastErrors = tDraw;
+      timed("spacing", function () { errors("spacing", 0, "m", "δ1"); });
+      timed("velocity", function () { errors("velocity", 2, "m/s", "z"); });
+    }
+    timed("links", links);
     view.updates += 1;
+    view.stamps.push(performance.now());  // when each redraw happened (the last 50): the update rate
+    if (view.stamps.length > 50) view.stamps.shift();
     view.lastT = S.t.length ? S.t[S.t.length - 1] : null;
+    view.drawMs = performance.now() - tDraw;
   }
 
   function poll() {
+    var started = performance.now();
     fetch("/api/state?since=" + S.seq, { cache: "no-store" })
       .then(function (r) { if (!r.ok) throw new Error("HTTP " + r.status); return r.json(); })
       .then(function (d) { merge(d); draw(); el("conn").textContent = "live"; })
       .catch(function (e) { view.errors += 1; el("conn").textContent = "not connected (" + e.message + ")"; })
-      .then(function () { setTimeout(poll, POLL_MS); });
+      .then(function () { setTimeout(poll, Math.max(0, POLL_MS - (performance.now() - started))); });
   }
 
   if (window.MAVSWARM_DATA) { merge(window.MAVSWARM_DATA); draw(); el("conn").textContent = "report"; }
