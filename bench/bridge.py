@@ -1,12 +1,21 @@
 """Benchmark of the formation bridge against sitl_mock; prints JSON figures.
 
-    python bench/bridge.py [--seconds S]
+    python bench/bridge.py [--seconds S] [--gcs] [--view] [--only N]
 
 * control-tick latency — from the moment a tick has read the telemetry to the
   moment its last set-point is written to the socket — p50/p99, for 3 and 30
   vehicles flown over real UDP on 127.0.0.1 against sitl-mock processes
   (targets p99 <= 2 ms at 3, <= 5 ms at 30);
-* the bridge's CPU share (process CPU time / wall time) at 20 Hz.
+* the bridge's CPU share (process CPU time / wall time) at 20 Hz;
+* with ``--gcs`` and/or ``--view``, each case is flown twice, without and with
+  the watchers (:mod:`mavswarm.gcs` forwarding every vehicle's traffic to a
+  ground-station process that reads it and beats once a second;
+  :mod:`mavswarm.view` serving a process that polls ``/api/state`` at 10 Hz,
+  as the page does), and reports the tick latency p99 of both beside each
+  other, with what the taps cost the bridge's thread per tick
+  (``Taps.cost_s``: on_tick plus the packets and events since the last tick)
+  and that cost's p99 as a share of the p99 tick latency without them
+  (target <= 10 %).
 
 For 30 vehicles the formation is the paper's law generalised: 29 followers
 in a line behind the leader, each listening to its neighbours.
@@ -52,7 +61,42 @@ def scenario(count: int, connections: list[str]) -> dict:
     return d
 
 
-def run(count: int, seconds: float) -> dict:
+GCS_PEER = r"""
+import sys, time
+from pymavlink import mavutil
+c = mavutil.mavlink_connection(sys.argv[1], source_system=255, source_component=230)
+t_hb = 0.0
+while True:
+    c.recv_match(blocking=True, timeout=0.2)
+    if time.time() - t_hb > 1.0:
+        c.mav.heartbeat_send(6, 8, 0, 0, 0)
+        t_hb = time.time()
+"""
+
+VIEW_PEER = r"""
+import json, sys, time, urllib.request
+url, since = sys.argv[1], 0
+while True:
+    t = time.time()
+    try:
+        since = json.load(urllib.request.urlopen(f"{url}api/state?since={since}", timeout=2))["seq"]
+    except Exception:
+        pass
+    time.sleep(max(0.0, 0.1 - (time.time() - t)))
+"""
+
+
+def _peer(code: str, arg: str, cpus: set | None):
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", code, arg], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if cpus:
+        os.sched_setaffinity(p.pid, cpus)
+    return p
+
+
+def run(count: int, seconds: float, gcs: bool = False, view: bool = False) -> dict:
     from mavswarm.bridge import Bridge
     from mavswarm.clock import WallClock
     from mavswarm.config import load_scenario_text
@@ -72,16 +116,42 @@ def run(count: int, seconds: float) -> dict:
         clock = WallClock()
         eps = [sc.vehicles.leader, *sc.vehicles.followers]
         vs = [Vehicle(e.role, open_transport(e.connection), clock, e.system_id) for e in eps]
-        b = Bridge(sc, vs, clock)
+        taps, peers = [], []
+        if gcs:
+            from mavswarm.gcs import GcsForwarder
+
+            port = _free_udp_port()
+            peers.append(_peer(GCS_PEER, f"udpin:127.0.0.1:{port}", {1} if pinned else None))
+            taps.append(GcsForwarder(f"udpout:127.0.0.1:{port}", vs, [f.id for f in sc.formation.followers]))
+        if view:
+            from mavswarm.view import LiveView, meta_of
+
+            lv = LiveView("127.0.0.1", 0, meta_of([v.name for v in vs], [f.id for f in sc.formation.followers],
+                                                  [f.offset_m for f in sc.formation.followers], None, "bench"))
+            taps.append(lv)
+            peers.append(_peer(VIEW_PEER, lv.url, {1} if pinned else None))
+        b = Bridge(sc, vs, clock, taps=taps)
         b.setup()
         cpu0, wall0 = time.process_time(), time.perf_counter()
         summary = b.run(seconds)
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         lat = np.array(b.tick_latency_s) * 1e3
+        cost = np.array(b.taps.cost_s) * 1e3
+        extra = {}
+        for t in taps:
+            if hasattr(t, "counters"):
+                extra["gcs_counters"] = dict(t.counters)
+            if hasattr(t, "requests"):
+                extra["view_requests_answered"] = t.requests
+            t.close()
+        for p in peers:
+            p.terminate()
+            p.wait(timeout=5)
         for v in vs:
             v.close()
         return {
             "vehicles": count,
+            "watchers": [w for w, on in (("gcs", gcs), ("view", view)) if on] or "none",
             "ticks": int(lat.size),
             "tick_latency_ms_p50": float(np.percentile(lat, 50)),
             "tick_latency_ms_p99": float(np.percentile(lat, 99)),
@@ -90,6 +160,9 @@ def run(count: int, seconds: float) -> dict:
             "outcome": summary.outcome,
             "cores_pinned": pinned,
             "target_p99_ms": 2.0 if count <= 3 else 5.0,
+            **({"taps_cost_ms_p50": float(np.percentile(cost, 50)), "taps_cost_ms_p99": float(np.percentile(cost, 99)),
+                "taps_cost_ms_max": float(cost.max())} if cost.size else {}),
+            **extra,
         }
     finally:
         mock.stop()
@@ -97,12 +170,39 @@ def run(count: int, seconds: float) -> dict:
             os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
 
 
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0, help="formation seconds per case (real time)")
+    ap.add_argument("--gcs", action="store_true", help="also fly each case forwarding to a ground station")
+    ap.add_argument("--view", action="store_true", help="also fly each case serving the live view to a poller")
+    ap.add_argument("--only", type=int, choices=(3, 30), default=None, help="only this vehicle count")
     args = ap.parse_args()
+    counts = [args.only] if args.only else [3, 30]
+    cases, watch = [], []
+    for n in counts:
+        off = run(n, args.seconds)
+        cases.append(off)
+        if args.gcs or args.view:
+            on = run(n, args.seconds, gcs=args.gcs, view=args.view)
+            cases.append(on)
+            watch.append({"vehicles": n, "watchers": on["watchers"],
+                          "tick_latency_ms_p99_off": off["tick_latency_ms_p99"],
+                          "tick_latency_ms_p99_on": on["tick_latency_ms_p99"],
+                          "taps_cost_ms_p99": on.get("taps_cost_ms_p99"),
+                          "taps_cost_share_of_p99_off": on.get("taps_cost_ms_p99", 0.0) / off["tick_latency_ms_p99"],
+                          "target_share": 0.10})
     out = {"machine": {"python": platform.python_version(), "cpu": platform.machine(), "cores": os.cpu_count()},
-           "rate_hz": 20, "cases": [run(3, args.seconds), run(30, args.seconds)]}
+           "rate_hz": 20, "cases": cases}
+    if watch:
+        out["watchers"] = watch
     print(json.dumps(out, indent=2))
 
 
