@@ -277,8 +277,10 @@ def _cmd_plan(args: argparse.Namespace) -> int:
                                                           file=sys.stderr, flush=True),
                    figures=not args.no_figures)
     written = write_report(rep, out, figures=not args.no_figures)
+    from .report import write_dry_run
     from .watching import final_report
 
+    write_dry_run(rep, out)  # the dry run's ticks, for report.html's panels
     final_report("mavswarm plan", out, lambda m: print(m, file=sys.stderr, flush=True))
     d = rep.to_dict()
     if args.json:

@@ -159,9 +159,9 @@ class GcsForwarder:
         try:
             while not self._stop.is_set():
                 if fd is not None:
-                    sel.select(0.005)
+                    sel.select(0.02)  # 50 wake-ups a second at most: fewer hand-overs of the GIL
                 else:
-                    self._stop.wait(0.005)
+                    self._stop.wait(0.02)
                 self._read_gcs()
                 while self._out:
                     self._transport.write(self._out.popleft())

@@ -25,7 +25,7 @@ from typing import Any
 from .linkstats import headline
 from .view import meta_of, page_html
 
-__all__ = ["ReportError", "run_data", "write_report", "plan_data", "MAX_ROWS"]
+__all__ = ["ReportError", "run_data", "write_report", "plan_data", "write_dry_run", "MAX_ROWS"]
 
 MAX_ROWS = 5000  # ticks kept in the report (evenly thinned beyond)
 
@@ -120,12 +120,39 @@ def plan_data(plan_dir: str | Path) -> dict:
     summ["verdict"] = rep.get("verdict")
     for c in rep.get("checks", []):
         if isinstance(c, dict):
-            summ[f"check: {c.get('name')}"] = ("pass" if c.get("ok") else "FAIL") + f" ({c.get('detail')})"
+            summ[f"check: {c.get('check')}"] = ("pass" if c.get("passed") else "FAIL") + f" ({c.get('detail')})"
         elif isinstance(c, (list, tuple)) and len(c) == 3:
             summ[f"check: {c[0]}"] = ("pass" if c[1] else "FAIL") + f" ({c[2]})"
     data["summary"] = summ
     data["meta"]["title"] = f"mavswarm plan {d.resolve().name}: {rep.get('verdict')}"
     return data
+
+
+def write_dry_run(plan_report: Any, out_dir: str | Path) -> Path | None:
+    """Record a plan's dry run (:attr:`mavswarm.plan.PlanReport.dry`, its formation ticks) as ``dry-run/ticks.csv``
+    and ``dry-run/summary.json`` in the plan's folder, for the report; None when the plan flew none."""
+    dry = getattr(plan_report, "dry", None)
+    tr = getattr(dry, "trajectory", None)
+    if dry is None or not tr or not len(tr["t_s"]):
+        return None
+    sc = plan_report.scenario
+    ids = [f.id for f in sc.formation.followers]
+    names = ["leader"] + [f"follower{i}" for i in ids]
+    # the trajectory's time is since engagement; the summary's events are on the dry run's clock
+    t0 = next((e[0] for e in dry.summary.get("events", []) if isinstance(e, (list, tuple)) and e[1] == "formation engaged"),
+              next((e["t_s"] for e in dry.summary.get("events", []) if isinstance(e, dict)
+                    and e.get("event") == "formation engaged"), 0.0))
+    d = Path(out_dir) / "dry-run"
+    d.mkdir(parents=True, exist_ok=True)
+    with open(d / "ticks.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "phase"] + [f"{n}_{k}" for n in names for k in ("n_m", "e_m")]
+                   + [f"{n}_{k}" for n in names[1:] for k in ("dx_m", "dy_m", "zx_m_s", "zy_m_s")])
+        for t, pos, err in zip(tr["t_s"], tr["pos"], tr["err"]):
+            w.writerow([f"{t + t0:.4f}", "formation"] + [f"{x:.4f}" for p in pos for x in p[:2]]
+                       + [f"{x:.4f}" for e in err for x in e[:4]])
+    (d / "summary.json").write_text(json.dumps(dry.summary, indent=2, default=lambda o: None))
+    return d
 
 
 def write_report(run_dir: str | Path) -> Path:

@@ -140,12 +140,16 @@
                                     : fmt(S.t[n - 1] - S.t[0], 2) + " s (assembling)";
       el("minsep").textContent = fmt(S.minsep[n - 1], 2);
     }
-    var evKey = S.events.length + ":" + (S.events.length ? S.events[S.events.length - 1].join(" ") : "");
+    var evKey = S.events.length + ":" + S.tEngage + ":" + (S.events.length ? S.events[S.events.length - 1].join(" ") : "");
     if (evKey !== eventsDrawn) el("events").innerHTML = S.events.map(function (e) {
       var txt = String(e[1]).replace(/&/g, "&amp;").replace(/</g, "&lt;");
-      return "<li" + (GUARD.test(txt) ? ' class="guard"' : "") + ">t=" + fmt(e[0], 2) + " s: " + txt + "</li>";
+      var eng = S.tEngage !== null && isFinite(S.tEngage), t = eng ? e[0] - S.tEngage : e[0];
+      return "<li" + (GUARD.test(txt) ? ' class="guard"' : "") + ">" + (eng && t >= 0 ? "+" : "") + fmt(t, 2) +
+        " s: " + txt + "</li>";
     }).join("");
     eventsDrawn = evKey;
+    el("eventsnote").textContent = (S.tEngage !== null && isFinite(S.tEngage)) ? "(s since the formation engaged)"
+                                                                               : "(s on the bridge's clock)";
     if (S.summary) {
       var s = S.summary, keys = Object.keys(s).filter(function (k) { return typeof s[k] !== "object" || s[k] === null; });
       el("summary").innerHTML = "<b>Summary</b><table id='summarytable'>" + keys.map(function (k) {
