@@ -141,8 +141,8 @@ def run(count: int, seconds: float, gcs: bool = False, view: bool = False) -> di
         for t in taps:
             if hasattr(t, "counters"):
                 extra["gcs_counters"] = dict(t.counters)
-            if hasattr(t, "requests"):
-                extra["view_requests_answered"] = t.requests
+            if hasattr(t, "dropped"):
+                extra["view_lines"] = {"sent": t.sent, "dropped": t.dropped}
             t.close()
         for p in peers:
             p.terminate()

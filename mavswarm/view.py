@@ -1,9 +1,12 @@
 """The live view: a web page of the formation while it flies (``fly``/``demo --view [HOST:]PORT``).
 
 :class:`LiveView` is a :class:`mavswarm.taps.Tap`. On the bridge's thread it
-only appends tick records (kept at ``keep_hz``, a bounded ring) and events to
-deques, and snapshots one link's counters every few ticks. An aiohttp server
-on its own thread and event loop serves
+keeps ``keep_hz`` records a second and writes each, as one short line of JSON,
+to a non-blocking pipe (one link's counters every few ticks, every event);
+when the pipe is full the line is dropped and counted (:attr:`LiveView.dropped`),
+never waited for. The server is another process (``python -m mavswarm.view``:
+its JSON encoding and its clients never compete with the control loop for
+the interpreter), aiohttp on an event loop, serving
 
 * ``/`` — the page (``mavswarm/static/view.html`` + ``view.js``), which
   polls ``/api/state`` every 100 ms (10 Hz) and redraws with plotly.js;
@@ -26,7 +29,13 @@ import asyncio
 import collections
 import json
 import math
+import os
+import pickle
+import select
+import subprocess
+import sys
 import threading
+import time
 from importlib import resources
 from typing import Any, Sequence
 
@@ -94,6 +103,9 @@ def meta_of(names: Sequence[str], follower_ids: Sequence[int], offsets_m: Sequen
             "tau_max_s": tau_max_s, "title": title}
 
 
+_PIPE_BUF = 4096  # a write to a pipe of at most this many bytes is all or nothing (POSIX)
+
+
 class LiveView:
     """Serve the live view of a run on ``host:port`` (port 0: any free port; see :attr:`url`).
 
@@ -107,143 +119,247 @@ class LiveView:
     keep_hz : float
         Records kept per second of the run (the page's resolution).
     history_s : float
-        How much of the run the page can show (older records leave the ring).
+        How much of the run the page can show (older records leave the server's ring).
+
+    Raises
+    ------
+    OSError
+        The server could not bind (the message says why) or did not start.
     """
 
     def __init__(self, host: str, port: int, meta: dict, links: Any = None, keep_hz: float = 10.0,
-                 history_s: float = 600.0):
+                 history_s: float = 600.0, start_timeout_s: float = 20.0):
         self.meta = meta
         self._lines = list(getattr(links, "lines", {}).items())  # [((src, dst), DelayLine)]
-        self._names = list(getattr(links, "ids", []))
+        names = list(getattr(links, "ids", []))
+        self._link_names = [f"{names[s]}->{names[d]}" for (s, d), _ in self._lines]
         self._keep_dt = 1.0 / keep_hz
         self._last_kept = -math.inf
-        self._ring: collections.deque = collections.deque(maxlen=int(keep_hz * history_s))
-        self._seq = 0
-        self._events: collections.deque = collections.deque(maxlen=500)
-        self._link_snap: dict[str, dict] = {}
         self._tick_n = 0
         self._next_link = 0
-        self._lemma_cache: dict[tuple, Any] = {}
-        self.requests = 0
-        self._loop = asyncio.new_event_loop()
-        self._runner = None
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._serve, args=(host, port), name="mavswarm-view", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(10.0):
-            raise OSError(f"live view on {host}:{port} did not start")
-        if self._error is not None:
-            err = self._error
-            raise OSError(f"live view on {host}:{port}: {getattr(err, 'strerror', None) or err}")
+        self.sent = 0
+        self.dropped = 0  # lines the server was too slow to take
+        lemma = {}
+        for name, (_, line) in zip(self._link_names, self._lines):
+            m = getattr(line.stats, "model", None)
+            if getattr(m, "params", None) is not None and getattr(m, "density_per_m2", None) is not None:
+                lemma[name] = (m.density_per_m2, m.params, line.stats.tau_max_s)
+        init = pickle.dumps({"meta": meta, "lemma": lemma, "ring": int(keep_hz * history_s)})
+        self._proc = subprocess.Popen([sys.executable, "-m", "mavswarm.view", host, str(port)],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        try:
+            self._proc.stdin.write(len(init).to_bytes(8, "big") + init)
+            self._proc.stdin.flush()
+            line = self._readline(self._proc.stdout, start_timeout_s)
+        except (OSError, TimeoutError) as exc:
+            self._kill()
+            raise OSError(f"live view on {host}:{port} did not start ({exc})") from None
+        if not line.startswith("READY "):
+            self._kill()
+            raise OSError(f"live view on {host}:{port}: {line.removeprefix('ERROR ') or 'the server exited'}")
+        _, self.host, p = line.split()
+        self.port = int(p)
+        self._fd = self._proc.stdin.fileno()
+        os.set_blocking(self._fd, False)
+
+    @staticmethod
+    def _readline(stream, timeout_s: float) -> str:
+        end = time.monotonic() + timeout_s
+        buf = b""
+        while not buf.endswith(b"\n"):
+            left = end - time.monotonic()
+            if left <= 0 or not select.select([stream], [], [], left)[0]:
+                raise TimeoutError(f"nothing from the server in {timeout_s:g} s")
+            chunk = os.read(stream.fileno(), 256)
+            if not chunk:
+                break
+            buf += chunk
+        return buf.decode(errors="replace").strip()
+
+    def _send(self, obj: Any) -> None:
+        data = (json.dumps(obj, separators=(",", ":")) + "\n").encode()
+        if len(data) > _PIPE_BUF:
+            self.dropped += 1
+            return
+        try:
+            os.write(self._fd, data)  # atomic at this size: all of it or EAGAIN
+            self.sent += 1
+        except (BlockingIOError, BrokenPipeError, OSError):
+            self.dropped += 1
 
     # ------------------------------------------------------------ the Tap (bridge thread: never blocks)
     def on_tick(self, r: TickRecord) -> None:
         self._tick_n += 1
         if self._lines and self._tick_n % 5 == 0:  # one link's counters every 5th tick
-            (s, d), line = self._lines[self._next_link]
-            self._next_link = (self._next_link + 1) % len(self._lines)
-            st = line.stats
-            self._link_snap[f"{self._names[s]}->{self._names[d]}"] = st.summary(model=False) | {"_line": (s, d)}
+            k = self._next_link
+            self._next_link = (k + 1) % len(self._lines)
+            st = self._lines[k][1].stats
+            s = st.summary(model=False)
+            s["histogram"] = [[b["lo_s"], b["hi_s"], b["count"]] for b in s["histogram"]["bins"]]
+            self._send(["L", self._link_names[k], _finite(s)])
         if r.t_s - self._last_kept < self._keep_dt:
             return
         self._last_kept = r.t_s
-        self._seq += 1
-        self._ring.append((self._seq, r))
+        self._send(["T", r.t_s, r.phase, r.t_engage_s if math.isfinite(r.t_engage_s) else None, r.pos_m,
+                    [a + b for a, b in zip(r.spacing_error_m, r.velocity_error_m_s)], r.delay_s,
+                    r.min_separation_m])
 
     def on_event(self, t_s: float, text: str) -> None:
-        self._events.append((t_s, text))
+        self._send(["E", t_s, text])
 
     def on_packet(self, k: int, raw: bytes) -> None:
         pass
-
-    # ------------------------------------------------------------ the server's thread
-    def state(self, since: int) -> dict:
-        """What ``/api/state?since=N`` answers (also for tests)."""
-        recs = [(q, r) for q, r in list(self._ring) if q > since][-MAX_BATCH:]
-        ticks = {
-            "seq": [q for q, _ in recs], "t": [r.t_s for _, r in recs], "phase": [r.phase for _, r in recs],
-            "t_engage_s": recs[-1][1].t_engage_s if recs else None,
-            "pos": [r.pos_m for _, r in recs],
-            "err": [[a + b for a, b in zip(r.spacing_error_m, r.velocity_error_m_s)] for _, r in recs],
-            "delay": [r.delay_s for _, r in recs],
-            "min_sep": [r.min_separation_m for _, r in recs],
-        }
-        links = {}
-        for name, s in sorted(list(self._link_snap.items())):
-            h = headline(s)
-            h["lemma1"] = self._lemma(s)
-            links[name] = h
-        return {"live": True, "meta": self.meta, "seq": recs[-1][0] if recs else since, "ticks": ticks,
-                "events": list(self._events), "links": links, "summary": None}
-
-    def _lemma(self, s: dict) -> dict | None:
-        d = s.get("mean_distance_m")
-        if not d or not math.isfinite(d):
-            return None
-        key = (s["_line"], round(d, 1))
-        if key not in self._lemma_cache:
-            line = dict(self._lines)[s["_line"]]
-            self._lemma_cache[key] = line.stats.lemma1(round(d, 1))
-        return self._lemma_cache[key]
-
-    def _serve(self, host: str, port: int) -> None:
-        from aiohttp import web
-
-        asyncio.set_event_loop(self._loop)
-        page = page_html(self.meta.get("title", "mavswarm"))
-        js = plotly_js()
-
-        async def index(_request):
-            return web.Response(text=page, content_type="text/html")
-
-        async def plotly(_request):
-            return web.Response(text=js, content_type="application/javascript",
-                                headers={"Cache-Control": "max-age=3600"})
-
-        async def api_state(request):
-            self.requests += 1
-            try:
-                since = int(request.query.get("since", "0"))
-            except ValueError:
-                since = 0
-            body = json.dumps(_finite(self.state(since)), separators=(",", ":"))
-            return web.Response(text=body, content_type="application/json", headers={"Cache-Control": "no-store"})
-
-        app = web.Application()
-        app.add_routes([web.get("/", index), web.get("/plotly.min.js", plotly), web.get("/api/state", api_state)])
-
-        async def start():
-            self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
-            await self._runner.setup()
-            site = web.TCPSite(self._runner, host, port, reuse_address=True)
-            await site.start()
-            sock = site._server.sockets[0]  # the bound port (port 0 picks one)
-            self.host, self.port = sock.getsockname()[:2]
-
-        try:
-            self._loop.run_until_complete(start())
-        except BaseException as exc:  # noqa: BLE001 - reported to the constructor
-            self._error = exc
-            self._ready.set()
-            return
-        self._ready.set()
-        self._loop.run_forever()
-        self._loop.run_until_complete(self._runner.cleanup())
-        self._loop.close()
 
     @property
     def url(self) -> str:
         return f"http://{self.host}:{self.port}/"
 
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
+    def _kill(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.kill()
+            self._proc.wait(timeout=5.0)
+        for f in (self._proc.stdin, self._proc.stdout):
+            try:
+                f.close()
+            except OSError:
+                pass
+
     def close(self) -> None:
-        """Stop serving (the page then says so)."""
-        if self._thread.is_alive():
-            self._loop.call_soon_threadsafe(self._loop.stop)
-            self._thread.join(timeout=5.0)
+        """Stop serving: end of input, then the server exits (killed if it does not within 5 s)."""
+        try:
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self._proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            pass
+        self._kill()
 
     def __enter__(self) -> "LiveView":
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+# --------------------------------------------------------------------------- #
+# The server process
+# --------------------------------------------------------------------------- #
+
+
+class _State:
+    """What the server knows: a ring of records, the events, each link's latest counters."""
+
+    def __init__(self, meta: dict, lemma: dict, ring: int):
+        self.meta = meta
+        self.lemma_inputs = lemma
+        self.ring: collections.deque = collections.deque(maxlen=ring)
+        self.seq = 0
+        self.events: collections.deque = collections.deque(maxlen=500)
+        self.links: dict[str, dict] = {}
+        self._lemma_cache: dict[tuple, Any] = {}
+
+    def feed(self, line: bytes) -> None:
+        try:
+            msg = json.loads(line)
+        except ValueError:
+            return
+        if msg[0] == "T":
+            self.seq += 1
+            self.ring.append((self.seq, msg[1:]))
+        elif msg[0] == "E":
+            self.events.append((msg[1], msg[2]))
+        elif msg[0] == "L":
+            s = msg[2]
+            s["histogram"] = {"bins": [{"lo_s": lo, "hi_s": math.inf if hi is None else hi, "count": c}
+                                       for lo, hi, c in s["histogram"]]}
+            self.links[msg[1]] = s
+
+    def lemma1(self, name: str, s: dict) -> dict | None:
+        d = s.get("mean_distance_m")
+        if name not in self.lemma_inputs or not d or not math.isfinite(d):
+            return None
+        key = (name, round(d, 1))
+        if key not in self._lemma_cache:
+            from .reliability import reliability_approx, reliability_exact
+
+            lam, params, tau = self.lemma_inputs[name]
+            dd = round(d, 1)
+            self._lemma_cache[key] = {"distance_m": dd, "approx": float(reliability_approx(dd, lam, tau, params)),
+                                      "exact": float(reliability_exact(dd, lam, tau, params))}
+        return self._lemma_cache[key]
+
+    def state(self, since: int) -> dict:
+        """What ``/api/state?since=N`` answers."""
+        recs = [(q, r) for q, r in list(self.ring) if q > since][-MAX_BATCH:]
+        ticks = {"seq": [q for q, _ in recs], "t": [r[0] for _, r in recs], "phase": [r[1] for _, r in recs],
+                 "t_engage_s": recs[-1][1][2] if recs else None, "pos": [r[3] for _, r in recs],
+                 "err": [r[4] for _, r in recs], "delay": [r[5] for _, r in recs],
+                 "min_sep": [r[6] for _, r in recs]}
+        links = {}
+        for name, s in sorted(self.links.items()):
+            h = headline(s)
+            h["lemma1"] = self.lemma1(name, s)
+            links[name] = h
+        return {"live": True, "meta": self.meta, "seq": recs[-1][0] if recs else since, "ticks": ticks,
+                "events": list(self.events), "links": links, "summary": None}
+
+
+def _serve(host: str, port: int) -> int:
+    """The server process: init from stdin (length-prefixed pickle), then records as JSON lines until EOF."""
+    from aiohttp import web
+
+    stdin = sys.stdin.buffer
+    n = int.from_bytes(stdin.read(8), "big")
+    init = pickle.loads(stdin.read(n))
+    st = _State(init["meta"], init["lemma"], init["ring"])
+    loop = asyncio.new_event_loop()
+    asyncio.set_event_loop(loop)
+    page = page_html(st.meta.get("title", "mavswarm"))
+    js = plotly_js()
+
+    async def index(_request):
+        return web.Response(text=page, content_type="text/html")
+
+    async def plotly(_request):
+        return web.Response(text=js, content_type="application/javascript", headers={"Cache-Control": "max-age=3600"})
+
+    async def api_state(request):
+        try:
+            since = int(request.query.get("since", "0"))
+        except ValueError:
+            since = 0
+        body = json.dumps(_finite(st.state(since)), separators=(",", ":"))
+        return web.Response(text=body, content_type="application/json", headers={"Cache-Control": "no-store"})
+
+    app = web.Application()
+    app.add_routes([web.get("/", index), web.get("/plotly.min.js", plotly), web.get("/api/state", api_state)])
+    runner = web.AppRunner(app, access_log=None, handle_signals=False)
+    loop.run_until_complete(runner.setup())
+    site = web.TCPSite(runner, host, port)
+    try:
+        loop.run_until_complete(site.start())
+    except OSError as exc:
+        print(f"ERROR cannot listen on {host}:{port}: {exc.strerror or exc}", flush=True)
+        return 2
+    h, p = site._server.sockets[0].getsockname()[:2]
+    print(f"READY {h} {p}", flush=True)
+
+    def pump() -> None:  # the bridge's lines; at EOF (the run is over, or the bridge is gone) stop
+        for line in stdin:
+            loop.call_soon_threadsafe(st.feed, line)
+        loop.call_soon_threadsafe(loop.stop)
+
+    threading.Thread(target=pump, daemon=True).start()
+    loop.run_forever()
+    loop.run_until_complete(runner.cleanup())
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - the server process of LiveView
+    sys.exit(_serve(sys.argv[1], int(sys.argv[2])))

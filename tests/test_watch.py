@@ -148,20 +148,45 @@ def _rec(t):
 
 
 def test_a_stalled_view_server_drops_records_never_ticks():
+    import os
+    import signal
+
     lv = LiveView("127.0.0.1", 0, meta_of(NAMES, [2, 3], [(3, 4), (4, 3)], 0.0182, "t"), keep_hz=10.0, history_s=10.0)
     try:
-        lv._loop.call_soon_threadsafe(time.sleep, 2.0)  # the server's loop is stuck (a slow client, a long GC)
-        for k in range(20_000):  # the bridge's thread goes on: every call returns, the ring stays bounded
+        os.kill(lv.pid, signal.SIGSTOP)  # the server is stuck (a slow client, swapped out, ...)
+        try:
+            t0 = time.monotonic()
+            for k in range(40_000):  # the bridge's thread goes on: every call returns at once
+                lv.on_tick(_rec(k * 0.05))
+            assert time.monotonic() - t0 < 20.0
+            assert lv.dropped > 10_000 and lv.sent < 2_000  # the pipe took what it holds; the rest was dropped
+        finally:
+            os.kill(lv.pid, signal.SIGCONT)
+        for k in range(40_000, 40_010):
             lv.on_tick(_rec(k * 0.05))
-        assert len(lv._ring) == 100
-        body = json.load(urllib.request.urlopen(lv.url + "api/state?since=0", timeout=10))  # answers once free
-        assert body["ticks"]["t"][-1] == pytest.approx(19_999 * 0.05, abs=0.1) and len(body["ticks"]["t"]) == 100
+
+        def latest():
+            body = json.load(urllib.request.urlopen(lv.url + "api/state?since=0", timeout=10))
+            return body if body["ticks"]["t"] and body["ticks"]["t"][-1] >= 40_000 * 0.05 else None  # new ones again
+        body = wait_for(latest, 20, "the server to catch up")
+        assert len(body["ticks"]["t"]) == 100  # its ring: 10 s at 10 records a second
         page = urllib.request.urlopen(lv.url, timeout=10).read().decode()
         assert '<script src="/plotly.min.js">' in page
         js = urllib.request.urlopen(lv.url + "plotly.min.js", timeout=10).read()
         assert len(js) > 1_000_000  # plotly.js from the plotly package, nothing from the internet
     finally:
         lv.close()
+    assert lv._proc.poll() is not None  # the server process is gone with the view
+
+
+def test_view_port_in_use_is_a_clear_error():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        with pytest.raises(OSError, match=r"cannot listen on 127\.0\.0\.1:\d+"):
+            LiveView("127.0.0.1", s.getsockname()[1], meta_of(NAMES, [2, 3], [(3, 4), (4, 3)], None, "t"))
 
 
 def test_view_address_and_config_keys(tmp_path):
