@@ -129,6 +129,8 @@ def run(count: int, seconds: float, gcs: bool = False, view: bool = False) -> di
             lv = LiveView("127.0.0.1", 0, meta_of([v.name for v in vs], [f.id for f in sc.formation.followers],
                                                   [f.offset_m for f in sc.formation.followers], None, "bench"))
             taps.append(lv)
+            if pinned:  # the view's server process with the mock and the peers, as the mock: measure the bridge
+                os.sched_setaffinity(lv.pid, {1})
             peers.append(_peer(VIEW_PEER, lv.url, {1} if pinned else None))
         b = Bridge(sc, vs, clock, taps=taps)
         b.setup()
@@ -163,6 +165,7 @@ def run(count: int, seconds: float, gcs: bool = False, view: bool = False) -> di
             **({"taps_cost_ms_p50": float(np.percentile(cost, 50)), "taps_cost_ms_p99": float(np.percentile(cost, 99)),
                 "taps_cost_ms_max": float(cost.max())} if cost.size else {}),
             **extra,
+            "_lat": lat, "_cost": cost,
         }
     finally:
         mock.stop()
@@ -184,20 +187,32 @@ def main() -> None:
     ap.add_argument("--gcs", action="store_true", help="also fly each case forwarding to a ground station")
     ap.add_argument("--view", action="store_true", help="also fly each case serving the live view to a poller")
     ap.add_argument("--only", type=int, choices=(3, 30), default=None, help="only this vehicle count")
+    ap.add_argument("--repeat", type=int, default=3, help="with --gcs/--view: off/on pairs flown, pooled (default 3)")
     args = ap.parse_args()
     counts = [args.only] if args.only else [3, 30]
     cases, watch = [], []
     for n in counts:
-        off = run(n, args.seconds)
-        cases.append(off)
-        if args.gcs or args.view:
-            on = run(n, args.seconds, gcs=args.gcs, view=args.view)
-            cases.append(on)
-            watch.append({"vehicles": n, "watchers": on["watchers"],
-                          "tick_latency_ms_p99_off": off["tick_latency_ms_p99"],
-                          "tick_latency_ms_p99_on": on["tick_latency_ms_p99"],
-                          "taps_cost_ms_p99": on.get("taps_cost_ms_p99"),
-                          "taps_cost_share_of_p99_off": on.get("taps_cost_ms_p99", 0.0) / off["tick_latency_ms_p99"],
+        lat_off, lat_on, cost_on = [], [], []
+        for _ in range(args.repeat if (args.gcs or args.view) else 1):  # alternate: the machine's load drifts
+            off = run(n, args.seconds)
+            lat_off.append(off.pop("_lat"))
+            off.pop("_cost")
+            cases.append(off)
+            if args.gcs or args.view:
+                on = run(n, args.seconds, gcs=args.gcs, view=args.view)
+                lat_on.append(on.pop("_lat"))
+                cost_on.append(on.pop("_cost"))
+                cases.append(on)
+        if lat_on:
+            p99_off = float(np.percentile(np.concatenate(lat_off), 99))
+            p99_on = float(np.percentile(np.concatenate(lat_on), 99))
+            c99 = float(np.percentile(np.concatenate(cost_on), 99))
+            watch.append({"vehicles": n, "watchers": cases[-1]["watchers"], "runs_each": len(lat_on),
+                          "tick_latency_ms_p50_off": float(np.percentile(np.concatenate(lat_off), 50)),
+                          "tick_latency_ms_p50_on": float(np.percentile(np.concatenate(lat_on), 50)),
+                          "tick_latency_ms_p99_off": p99_off, "tick_latency_ms_p99_on": p99_on,
+                          "p99_increase": p99_on / p99_off - 1.0,
+                          "taps_cost_ms_p99": c99, "taps_cost_share_of_p99_off": c99 / p99_off,
                           "target_share": 0.10})
     out = {"machine": {"python": platform.python_version(), "cpu": platform.machine(), "cores": os.cpu_count()},
            "rate_hz": 20, "cases": cases}

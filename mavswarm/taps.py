@@ -12,7 +12,9 @@ A tap must return at once: it copies what it needs into a bounded queue
 (dropping on overflow) and does its work on its own thread. A slow or
 vanished consumer (a browser, a ground station) loses updates, never ticks.
 :class:`Taps` fans the calls out and measures what they cost the bridge's thread
-(``cost_s``: wall seconds spent in taps per tick, for bench/bridge.py).
+(``cost_s``: wall seconds spent in taps per tick, for bench/bridge.py). A tap
+that raises is dropped (its error kept in :attr:`Taps.failed`): a watcher
+never ends a flight.
 
 The ground-station forwarder (:mod:`mavswarm.gcs`) and the live view
 (:mod:`mavswarm.view`) are taps.
@@ -68,27 +70,43 @@ class Taps:
         #: wall seconds spent in the taps, per tick (on_tick plus the packets and events since the last tick)
         self.cost_s = array.array("d")
         self._pending_s = 0.0
+        #: (tap, exception) of every tap dropped because it raised
+        self.failed: list[tuple[Tap, BaseException]] = []
+
+    def _drop(self, tap: Tap, exc: BaseException) -> None:
+        if tap in self.taps:
+            self.taps.remove(tap)
+            self.failed.append((tap, exc))
 
     def __bool__(self) -> bool:
         return bool(self.taps)
 
     def tick(self, record: TickRecord) -> None:
         t0 = time.perf_counter()
-        for tap in self.taps:
-            tap.on_tick(record)
+        for tap in tuple(self.taps):  # (a dropped tap leaves the list)
+            try:
+                tap.on_tick(record)
+            except Exception as exc:  # noqa: BLE001 - a watcher never ends a flight
+                self._drop(tap, exc)
         self.cost_s.append(self._pending_s + time.perf_counter() - t0)
         self._pending_s = 0.0
 
     def event(self, t_s: float, text: str) -> None:
         t0 = time.perf_counter()
-        for tap in self.taps:
-            tap.on_event(t_s, text)
+        for tap in tuple(self.taps):  # (a dropped tap leaves the list)
+            try:
+                tap.on_event(t_s, text)
+            except Exception as exc:  # noqa: BLE001
+                self._drop(tap, exc)
         self._pending_s += time.perf_counter() - t0
 
     def packet(self, k: int, raw: bytes) -> None:
         t0 = time.perf_counter()
-        for tap in self.taps:
-            tap.on_packet(k, raw)
+        for tap in tuple(self.taps):  # (a dropped tap leaves the list)
+            try:
+                tap.on_packet(k, raw)
+            except Exception as exc:  # noqa: BLE001
+                self._drop(tap, exc)
         self._pending_s += time.perf_counter() - t0
 
     def listener(self, k: int):

@@ -6,7 +6,7 @@ to a non-blocking pipe (one link's counters every few ticks, every event);
 when the pipe is full the line is dropped and counted (:attr:`LiveView.dropped`),
 never waited for. The server is another process (``python -m mavswarm.view``:
 its JSON encoding and its clients never compete with the control loop for
-the interpreter), aiohttp on an event loop, serving
+the interpreter; it runs at nice +10), aiohttp on an event loop, serving
 
 * ``/`` — the page (``mavswarm/static/view.html`` + ``view.js``), which
   polls ``/api/state`` every 100 ms (10 Hz) and redraws with plotly.js;
@@ -314,6 +314,10 @@ def _serve(host: str, port: int) -> int:
     """The server process: init from stdin (length-prefixed pickle), then records as JSON lines until EOF."""
     from aiohttp import web
 
+    try:
+        os.nice(10)  # the control loop first: on a busy machine the scheduler lets the view wait, not the bridge
+    except OSError:
+        pass
     stdin = sys.stdin.buffer
     n = int.from_bytes(stdin.read(8), "big")
     init = pickle.loads(stdin.read(n))

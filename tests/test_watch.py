@@ -230,3 +230,26 @@ def test_fig3_title_names_only_what_it_draws(tmp_path, monkeypatch):
     assert "dots" not in titles[0] and "Monte Carlo" not in titles[0]
     assert "dots: Monte Carlo ± 3σ" in titles[1]
     assert "squares: this run's links ± 3σ" in titles[2] and "Monte Carlo" not in titles[2]
+
+
+def test_a_failing_tap_is_dropped_and_the_others_go_on():
+    from mavswarm.taps import Taps
+
+    class Bad:
+        def on_tick(self, r):
+            raise RuntimeError("broken watcher")
+
+        def on_event(self, t, e):
+            pass
+
+        def on_packet(self, k, raw):
+            pass
+
+    good, bad = Recorder(), Bad()
+    taps = Taps([bad, good])
+    for k in range(3):
+        taps.tick(_rec(k * 0.05))
+    taps.event(1.0, "hold: run complete")
+    assert len(good.ticks) == 3 and good.events == [(1.0, "hold: run complete")]
+    assert taps.taps == [good] and taps.failed[0][0] is bad and "broken" in str(taps.failed[0][1])
+    assert len(taps.cost_s) == 3
