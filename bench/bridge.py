@@ -7,8 +7,9 @@
   vehicles flown over real UDP on 127.0.0.1 against sitl-mock processes
   (targets p99 <= 2 ms at 3, <= 5 ms at 30);
 * the bridge's CPU share (process CPU time / wall time) at 20 Hz;
-* with ``--gcs`` and/or ``--view``, each case is flown twice, without and with
-  the watchers (:mod:`mavswarm.gcs` forwarding every vehicle's traffic to a
+* with ``--gcs`` and/or ``--view``, each case is flown ``--repeat`` times
+  without and with the watchers, alternately, latencies pooled
+  (:mod:`mavswarm.gcs` forwarding every vehicle's traffic to a
   ground-station process that reads it and beats once a second;
   :mod:`mavswarm.view` serving a process that polls ``/api/state`` at 10 Hz,
   as the page does), and reports the tick latency p99 of both beside each
@@ -123,6 +124,8 @@ def run(count: int, seconds: float, gcs: bool = False, view: bool = False) -> di
             port = _free_udp_port()
             peers.append(_peer(GCS_PEER, f"udpin:127.0.0.1:{port}", {1} if pinned else None))
             taps.append(GcsForwarder(f"udpout:127.0.0.1:{port}", vs, [f.id for f in sc.formation.followers]))
+            if pinned:  # its server process with the mock and the peers
+                os.sched_setaffinity(taps[-1].pid, {1})
         if view:
             from mavswarm.view import LiveView, meta_of
 
@@ -141,11 +144,11 @@ def run(count: int, seconds: float, gcs: bool = False, view: bool = False) -> di
         cost = np.array(b.taps.cost_s) * 1e3
         extra = {}
         for t in taps:
+            t.close()
             if hasattr(t, "counters"):
                 extra["gcs_counters"] = dict(t.counters)
             if hasattr(t, "dropped"):
                 extra["view_lines"] = {"sent": t.sent, "dropped": t.dropped}
-            t.close()
         for p in peers:
             p.terminate()
             p.wait(timeout=5)

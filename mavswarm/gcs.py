@@ -26,20 +26,30 @@ udpout:127.0.0.1:14550`` (or the config's ``bridge.gcs``):
   component: it would stand in for the vehicle's own in a ground station's
   per-system cache.
 
-Nothing here runs on the control loop but a few deque appends: the socket is
-served by the forwarder's own thread; frames queued beyond ``queue_len``
-are dropped (counted in :attr:`counters`), never waited for. Frames from the
-ground station are handed to the vehicles on the bridge's thread, at its next
-tick or received frame (so a vehicle's link is only ever written from one
-thread). With MAVLink 2 signing on the vehicle links, the ground station must
-sign with the same key (frames are forwarded as they are, never re-signed).
+On the bridge's thread the forwarder only collects the vehicles' frames in a
+buffer and, once a tick (or when 3.5 kB are waiting), writes them to a
+non-blocking pipe, with the tick's record and the events: one write of at most
+4 kB, all or nothing; when the pipe is full it is dropped and counted
+(``to_gcs_dropped``), never waited for. The ground-station socket is served by
+another process (``python -m mavswarm.gcs``, at nice +10: its MAVLink encoding
+and parsing never compete with the control loop for the interpreter). Frames
+from the ground station come back through a second pipe, read without waiting
+on the bridge's thread at every tick and at most every 20 ms between ticks
+(setup, hold), and are handed to the vehicles there (a vehicle's link is only
+ever written from one thread). With MAVLink 2 signing on the vehicle links, the
+ground station must sign with the same key (frames are forwarded as they are,
+never re-signed).
 """
 
 from __future__ import annotations
 
-import collections
+import json
 import math
-import selectors
+import os
+import select
+import struct
+import subprocess
+import sys
 import threading
 import time
 from typing import Any, Sequence
@@ -49,13 +59,16 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 import mavwire
 
 from .taps import TickRecord
-from .vehicle import EndpointError, Vehicle, exposed_address, open_transport
 
 __all__ = ["GcsForwarder", "BRIDGE_SYSTEM_ID", "BRIDGE_COMPONENT_ID"]
 
 BRIDGE_SYSTEM_ID = 255  # the bridge's system id towards the vehicles (and the ground-station endpoint's)
 BRIDGE_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191: not an autopilot (1), not MAVProxy (230)
 _STATUSTEXT_LEN = 50
+_PIPE_BUF = 4096  # a pipe write of at most this many bytes is all or nothing (POSIX)
+_FLUSH_AT = 3500
+_HDR = struct.Struct(">cH")  # message type, payload length
+_IN_HDR = struct.Struct(">BH")  # target system (0: all), frame length
 
 
 def _rate_request(m: Any) -> bool:
@@ -85,102 +98,307 @@ class GcsForwarder:
         Follower ids in formation order (the names of the published values).
     publish_rate_hz : float
         NAMED_VALUE_FLOAT rate.
-    queue_len : int
-        Frames held for the ground station at most (older ones are dropped).
-    transport : Transport, optional
-        An open endpoint instead of ``connection`` (tests).
 
     Raises
     ------
     EndpointError
-        The connection cannot be opened.
+        The connection cannot be opened (the message says why).
+
+    Attributes
+    ----------
+    counters : dict
+        ``to_gcs_dropped`` (frames the pipe had no room for) and ``to_vehicles`` /
+        ``unroutable`` (frames from the ground station) here; after :meth:`close`, also the
+        server's ``to_gcs`` (datagrams), ``from_gcs``, ``filtered``, ``published``, ``from_gcs_bad``.
     """
 
-    def __init__(self, connection: str, vehicles: Sequence[Vehicle], follower_ids: Sequence[int],
-                 publish_rate_hz: float = 10.0, queue_len: int = 4096, transport: Any = None):
+    def __init__(self, connection: str, vehicles: Sequence[Any], follower_ids: Sequence[int],
+                 publish_rate_hz: float = 10.0, start_timeout_s: float = 20.0):
+        from .vehicle import EndpointError, exposed_address
+
         self.connection = connection
         self.exposed = exposed_address(connection)
         self.vehicles = list(vehicles)
         self.follower_ids = list(follower_ids)
-        self.publish_period_s = 1.0 / publish_rate_hz
-        self._transport = transport if transport is not None else open_transport(connection,
-                                                                                 source_system=BRIDGE_SYSTEM_ID)
-        self._out: collections.deque = collections.deque(maxlen=queue_len)  # raw frames for the GCS
-        self._in: collections.deque = collections.deque(maxlen=queue_len)  # (system id or 0, raw) for vehicles
-        self._events: collections.deque = collections.deque(maxlen=256)
-        self._latest: TickRecord | None = None
+        self.counters: dict[str, int] = {"to_gcs_dropped": 0, "to_vehicles": 0, "unroutable": 0}
+        self._buf = bytearray()
+        self._inbuf = b""
+        self._sysids: list | None = None
         self._phase: str | None = None
-        self.counters = {"to_gcs": 0, "to_gcs_dropped": 0, "from_gcs": 0, "to_vehicles": 0, "unroutable": 0,
-                         "published": 0, "from_gcs_bad": 0, "filtered": 0}
-        self._enc: dict[int, Any] = {}  # one encoder (one sequence number) per system id published as
-        self._dec = mavwire.MAVLink(_Null(), srcSystem=BRIDGE_SYSTEM_ID, srcComponent=BRIDGE_COMPONENT_ID)
-        self._dec.robust_parsing = True
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="mavswarm-gcs", daemon=True)
-        self._thread.start()
+        self._pub_dt = 1.0 / publish_rate_hz
+        self._next_pub = -math.inf
+        self._last_pull = 0.0
+        self._proc = subprocess.Popen([sys.executable, "-m", "mavswarm.gcs", connection, json.dumps(self.follower_ids)],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        line = self._readline(start_timeout_s)
+        if not line.startswith("READY"):
+            self._kill()
+            raise EndpointError(line.removeprefix("ERROR ") or f"{connection}: the forwarder did not start")
+        self._out = self._proc.stdin.fileno()
+        self._in = self._proc.stdout.fileno()
+        os.set_blocking(self._out, False)
+        os.set_blocking(self._in, False)
+
+    def _readline(self, timeout_s: float) -> str:
+        end = time.monotonic() + timeout_s
+        buf = b""
+        fd = self._proc.stdout.fileno()
+        while not buf.endswith(b"\n"):
+            left = end - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                return ""
+            chunk = os.read(fd, 1)  # byte by byte: nothing after the line may be consumed here
+            if not chunk:
+                break
+            buf += chunk
+        return buf.decode(errors="replace").strip()
 
     # ------------------------------------------------------------ the Tap (bridge thread: never blocks)
     def on_packet(self, k: int, raw: bytes) -> None:
-        if len(self._out) == self._out.maxlen:
-            self.counters["to_gcs_dropped"] += 1
-        self._out.append(raw)
-        if self._in:
-            self._deliver()
+        self._buf += raw
+        if len(self._buf) >= _FLUSH_AT:
+            self._flush()
+        now = time.perf_counter()
+        if now - self._last_pull >= 0.02:  # between ticks too (setup, hold): the ground station's commands
+            self._pull(now)
 
     def on_tick(self, record: TickRecord) -> None:
-        self._latest = record
+        self._flush()
+        ids = [v.target_system for v in self.vehicles]
+        if ids != self._sysids:
+            self._sysids = ids
+            self._write(b"S", json.dumps(ids).encode())
         if record.phase != self._phase:
             self._phase = record.phase
-            self._events.append(f"phase: {record.phase}")
-        if self._in:
-            self._deliver()
+            self._write(b"E", f"phase: {record.phase}".encode())
+        if record.t_s >= self._next_pub:
+            self._next_pub = record.t_s + self._pub_dt
+            self._write(b"R", json.dumps([record.t_s, record.spacing_error_m, record.velocity_error_m_s,
+                                          [d[0] for d in record.delay_s], record.min_separation_m]).encode())
+        self._pull(time.perf_counter())
 
     def on_event(self, t_s: float, text: str) -> None:
-        self._events.append(text)
+        if self._sysids is None:
+            ids = [v.target_system for v in self.vehicles]
+            if all(i is not None for i in ids):
+                self._sysids = ids
+                self._write(b"S", json.dumps(ids).encode())
+        self._write(b"E", text.encode("utf-8")[:_PIPE_BUF - 64])
 
-    def _deliver(self) -> None:
+    def _flush(self) -> None:
+        if self._buf:
+            data, self._buf = bytes(self._buf), bytearray()
+            while data:  # at frame granularity would be exact; chunks of <= 4 kB of whole frames (each <= 280 B)
+                cut = len(data) if len(data) <= _PIPE_BUF - 8 else self._frame_cut(data, _PIPE_BUF - 8)
+                if not self._write(b"F", data[:cut]):
+                    self.counters["to_gcs_dropped"] += _count_frames(data[:cut])
+                data = data[cut:]
+
+    @staticmethod
+    def _frame_cut(data: bytes, limit: int) -> int:
+        """The largest prefix of whole frames within ``limit`` bytes."""
+        i = 0
+        while i < len(data):
+            n = _frame_len(data, i)
+            if n <= 0 or i + n > limit:
+                break
+            i += n
+        return max(i, 1) if i else min(limit, len(data))
+
+    def _write(self, kind: bytes, payload: bytes) -> bool:
+        try:
+            os.write(self._out, _HDR.pack(kind, len(payload)) + payload)  # all of it or EAGAIN (<= 4 kB)
+            return True
+        except (BlockingIOError, BrokenPipeError, OSError):
+            if kind != b"F":
+                self.counters["to_gcs_dropped"] += 1
+            return False
+
+    def _pull(self, now: float) -> None:
         """Hand the ground station's frames to the vehicles they are for (on the bridge's thread)."""
-        while self._in:
-            sysid, raw = self._in.popleft()
+        self._last_pull = now
+        try:
+            data = os.read(self._in, 65536)
+        except (BlockingIOError, OSError):
+            return
+        buf = self._inbuf + data
+        i = 0
+        while len(buf) - i >= _IN_HDR.size:
+            sysid, n = _IN_HDR.unpack_from(buf, i)
+            if len(buf) - i - _IN_HDR.size < n:
+                break
+            raw = buf[i + _IN_HDR.size:i + _IN_HDR.size + n]
+            i += _IN_HDR.size + n
+            if sysid == 255 and raw[:1] == b"{":  # the server's counters at its end
+                continue
             sent = False
             for v in self.vehicles:
                 if sysid == 0 or v.target_system == sysid:
                     v.mav.file.write(raw)  # the vehicle's own send path: its transport, counters and .tlog
                     sent = True
             self.counters["to_vehicles" if sent else "unroutable"] += 1
+        self._inbuf = buf[i:]
 
-    # ------------------------------------------------------------ the forwarder's thread
-    def _serve(self) -> None:
-        sel = selectors.DefaultSelector()
-        fd = self._transport.fileno()
-        if fd is not None:
-            sel.register(fd, selectors.EVENT_READ)
-        next_pub = time.monotonic()
+    # ------------------------------------------------------------ lifetime
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
+    def _kill(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.kill()
+            self._proc.wait(timeout=5.0)
+        for f in (self._proc.stdin, self._proc.stdout):
+            try:
+                f.close()
+            except OSError:
+                pass
+
+    def close(self) -> None:
+        """Flush, end the input; the server sends what it has and its counters, and exits."""
+        self._flush()
         try:
-            while not self._stop.is_set():
-                if fd is not None:
-                    sel.select(0.02)  # 50 wake-ups a second at most: fewer hand-overs of the GIL
-                else:
-                    self._stop.wait(0.02)
-                self._read_gcs()
-                while self._out:
-                    self._transport.write(self._out.popleft())
-                    self.counters["to_gcs"] += 1
-                now = time.monotonic()
-                while self._events:
-                    self._statustext(self._events.popleft())
-                if now >= next_pub:
-                    next_pub = now + self.publish_period_s
-                    self._publish(self._latest)
-        finally:
-            sel.close()
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        os.set_blocking(self._in, True)
+        tail = b""
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end and select.select([self._in], [], [], max(end - time.monotonic(), 0))[0]:
+            chunk = os.read(self._in, 65536)
+            if not chunk:
+                break
+            tail += chunk
+        buf = self._inbuf + tail
+        i = 0
+        while len(buf) - i >= _IN_HDR.size:
+            sysid, n = _IN_HDR.unpack_from(buf, i)
+            raw = buf[i + _IN_HDR.size:i + _IN_HDR.size + n]
+            i += _IN_HDR.size + n
+            if sysid == 255 and raw[:1] == b"{":
+                try:
+                    self.counters.update(json.loads(raw))
+                except ValueError:
+                    pass
+        try:
+            self._proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            pass
+        self._kill()
 
-    def _read_gcs(self) -> None:
-        data = self._transport.recv()
+    def __enter__(self) -> "GcsForwarder":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def _frame_len(buf: bytes, i: int) -> int:
+    """Length of the MAVLink frame at ``buf[i]`` (0 if it does not start one)."""
+    if i + 2 > len(buf):
+        return 0
+    if buf[i] == 0xFD:
+        if i + 3 > len(buf):
+            return 0
+        return 12 + buf[i + 1] + (13 if buf[i + 2] & 1 else 0)
+    if buf[i] == 0xFE:
+        return 8 + buf[i + 1]
+    return 0
+
+
+def _count_frames(data: bytes) -> int:
+    n = i = 0
+    while i < len(data):
+        k = _frame_len(data, i)
+        if k <= 0:
+            break
+        i += k
+        n += 1
+    return max(n, 1)
+
+
+# --------------------------------------------------------------------------- #
+# The server process
+# --------------------------------------------------------------------------- #
+
+
+class _Server:
+    def __init__(self, connection: str, follower_ids: list[int]):
+        from .vehicle import open_transport
+
+        self.transport = open_transport(connection, source_system=BRIDGE_SYSTEM_ID)
+        self.follower_ids = follower_ids
+        self.sysids: list = []
+        self.enc: dict[int, Any] = {}  # one encoder (one sequence number) per system id published as
+        self.dec = mavwire.MAVLink(_Null(), srcSystem=BRIDGE_SYSTEM_ID, srcComponent=BRIDGE_COMPONENT_ID)
+        self.dec.robust_parsing = True
+        self.counters = {"to_gcs": 0, "from_gcs": 0, "filtered": 0, "published": 0, "from_gcs_bad": 0}
+        self.lock = threading.Lock()  # the transport's writes: the input thread and the main loop
+
+    def write(self, data: bytes) -> None:
+        with self.lock:
+            self.transport.write(data)
+
+    def encoder(self, k: int) -> Any | None:
+        sysid = self.sysids[k] if k < len(self.sysids) else None
+        if sysid is None:
+            return None
+        if sysid not in self.enc:
+            self.enc[sysid] = mavwire.MAVLink(_Null(), srcSystem=sysid, srcComponent=BRIDGE_COMPONENT_ID)
+        return self.enc[sysid]
+
+    def send(self, k: int, encode: str, *fields: Any) -> None:
+        enc = self.encoder(k)
+        if enc is not None:
+            self.write(getattr(enc, encode)(*fields).pack(enc))
+            self.counters["published"] += 1
+
+    def statustext(self, text: str) -> None:
+        text = "mavswarm: " + text
+        sev = mavlink.MAV_SEVERITY_WARNING if any(w in text for w in ("hold", "abort", "lost", "jump", "stale",
+                                                                       "rebooted")) else mavlink.MAV_SEVERITY_INFO
+        chunks = [text[i:i + _STATUSTEXT_LEN] for i in range(0, len(text), _STATUSTEXT_LEN)][:8]
+        msg_id = (self.counters["published"] % 65535) + 1 if len(chunks) > 1 else 0
+        for seq, chunk in enumerate(chunks):
+            self.send(0, "statustext_encode", sev, chunk.encode("utf-8")[:_STATUSTEXT_LEN], msg_id, seq)
+
+    def publish(self, r: list) -> None:
+        t_s, spacing, velocity, age, min_sep = r
+        t_ms = int(t_s * 1e3) & 0xFFFFFFFF
+        for i, fid in enumerate(self.follower_ids):
+            (dx, dy), (zx, zy) = spacing[i], velocity[i]
+            for name, value in ((f"f{fid}dx", dx), (f"f{fid}dy", dy), (f"f{fid}zx", zx), (f"f{fid}zy", zy),
+                                (f"f{fid}age", age[i])):
+                if value is not None and math.isfinite(value):
+                    self.send(i + 1, "named_value_float_encode", t_ms, name.encode(), float(value))
+        if min_sep is not None and math.isfinite(min_sep):
+            self.send(0, "named_value_float_encode", t_ms, b"min_sep", float(min_sep))
+
+    def bridge_input(self, stdin) -> None:
+        """The bridge's messages (type, length, payload) until EOF."""
+        while True:
+            hdr = stdin.read(_HDR.size)
+            if len(hdr) < _HDR.size:
+                return
+            kind, n = _HDR.unpack(hdr)
+            payload = stdin.read(n)
+            if kind == b"F":
+                self.write(payload)  # one datagram of whole frames (ground stations parse a stream)
+                self.counters["to_gcs"] += _count_frames(payload)
+            elif kind == b"R":
+                self.publish(json.loads(payload))
+            elif kind == b"E":
+                self.statustext(payload.decode("utf-8", errors="replace"))
+            elif kind == b"S":
+                self.sysids = json.loads(payload)
+
+    def gcs_input(self, out) -> None:
+        """What the ground station sends, to the bridge: (target system, length, frame)."""
+        data = self.transport.recv()
         if not data:
             return
         try:
-            msgs = self._dec.parse_buffer(data) or []
+            msgs = self.dec.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 - malformed bytes are counted and dropped
             self.counters["from_gcs_bad"] += 1
             return
@@ -192,63 +410,53 @@ class GcsForwarder:
             if _rate_request(m):
                 self.counters["filtered"] += 1
                 continue
-            self._in.append((int(getattr(m, "target_system", 0) or 0), bytes(m.get_msgbuf())))
-
-    def _encoder(self, k: int) -> Any | None:
-        """The encoder for vehicle ``k``'s system id (None until its heartbeat named it)."""
-        sysid = self.vehicles[k].target_system if k < len(self.vehicles) else None
-        if sysid is None:
-            return None
-        if sysid not in self._enc:
-            self._enc[sysid] = mavwire.MAVLink(_Null(), srcSystem=sysid, srcComponent=BRIDGE_COMPONENT_ID)
-        return self._enc[sysid]
-
-    def _send(self, k: int, encode: str, *fields: Any) -> None:
-        enc = self._encoder(k)
-        if enc is None:
-            return
-        self._transport.write(getattr(enc, encode)(*fields).pack(enc))
-        self.counters["published"] += 1
-
-    def _statustext(self, text: str) -> None:
-        text = "mavswarm: " + text
-        sev = mavlink.MAV_SEVERITY_WARNING if any(w in text for w in ("hold", "abort", "lost", "jump", "stale",
-                                                                       "rebooted")) else mavlink.MAV_SEVERITY_INFO
-        chunks = [text[i:i + _STATUSTEXT_LEN] for i in range(0, len(text), _STATUSTEXT_LEN)][:8]
-        msg_id = (self.counters["published"] % 65535) + 1 if len(chunks) > 1 else 0
-        for seq, chunk in enumerate(chunks):
-            self._send(0, "statustext_encode", sev, chunk.encode("utf-8")[:_STATUSTEXT_LEN], msg_id, seq)
-
-    def _publish(self, r: TickRecord | None) -> None:
-        if r is None:
-            return
-        t_ms = int(r.t_s * 1e3) & 0xFFFFFFFF
-        for i, fid in enumerate(self.follower_ids):
-            (dx, dy), (zx, zy) = r.spacing_error_m[i], r.velocity_error_m_s[i]
-            for name, value in ((f"f{fid}dx", dx), (f"f{fid}dy", dy), (f"f{fid}zx", zx), (f"f{fid}zy", zy),
-                                (f"f{fid}age", r.delay_s[i][0])):
-                if math.isfinite(value):
-                    self._send(i + 1, "named_value_float_encode", t_ms, name.encode(), float(value))
-        if math.isfinite(r.min_separation_m):
-            self._send(0, "named_value_float_encode", t_ms, b"min_sep", float(r.min_separation_m))
-
-    # ------------------------------------------------------------ lifetime
-    def close(self) -> None:
-        """Stop the thread (flushing what is queued) and release the endpoint."""
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-        self._transport.close()
-
-    def __enter__(self) -> "GcsForwarder":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
+            raw = bytes(m.get_msgbuf())
+            out.write(_IN_HDR.pack(int(getattr(m, "target_system", 0) or 0) & 0xFF, len(raw)) + raw)
+            out.flush()
 
 
-def open_gcs(connection: str, vehicles: Sequence[Vehicle], follower_ids: Sequence[int]) -> GcsForwarder:
-    """:class:`GcsForwarder`, its endpoint errors as :class:`EndpointError` naming the option."""
+def _serve(connection: str, follower_ids: list[int]) -> int:
     try:
-        return GcsForwarder(connection, vehicles, follower_ids)
+        os.nice(10)  # the control loop first
+    except OSError:
+        pass
+    from .vehicle import EndpointError
+
+    out = sys.stdout.buffer
+    try:
+        srv = _Server(connection, follower_ids)
     except EndpointError as exc:
-        raise EndpointError(f"--gcs {exc}") from None
+        out.write(f"ERROR {exc}\n".encode())
+        out.flush()
+        return 2
+    out.write(b"READY\n")
+    out.flush()
+    done = threading.Event()
+
+    def pump() -> None:
+        try:
+            srv.bridge_input(sys.stdin.buffer)
+        finally:
+            done.set()
+
+    threading.Thread(target=pump, daemon=True).start()
+    fd = srv.transport.fileno()
+    try:
+        while not done.is_set():
+            if fd is not None:
+                select.select([fd], [], [], 0.05)
+            else:
+                done.wait(0.01)
+            srv.gcs_input(out)
+        c = json.dumps(srv.counters).encode()
+        out.write(_IN_HDR.pack(255, len(c)) + c)
+        out.flush()
+    except BrokenPipeError:  # the bridge is gone
+        pass
+    finally:
+        srv.transport.close()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - the server process of GcsForwarder
+    sys.exit(_serve(sys.argv[1], json.loads(sys.argv[2])))

@@ -3,9 +3,9 @@ bridge's own values, and a mode change it sends reaches the vehicle. Plus the fo
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
@@ -71,45 +71,80 @@ def test_mavproxy_through_gcs_sees_the_swarm_and_commands_a_vehicle(tmp_path):
     assert (255, 230, 3) in sources  # MAVProxy's system and component, to vehicle 3
 
 
-class _StuckTransport:
-    """A ground-station endpoint whose writes block until released (a jammed socket)."""
+class FakeVehicle:
+    """What the forwarder uses of a vehicle: its system id and its send path."""
 
-    name = "stuck"
+    def __init__(self, sysid):
+        self.target_system = sysid
+        self.sent = []
+        self.mav = type("M", (), {"file": type("F", (), {"write": lambda _s, b: self.sent.append(bytes(b))})()})()
 
-    def __init__(self):
-        self.release = threading.Event()
-        self.writes = 0
 
-    def recv(self):
-        return b""
-
-    def write(self, data):
-        self.release.wait(10.0)
-        self.writes += 1
-
-    def fileno(self):
-        return None
-
-    def close(self):
-        self.release.set()
+def _frame(sysid=1):
+    mav = mavwire.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    return bytes(mav.heartbeat_encode(2, 3, 0, 0, 4).pack(mav))
 
 
 def test_a_jammed_ground_station_drops_frames_never_blocks_the_bridge():
-    mav = mavwire.MAVLink(None, srcSystem=1, srcComponent=1)
-    raw = mav.heartbeat_encode(2, 3, 0, 0, 4).pack(mav)
-    stuck = _StuckTransport()
-    fwd = GcsForwarder("udpout:127.0.0.1:9", [], [2, 3], queue_len=100, transport=stuck)
+    import os
+    import signal
+
+    from mavswarm.taps import TickRecord
+
+    port = free_udp_port()
+    fwd = GcsForwarder(f"udpout:127.0.0.1:{port}", [FakeVehicle(1), FakeVehicle(2), FakeVehicle(3)], [2, 3])
+    rec = TickRecord(1.0, "formation", 0.0, [[0, 0]] * 3, [[0, 0]] * 3, [[0, 0]] * 2, [[0, 0]] * 2, [[0, 0]] * 2, 2.0)
+    raw = _frame()
+    os.kill(fwd.pid, signal.SIGSTOP)  # the forwarder's process is stuck: its pipe fills
     try:
-        wait_for(lambda: stuck.writes == 0 and fwd._thread.is_alive(), 5, "forwarder thread")
         t0 = time.monotonic()
-        for _ in range(10_000):  # the bridge's thread: every call returns at once
+        for k in range(20_000):  # the bridge's thread: every call returns at once
             fwd.on_packet(0, raw)
-        assert time.monotonic() - t0 < 5.0
-        assert len(fwd._out) <= 100
-        assert fwd.counters["to_gcs_dropped"] >= 10_000 - 100 - 1
+            if k % 10 == 0:
+                fwd.on_tick(rec)
+        assert time.monotonic() - t0 < 20.0
+        assert fwd.counters["to_gcs_dropped"] > 10_000
+    finally:
+        os.kill(fwd.pid, signal.SIGCONT)
+        fwd.close()
+    assert fwd.counters["to_gcs"] > 0  # what the pipe held went out once the process ran again
+    assert BRIDGE_COMPONENT_ID == 191
+
+
+def test_ground_station_frames_go_to_the_vehicle_they_name():
+    from pymavlink import mavutil
+
+    from mavswarm.taps import TickRecord
+
+    port = free_udp_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=230)
+    vs = [FakeVehicle(1), FakeVehicle(2), FakeVehicle(3)]
+    fwd = GcsForwarder(f"udpout:127.0.0.1:{port}", vs, [2, 3])
+    rec = TickRecord(1.0, "formation", 0.0, [[0, 0]] * 3, [[0, 0]] * 3, [[0, 0]] * 2, [[0, 0]] * 2, [[0, 0]] * 2, 2.0)
+    try:
+        hb2 = _frame(2)
+
+        def vehicle_frame_at_gcs():
+            fwd.on_packet(1, hb2)
+            fwd.on_tick(rec)
+            m = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            return m is not None and m.get_srcSystem() == 2
+        wait_for(vehicle_frame_at_gcs, 10, "a vehicle's frame at the ground station, system id kept")
+        mav = gcs.mav
+        to3 = bytes(mav.command_long_encode(3, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 5, 0, 0, 0, 0, 0).pack(mav))
+        hb = bytes(mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mav))
+        rates = bytes(mav.request_data_stream_encode(2, 1, 0, 4, 1).pack(mav))
+        gcs.write(to3 + hb + rates)
+
+        def delivered():
+            fwd.on_tick(rec)  # the bridge's thread hands them on
+            return vs[2].sent == [to3, hb]
+        wait_for(delivered, 10, "the ground station's frames at their vehicles")
+        assert vs[0].sent == [hb] and vs[1].sent == [hb]  # stream rates: the bridge's
     finally:
         fwd.close()
-    assert BRIDGE_COMPONENT_ID == 191
+        gcs.close()
+    assert fwd.counters["filtered"] == 1 and fwd.counters["to_vehicles"] == 2
 
 
 def test_the_bridge_publishes_its_values_and_events_as_mavlink():
@@ -118,10 +153,7 @@ def test_the_bridge_publishes_its_values_and_events_as_mavlink():
 
     from mavswarm.taps import TickRecord
 
-    class V:
-        def __init__(self, sysid):
-            self.target_system = sysid
-
+    V = FakeVehicle
     port = free_udp_port()
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
     fwd = GcsForwarder(f"udpout:127.0.0.1:{port}", [V(1), V(2), V(3)], [2, 3], publish_rate_hz=50)
@@ -133,6 +165,7 @@ def test_the_bridge_publishes_its_values_and_events_as_mavlink():
         fwd.on_event(12.5, "follower3: information 1.20 s old (> 1 s): holding its velocity")
 
         def got_all():
+            fwd.on_tick(dataclasses.replace(rec, t_s=rec.t_s + 1.0))
             while (m := gcs.recv_match(blocking=False)) is not None:
                 key = m.name if m.get_type() == "NAMED_VALUE_FLOAT" else m.text if m.get_type() == "STATUSTEXT" else None
                 if key is not None:
@@ -149,34 +182,3 @@ def test_the_bridge_publishes_its_values_and_events_as_mavlink():
     assert seen["f2age"] == (2, 191, pytest.approx(0.01))
     assert seen["min_sep"] == (1, 191, pytest.approx(1.41))
     assert seen["mavswarm: phase: formation"][:2] == (1, 191)
-
-
-def test_ground_station_frames_go_to_the_vehicle_they_name():
-    class FakeVehicle:
-        def __init__(self, sysid):
-            self.target_system = sysid
-            self.sent = []
-            self.mav = type("M", (), {"file": type("F", (), {"write": lambda _s, b: self.sent.append(b)})()})()
-
-    class Pipe(_StuckTransport):
-        def __init__(self, frames):
-            super().__init__()
-            self.frames = list(frames)
-            self.release.set()
-
-        def recv(self):
-            return self.frames.pop(0) if self.frames else b""
-
-    gcs = mavwire.MAVLink(None, srcSystem=255, srcComponent=230)
-    to3 = gcs.command_long_encode(3, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 5, 0, 0, 0, 0, 0).pack(gcs)
-    hb = gcs.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs)
-    rates = gcs.request_data_stream_encode(2, 1, 0, 4, 1).pack(gcs)
-    vs = [FakeVehicle(1), FakeVehicle(2), FakeVehicle(3)]
-    fwd = GcsForwarder("udpout:127.0.0.1:9", vs, [2, 3], transport=Pipe([to3 + hb + rates]))
-    try:
-        wait_for(lambda: fwd.counters["from_gcs"] == 3, 5, "the frames read")
-        fwd.on_packet(0, b"")  # the bridge's thread hands them on
-        assert vs[2].sent == [to3, hb] and vs[0].sent == [hb] and vs[1].sent == [hb]  # stream rates: the bridge's
-        assert fwd.counters["filtered"] == 1
-    finally:
-        fwd.close()
