@@ -26,32 +26,30 @@ udpout:127.0.0.1:14550`` (or the config's ``bridge.gcs``):
   component: it would stand in for the vehicle's own in a ground station's
   per-system cache.
 
-On the bridge's thread the forwarder only collects the vehicles' frames in a
-buffer and, once a tick (or when 3.5 kB are waiting), writes them to a
-non-blocking pipe, with the tick's record and the events: one write of at most
-4 kB, all or nothing; when the pipe is full it is dropped and counted
-(``to_gcs_dropped``), never waited for. The ground-station socket is served by
-another process (``python -m mavswarm.gcs``, at nice +10: its MAVLink encoding
-and parsing never compete with the control loop for the interpreter). Frames
-from the ground station come back through a second pipe, read without waiting
-on the bridge's thread at every tick and at most every 20 ms between ticks
-(setup, hold), and are handed to the vehicles there (a vehicle's link is only
-ever written from one thread). With MAVLink 2 signing on the vehicle links, the
+On the bridge's thread the forwarder only appends the vehicles' frames, the
+records it publishes and the events to a bounded deque (no system call; when
+full the oldest go, counted as ``to_gcs_dropped``). The ground-station socket is
+served by another process (``python -m mavswarm.gcs``, at nice +10: its MAVLink
+encoding and parsing never compete with the control loop for the
+interpreter), fed by a helper thread every 10 ms (:class:`mavswarm.feeder.Feeder`).
+Frames from the ground station come back through the process's stdout to a
+reader thread and a second deque, which the bridge's thread empties at its
+next tick or received frame and hands to the vehicles (a vehicle's link is
+only ever written from one thread). With MAVLink 2 signing on the vehicle links, the
 ground station must sign with the same key (frames are forwarded as they are,
 never re-signed).
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
 import select
 import struct
-import subprocess
 import sys
 import threading
-import time
 from typing import Any, Sequence
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -65,8 +63,6 @@ __all__ = ["GcsForwarder", "BRIDGE_SYSTEM_ID", "BRIDGE_COMPONENT_ID"]
 BRIDGE_SYSTEM_ID = 255  # the bridge's system id towards the vehicles (and the ground-station endpoint's)
 BRIDGE_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191: not an autopilot (1), not MAVProxy (230)
 _STATUSTEXT_LEN = 50
-_PIPE_BUF = 4096  # a pipe write of at most this many bytes is all or nothing (POSIX)
-_FLUSH_AT = 3500
 _HDR = struct.Struct(">cH")  # message type, payload length
 _IN_HDR = struct.Struct(">BH")  # target system (0: all), frame length
 
@@ -98,6 +94,8 @@ class GcsForwarder:
         Follower ids in formation order (the names of the published values).
     publish_rate_hz : float
         NAMED_VALUE_FLOAT rate.
+    queue_len : int
+        Items (frames, records, events) held for the server at most; beyond, the oldest are dropped.
 
     Raises
     ------
@@ -107,121 +105,75 @@ class GcsForwarder:
     Attributes
     ----------
     counters : dict
-        ``to_gcs_dropped`` (frames the pipe had no room for) and ``to_vehicles`` /
-        ``unroutable`` (frames from the ground station) here; after :meth:`close`, also the
-        server's ``to_gcs`` (datagrams), ``from_gcs``, ``filtered``, ``published``, ``from_gcs_bad``.
+        ``to_vehicles`` / ``unroutable`` (frames from the ground station), ``to_gcs_dropped``;
+        after :meth:`close`, also the server's ``to_gcs`` (frames), ``from_gcs``, ``filtered``,
+        ``published``, ``from_gcs_bad``.
     """
 
     def __init__(self, connection: str, vehicles: Sequence[Any], follower_ids: Sequence[int],
-                 publish_rate_hz: float = 10.0, start_timeout_s: float = 20.0):
+                 publish_rate_hz: float = 10.0, queue_len: int = 8192):
+        from .feeder import Feeder, StartError
         from .vehicle import EndpointError, exposed_address
 
         self.connection = connection
         self.exposed = exposed_address(connection)
         self.vehicles = list(vehicles)
         self.follower_ids = list(follower_ids)
-        self.counters: dict[str, int] = {"to_gcs_dropped": 0, "to_vehicles": 0, "unroutable": 0}
-        self._buf = bytearray()
+        self.counters: dict[str, int] = {"to_vehicles": 0, "unroutable": 0}
+        self._in: collections.deque = collections.deque(maxlen=1024)  # (target system, frame) from the GCS
         self._inbuf = b""
         self._sysids: list | None = None
         self._phase: str | None = None
         self._pub_dt = 1.0 / publish_rate_hz
         self._next_pub = -math.inf
-        self._last_pull = 0.0
-        self._proc = subprocess.Popen([sys.executable, "-m", "mavswarm.gcs", connection, json.dumps(self.follower_ids)],
-                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-        line = self._readline(start_timeout_s)
-        if not line.startswith("READY"):
-            self._kill()
-            raise EndpointError(line.removeprefix("ERROR ") or f"{connection}: the forwarder did not start")
-        self._out = self._proc.stdin.fileno()
-        self._in = self._proc.stdout.fileno()
-        os.set_blocking(self._out, False)
-        os.set_blocking(self._in, False)
-
-    def _readline(self, timeout_s: float) -> str:
-        end = time.monotonic() + timeout_s
-        buf = b""
-        fd = self._proc.stdout.fileno()
-        while not buf.endswith(b"\n"):
-            left = end - time.monotonic()
-            if left <= 0 or not select.select([fd], [], [], left)[0]:
-                return ""
-            chunk = os.read(fd, 1)  # byte by byte: nothing after the line may be consumed here
-            if not chunk:
-                break
-            buf += chunk
-        return buf.decode(errors="replace").strip()
+        try:
+            self._feed = Feeder(["mavswarm.gcs", connection, json.dumps(self.follower_ids)], b"", _encode,
+                                on_output=self._on_output, maxlen=queue_len)
+        except StartError as exc:
+            raise EndpointError(str(exc)) from None
 
     # ------------------------------------------------------------ the Tap (bridge thread: never blocks)
     def on_packet(self, k: int, raw: bytes) -> None:
-        self._buf += raw
-        if len(self._buf) >= _FLUSH_AT:
-            self._flush()
-        now = time.perf_counter()
-        if now - self._last_pull >= 0.02:  # between ticks too (setup, hold): the ground station's commands
-            self._pull(now)
+        self._feed.put(raw)
+        if self._in:
+            self._deliver()
 
     def on_tick(self, record: TickRecord) -> None:
-        self._flush()
+        self._check_sysids()
+        if record.phase != self._phase:
+            self._phase = record.phase
+            self._feed.put(("E", f"phase: {record.phase}"))
+        if record.t_s >= self._next_pub:
+            self._next_pub = record.t_s + self._pub_dt
+            self._feed.put(("R", (record.t_s, record.spacing_error_m, record.velocity_error_m_s,
+                                  [d[0] for d in record.delay_s], record.min_separation_m)))
+        if self._in:
+            self._deliver()
+
+    def on_event(self, t_s: float, text: str) -> None:
+        self._check_sysids()
+        self._feed.put(("E", text))
+
+    def _check_sysids(self) -> None:
         ids = [v.target_system for v in self.vehicles]
         if ids != self._sysids:
             self._sysids = ids
-            self._write(b"S", json.dumps(ids).encode())
-        if record.phase != self._phase:
-            self._phase = record.phase
-            self._write(b"E", f"phase: {record.phase}".encode())
-        if record.t_s >= self._next_pub:
-            self._next_pub = record.t_s + self._pub_dt
-            self._write(b"R", json.dumps([record.t_s, record.spacing_error_m, record.velocity_error_m_s,
-                                          [d[0] for d in record.delay_s], record.min_separation_m]).encode())
-        self._pull(time.perf_counter())
+            self._feed.put(("S", ids))
 
-    def on_event(self, t_s: float, text: str) -> None:
-        if self._sysids is None:
-            ids = [v.target_system for v in self.vehicles]
-            if all(i is not None for i in ids):
-                self._sysids = ids
-                self._write(b"S", json.dumps(ids).encode())
-        self._write(b"E", text.encode("utf-8")[:_PIPE_BUF - 64])
-
-    def _flush(self) -> None:
-        if self._buf:
-            data, self._buf = bytes(self._buf), bytearray()
-            while data:  # at frame granularity would be exact; chunks of <= 4 kB of whole frames (each <= 280 B)
-                cut = len(data) if len(data) <= _PIPE_BUF - 8 else self._frame_cut(data, _PIPE_BUF - 8)
-                if not self._write(b"F", data[:cut]):
-                    self.counters["to_gcs_dropped"] += _count_frames(data[:cut])
-                data = data[cut:]
-
-    @staticmethod
-    def _frame_cut(data: bytes, limit: int) -> int:
-        """The largest prefix of whole frames within ``limit`` bytes."""
-        i = 0
-        while i < len(data):
-            n = _frame_len(data, i)
-            if n <= 0 or i + n > limit:
-                break
-            i += n
-        return max(i, 1) if i else min(limit, len(data))
-
-    def _write(self, kind: bytes, payload: bytes) -> bool:
-        try:
-            os.write(self._out, _HDR.pack(kind, len(payload)) + payload)  # all of it or EAGAIN (<= 4 kB)
-            return True
-        except (BlockingIOError, BrokenPipeError, OSError):
-            if kind != b"F":
-                self.counters["to_gcs_dropped"] += 1
-            return False
-
-    def _pull(self, now: float) -> None:
+    def _deliver(self) -> None:
         """Hand the ground station's frames to the vehicles they are for (on the bridge's thread)."""
-        self._last_pull = now
-        try:
-            data = os.read(self._in, 65536)
-        except (BlockingIOError, OSError):
-            return
-        buf = self._inbuf + data
+        while self._in:
+            sysid, raw = self._in.popleft()
+            sent = False
+            for v in self.vehicles:
+                if sysid == 0 or v.target_system == sysid:
+                    v.mav.file.write(raw)  # the vehicle's own send path: its transport, counters and .tlog
+                    sent = True
+            self.counters["to_vehicles" if sent else "unroutable"] += 1
+
+    # ------------------------------------------------------------ the reader thread
+    def _on_output(self, chunk: bytes) -> None:
+        buf = self._inbuf + chunk
         i = 0
         while len(buf) - i >= _IN_HDR.size:
             sysid, n = _IN_HDR.unpack_from(buf, i)
@@ -229,68 +181,60 @@ class GcsForwarder:
                 break
             raw = buf[i + _IN_HDR.size:i + _IN_HDR.size + n]
             i += _IN_HDR.size + n
-            if sysid == 255 and raw[:1] == b"{":  # the server's counters at its end
+            if sysid == 255 and raw[:1] == b"{":  # the server's counters, at its end
+                try:
+                    self._server_counters = json.loads(raw)
+                except ValueError:
+                    pass
                 continue
-            sent = False
-            for v in self.vehicles:
-                if sysid == 0 or v.target_system == sysid:
-                    v.mav.file.write(raw)  # the vehicle's own send path: its transport, counters and .tlog
-                    sent = True
-            self.counters["to_vehicles" if sent else "unroutable"] += 1
+            self._in.append((sysid, raw))
         self._inbuf = buf[i:]
 
     # ------------------------------------------------------------ lifetime
     @property
     def pid(self) -> int:
-        return self._proc.pid
+        return self._feed.pid
 
-    def _kill(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.kill()
-            self._proc.wait(timeout=5.0)
-        for f in (self._proc.stdin, self._proc.stdout):
-            try:
-                f.close()
-            except OSError:
-                pass
+    @property
+    def dropped(self) -> int:
+        """Frames, records and events the server was too slow to take (the oldest went)."""
+        return self._feed.dropped
 
     def close(self) -> None:
-        """Flush, end the input; the server sends what it has and its counters, and exits."""
-        self._flush()
-        try:
-            self._proc.stdin.close()
-        except OSError:
-            pass
-        os.set_blocking(self._in, True)
-        tail = b""
-        end = time.monotonic() + 5.0
-        while time.monotonic() < end and select.select([self._in], [], [], max(end - time.monotonic(), 0))[0]:
-            chunk = os.read(self._in, 65536)
-            if not chunk:
-                break
-            tail += chunk
-        buf = self._inbuf + tail
-        i = 0
-        while len(buf) - i >= _IN_HDR.size:
-            sysid, n = _IN_HDR.unpack_from(buf, i)
-            raw = buf[i + _IN_HDR.size:i + _IN_HDR.size + n]
-            i += _IN_HDR.size + n
-            if sysid == 255 and raw[:1] == b"{":
-                try:
-                    self.counters.update(json.loads(raw))
-                except ValueError:
-                    pass
-        try:
-            self._proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            pass
-        self._kill()
+        """Send what is queued, end the server's input; it sends its counters and exits."""
+        self._feed.close()
+        self.counters["to_gcs_dropped"] = self._feed.dropped
+        self.counters.update(getattr(self, "_server_counters", {}))
 
     def __enter__(self) -> "GcsForwarder":
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _encode(items: list) -> bytes:
+    """The writer thread's bytes for a batch: runs of frames as F messages, the rest one message each."""
+    out = bytearray()
+    frames = bytearray()
+
+    def flush_frames() -> None:
+        if frames:
+            out.extend(_HDR.pack(b"F", len(frames)) + frames)
+            frames.clear()
+
+    for it in items:
+        if isinstance(it, (bytes, bytearray)):
+            if len(frames) + len(it) > 60_000:
+                flush_frames()
+            frames.extend(it)
+            continue
+        flush_frames()
+        kind, value = it
+        payload = value.encode("utf-8")[:60_000] if kind == "E" else json.dumps(value).encode()
+        out.extend(_HDR.pack(kind.encode(), len(payload)) + payload)
+    flush_frames()
+    return bytes(out)
 
 
 def _frame_len(buf: bytes, i: int) -> int:
@@ -383,7 +327,14 @@ class _Server:
             kind, n = _HDR.unpack(hdr)
             payload = stdin.read(n)
             if kind == b"F":
-                self.write(payload)  # one datagram of whole frames (ground stations parse a stream)
+                i = 0
+                while i < len(payload):  # datagrams of whole frames, at most ~1.2 kB (one frame when longer)
+                    j = i
+                    while j < len(payload) and (j == i or j - i + _frame_len(payload, j) <= 1200):
+                        n = _frame_len(payload, j)
+                        j = j + n if n > 0 else len(payload)
+                    self.write(payload[i:j])
+                    i = j
                 self.counters["to_gcs"] += _count_frames(payload)
             elif kind == b"R":
                 self.publish(json.loads(payload))

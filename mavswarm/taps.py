@@ -8,8 +8,9 @@ A :class:`Tap` sees three things, always on the bridge's own thread:
 * ``on_packet(k, raw)`` — every MAVLink frame received from vehicle ``k``
   (0 the leader, 1..n the followers), as raw bytes.
 
-A tap must return at once: it copies what it needs into a bounded queue
-(dropping on overflow) and does its work on its own thread. A slow or
+A tap must return at once: it hands what it needs on without waiting
+(a non-blocking pipe to a process of its own, dropping on overflow) and does
+its work there. A slow or
 vanished consumer (a browser, a ground station) loses updates, never ticks.
 :class:`Taps` fans the calls out and measures what they cost the bridge's thread
 (``cost_s``: wall seconds spent in taps per tick, for bench/bridge.py). A tap

@@ -1,10 +1,10 @@
 """The live view: a web page of the formation while it flies (``fly``/``demo --view [HOST:]PORT``).
 
 :class:`LiveView` is a :class:`mavswarm.taps.Tap`. On the bridge's thread it
-keeps ``keep_hz`` records a second and writes each, as one short line of JSON,
-to a non-blocking pipe (one link's counters every few ticks, every event);
-when the pipe is full the line is dropped and counted (:attr:`LiveView.dropped`),
-never waited for. The server is another process (``python -m mavswarm.view``:
+appends ``keep_hz`` records a second and every event to a bounded deque (no
+system call; when full the oldest go, counted in :attr:`LiveView.dropped`); a
+helper thread (:class:`mavswarm.feeder.Feeder`) writes them every 10 ms, as
+short lines of JSON with each link's counters once a second, to the server. The server is another process (``python -m mavswarm.view``:
 its JSON encoding and its clients never compete with the control loop for
 the interpreter; it runs at nice +10), aiohttp on an event loop, serving
 
@@ -31,8 +31,6 @@ import json
 import math
 import os
 import pickle
-import select
-import subprocess
 import sys
 import threading
 import time
@@ -103,9 +101,6 @@ def meta_of(names: Sequence[str], follower_ids: Sequence[int], offsets_m: Sequen
             "tau_max_s": tau_max_s, "title": title}
 
 
-_PIPE_BUF = 4096  # a write to a pipe of at most this many bytes is all or nothing (POSIX)
-
-
 class LiveView:
     """Serve the live view of a run on ``host:port`` (port 0: any free port; see :attr:`url`).
 
@@ -128,87 +123,70 @@ class LiveView:
     """
 
     def __init__(self, host: str, port: int, meta: dict, links: Any = None, keep_hz: float = 10.0,
-                 history_s: float = 600.0, start_timeout_s: float = 20.0):
+                 history_s: float = 600.0, queue_len: int = 2048):
+        from .feeder import Feeder, StartError
+
         self.meta = meta
         self._lines = list(getattr(links, "lines", {}).items())  # [((src, dst), DelayLine)]
         names = list(getattr(links, "ids", []))
         self._link_names = [f"{names[s]}->{names[d]}" for (s, d), _ in self._lines]
         self._keep_dt = 1.0 / keep_hz
         self._last_kept = -math.inf
-        self._tick_n = 0
-        self._next_link = 0
-        self.sent = 0
-        self.dropped = 0  # lines the server was too slow to take
+        self._next_links = 0.0
         lemma = {}
         for name, (_, line) in zip(self._link_names, self._lines):
             m = getattr(line.stats, "model", None)
             if getattr(m, "params", None) is not None and getattr(m, "density_per_m2", None) is not None:
                 lemma[name] = (m.density_per_m2, m.params, line.stats.tau_max_s)
         init = pickle.dumps({"meta": meta, "lemma": lemma, "ring": int(keep_hz * history_s)})
-        self._proc = subprocess.Popen([sys.executable, "-m", "mavswarm.view", host, str(port)],
-                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
         try:
-            self._proc.stdin.write(len(init).to_bytes(8, "big") + init)
-            self._proc.stdin.flush()
-            line = self._readline(self._proc.stdout, start_timeout_s)
-        except (OSError, TimeoutError) as exc:
-            self._kill()
-            raise OSError(f"live view on {host}:{port} did not start ({exc})") from None
-        if not line.startswith("READY "):
-            self._kill()
-            raise OSError(f"live view on {host}:{port}: {line.removeprefix('ERROR ') or 'the server exited'}")
-        _, self.host, p = line.split()
+            self._feed = Feeder(["mavswarm.view", host, str(port)], len(init).to_bytes(8, "big") + init,
+                                self._encode, maxlen=queue_len)
+        except StartError as exc:
+            raise OSError(f"live view on {host}:{port}: {exc}") from None
+        _, self.host, p = self._feed.ready_line.split()
         self.port = int(p)
-        self._fd = self._proc.stdin.fileno()
-        os.set_blocking(self._fd, False)
 
-    @staticmethod
-    def _readline(stream, timeout_s: float) -> str:
-        end = time.monotonic() + timeout_s
-        buf = b""
-        while not buf.endswith(b"\n"):
-            left = end - time.monotonic()
-            if left <= 0 or not select.select([stream], [], [], left)[0]:
-                raise TimeoutError(f"nothing from the server in {timeout_s:g} s")
-            chunk = os.read(stream.fileno(), 256)
-            if not chunk:
-                break
-            buf += chunk
-        return buf.decode(errors="replace").strip()
+    @property
+    def dropped(self) -> int:
+        """Records and events the server was too slow to take."""
+        return self._feed.dropped
 
-    def _send(self, obj: Any) -> None:
-        data = (json.dumps(obj, separators=(",", ":")) + "\n").encode()
-        if len(data) > _PIPE_BUF:
-            self.dropped += 1
-            return
-        try:
-            os.write(self._fd, data)  # atomic at this size: all of it or EAGAIN
-            self.sent += 1
-        except (BlockingIOError, BrokenPipeError, OSError):
-            self.dropped += 1
+    @property
+    def sent(self) -> int:
+        return self._feed.written
 
     # ------------------------------------------------------------ the Tap (bridge thread: never blocks)
     def on_tick(self, r: TickRecord) -> None:
-        self._tick_n += 1
-        if self._lines and self._tick_n % 5 == 0:  # one link's counters every 5th tick
-            k = self._next_link
-            self._next_link = (k + 1) % len(self._lines)
-            st = self._lines[k][1].stats
-            s = st.summary(model=False)
-            s["histogram"] = [[b["lo_s"], b["hi_s"], b["count"]] for b in s["histogram"]["bins"]]
-            self._send(["L", self._link_names[k], _finite(s)])
         if r.t_s - self._last_kept < self._keep_dt:
             return
         self._last_kept = r.t_s
-        self._send(["T", r.t_s, r.phase, r.t_engage_s if math.isfinite(r.t_engage_s) else None, r.pos_m,
-                    [a + b for a, b in zip(r.spacing_error_m, r.velocity_error_m_s)], r.delay_s,
-                    r.min_separation_m])
+        self._feed.put(r)
 
     def on_event(self, t_s: float, text: str) -> None:
-        self._send(["E", t_s, text])
+        self._feed.put(("E", t_s, text))
 
     def on_packet(self, k: int, raw: bytes) -> None:
         pass
+
+    # ------------------------------------------------------------ the feeder's thread
+    def _encode(self, items: list) -> bytes:
+        out = []
+        for it in items:
+            if isinstance(it, TickRecord):
+                out.append(["T", it.t_s, it.phase, it.t_engage_s if math.isfinite(it.t_engage_s) else None, it.pos_m,
+                            [a + b for a, b in zip(it.spacing_error_m, it.velocity_error_m_s)], it.delay_s,
+                            it.min_separation_m])
+            else:
+                out.append(list(it))
+        now = time.monotonic()
+        if self._lines and now >= self._next_links:  # each link's counters once a second (read, never written here)
+            self._next_links = now + 1.0
+            for name, (_, line) in zip(self._link_names, self._lines):
+                s = line.stats.summary(model=False)
+                s["histogram"] = [[b["lo_s"], b["hi_s"], b["count"]] for b in s["histogram"]["bins"]]
+                out.append(["L", name, _finite(s)])
+        return "".join(json.dumps(o, separators=(",", ":")) + "\n" for o in out).encode()
 
     @property
     def url(self) -> str:
@@ -216,29 +194,15 @@ class LiveView:
 
     @property
     def pid(self) -> int:
-        return self._proc.pid
+        return self._feed.pid
 
-    def _kill(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.kill()
-            self._proc.wait(timeout=5.0)
-        for f in (self._proc.stdin, self._proc.stdout):
-            try:
-                f.close()
-            except OSError:
-                pass
+    @property
+    def _proc(self):
+        return self._feed.proc
 
     def close(self) -> None:
-        """Stop serving: end of input, then the server exits (killed if it does not within 5 s)."""
-        try:
-            self._proc.stdin.close()
-        except OSError:
-            pass
-        try:
-            self._proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            pass
-        self._kill()
+        """Stop serving: what is queued is sent, end of input, the server exits (killed after 5 s)."""
+        self._feed.close()
 
     def __enter__(self) -> "LiveView":
         return self

@@ -103,7 +103,7 @@ def test_a_jammed_ground_station_drops_frames_never_blocks_the_bridge():
             if k % 10 == 0:
                 fwd.on_tick(rec)
         assert time.monotonic() - t0 < 20.0
-        assert fwd.counters["to_gcs_dropped"] > 10_000
+        assert fwd.dropped > 10_000
     finally:
         os.kill(fwd.pid, signal.SIGCONT)
         fwd.close()
