@@ -145,9 +145,9 @@ def run(count: int, seconds: float, gcs: bool = False, view: bool = False) -> di
         extra = {}
         for t in taps:
             t.close()
-            if hasattr(t, "counters"):
+            if hasattr(t, "counters"):  # the forwarder
                 extra["gcs_counters"] = dict(t.counters)
-            if hasattr(t, "dropped"):
+            else:  # the view
                 extra["view_lines"] = {"sent": t.sent, "dropped": t.dropped}
         for p in peers:
             p.terminate()
