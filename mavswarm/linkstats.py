@@ -71,7 +71,7 @@ def _ms(x: float) -> str:
         return "n/a"
     if math.isinf(x):
         return "inf"
-    return f"{x * 1e3:.1f} ms" if x < 10.0 else f"{x:.1f} s"
+    return f"{x * 1e3:.1f} ms" if x < 1.0 else f"{x:.2f} s"
 
 
 def headline_line(name: str, s: dict) -> str:

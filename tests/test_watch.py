@@ -113,7 +113,7 @@ def test_quantiles_from_a_histogram():
                                   "observed_reliability": 0.78, "observed_reliability_stderr": 0.04,
                                   "tau_max_s": 0.0182, "dropped_total": 0, "max_delay_s": 18.5,
                                   "histogram": {"bins": bins}})
-    assert "median 10.0 ms" in line and "p95 inf" in line and "late 22" in line and line.endswith("worst 18.5 s")
+    assert "median 10.0 ms" in line and "p95 inf" in line and "late 22" in line and line.endswith("worst 18.50 s")
 
 
 def test_report_from_the_run_records(flown):

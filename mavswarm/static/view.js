@@ -13,7 +13,7 @@
   function fmt(x, d) { return (x === null || x === undefined || !isFinite(x)) ? "n/a" : x.toFixed(d); }
   function ms(x) {
     if (x === null || x === undefined) return "n/a";
-    return x < 10 ? (x * 1e3).toFixed(1) + " ms" : x.toFixed(1) + " s";
+    return x < 1 ? (x * 1e3).toFixed(1) + " ms" : x.toFixed(2) + " s";
   }
   function el(id) { return document.getElementById(id); }
 
