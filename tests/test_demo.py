@@ -32,11 +32,11 @@ def test_demo_converges_and_writes_logs_and_figures(tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("t=")]
     assert len(lines) >= 29  # one live line per simulated second of the formation
-    assert "delay mean/within τ" in lines[0]
+    assert "delay median/p95/within τ" in lines[0]  # issue 16: what a reader can trust leads
     assert "mavswarm demo: converged" in r.stdout
     run = next(tmp_path.iterdir())
     for f in ("flight.tlog", "ticks.csv", "summary.json", "fig2_errors.png", "fig3_reliability.png",
-              "trajectories.png"):
+              "trajectories.png", "report.html"):
         assert (run / f).stat().st_size > 1000, f
     s = json.loads((run / "summary.json").read_text())
     assert s["converged"] and set(s["links"]) == {"1->2", "1->3", "2->3", "3->2"}
