@@ -418,6 +418,8 @@ class BridgeConfig:
     formation_layer_m: float = 0.0  # follower i (0-based) flies the formation this much higher per index
     settle_window_s: float = 1.0  # the settle rule judges each error's mean over this window (0: the raw errors)
     origin: tuple[float, float, float] | None = None  # None: the leader's first fix
+    gcs: str | None = None  # ground-station connection string the swarm's traffic is forwarded to (mavswarm.gcs)
+    view: str | None = None  # [HOST:]PORT of the live view (mavswarm.view)
 
 
 @dataclass(frozen=True)
@@ -736,6 +738,8 @@ def _bridge(node: Node) -> BridgeConfig:
         formation_layer_m=node.get_float("formation_layer_m", d.formation_layer_m, ge=0.0, le=50.0),
         settle_window_s=node.get_float("settle_window_s", d.settle_window_s, ge=0.0, le=30.0),
         origin=origin,
+        gcs=None if node.child("gcs", None).value is None else node.get_str("gcs"),
+        view=None if node.child("view", None).value is None else str(node.child("view").value),
     )
     node.done()
     if out.lost_link_abort_s < out.lost_link_timeout_s:

@@ -25,6 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from ..clock import Clock
 from ..config import BridgeConfig, Scenario
 from ..control import FormationLaw
+from ..taps import Tap, Taps, TickRecord  # taps (issue 16)
 from ..vehicle import NotReady, Vehicle, VehicleError
 from .assembly import (IC_LEAD_MIN_S, IC_LEAD_S, JOIN_RADIUS_M, STAGGER_M, AssemblyPlan, AssemblyUnsafe,  # noqa: F401
                        ic_lead_s, slot_shift)
@@ -75,6 +76,7 @@ class Bridge:
         stop_requested: Callable[[], bool] | None = None,
         on_second: Callable[[str], None] | None = None,
         on_tick: Callable[[float, np.ndarray, np.ndarray], None] | None = None,
+        taps: Sequence[Tap] = (),  # taps (issue 16): read-only observers, see mavswarm.taps
     ):
         self.sc = scenario
         self.cfg: BridgeConfig = scenario.bridge
@@ -87,6 +89,9 @@ class Bridge:
         self.stop_requested = stop_requested or (lambda: False)
         self.on_second = on_second
         self.on_tick = on_tick
+        self.taps = Taps(taps)  # taps (issue 16)
+        for k, v in enumerate(self.vehicles if self.taps else ()):  # taps (issue 16)
+            v.listeners.append(self.taps.listener(k))  # taps (issue 16)
         self.n = n
         fs = scenario.formation.followers
         self.offsets = np.array([f.offset_m for f in fs], float)  # (n, 2): leader minus follower
@@ -277,6 +282,8 @@ class Bridge:
 
     def _event(self, text: str) -> None:
         self.summary.events.append((round(self.clock.now(), 3), text))
+        if self.taps:  # taps (issue 16)
+            self.taps.event(self.summary.events[-1][0], text)  # taps (issue 16)
 
     def _views(self, now: float, fvel: np.ndarray, delays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """What each follower knows of the leader's and its neighbours' velocities, and how old it is."""
@@ -794,6 +801,9 @@ class Bridge:
                 settled = hold is not None and now - max(last_bad, self.t_engage_s) >= hold
             if self.on_tick is not None and phase == "formation":
                 self.on_tick(now - self.t_engage_s, pos.copy(), np.concatenate([e_spacing, e_vel], axis=1))
+            if self.taps:  # taps (issue 16)
+                self.taps.tick(TickRecord(now, phase, self.t_engage_s, pos.tolist(), vel.tolist(), e_spacing.tolist(),
+                                          e_vel.tolist(), delays.tolist(), dmin))  # taps (issue 16)
             if self.records.active:
                 row: list[Any] = [f"{now:.4f}", phase]
                 for i, v in enumerate(self.vehicles):

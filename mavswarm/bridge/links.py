@@ -94,18 +94,8 @@ def make_links(scenario: Scenario, clock: Clock | None = None) -> NeighbourLinks
 
 
 def link_lines(links: dict) -> list[str]:
-    """One line per delayed link of a run summary: delays, observed reliability, Lemma 1 beside it."""
-    out = []
-    for name, s in links.items():
-        if isinstance(s, dict) and s.get("count"):
-            lem = s.get("lemma1") or {}
-            line = (f"  link {name}: {s['count']} states, mean delay {s['mean_delay_s'] * 1e3:.2f} ms, within "
-                    f"{s['tau_max_s'] * 1e3:.1f} ms: {s['observed_reliability']:.4f} ± "
-                    f"{s['observed_reliability_stderr']:.4f}")
-            if lem:
-                line += (f" (Lemma 1 at {lem['distance_m']:.2f} m: approx {lem['approx']:.4f}, "
-                         f"exact {lem['exact']:.4f})")
-            out.append(line)
-    return out
+    """One line per delayed link of a run summary: median and p95 delay, the fraction within τ beside
+    Lemma 1, drops and late arrivals, the worst delay (:func:`mavswarm.linkstats.headline_line`)."""
+    from ..linkstats import headline_line  # lead with what a reader can trust (issue 16)
 
-
+    return [headline_line(name, s) for name, s in links.items() if isinstance(s, dict) and s.get("count")]
