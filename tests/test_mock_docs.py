@@ -3,11 +3,11 @@
 import inspect
 
 import sitl_mock
-from sitl_mock import ardupilot, cli, clock, config, faults, fleet, geo, personalities, px4, server, vehicle
+from sitl_mock import ardupilot, cli, clock, config, dynamics, faults, fleet, geo, noise, personalities, px4, server, vehicle
 
 
 def _public_members():
-    for mod in (sitl_mock, ardupilot, cli, clock, config, faults, fleet, geo, personalities, px4, server, vehicle):
+    for mod in (sitl_mock, ardupilot, cli, clock, config, dynamics, faults, fleet, geo, noise, personalities, px4, server, vehicle):
         names = getattr(mod, "__all__", [n for n in dir(mod) if not n.startswith("_")])
         for name in names:
             obj = getattr(mod, name)
@@ -26,7 +26,7 @@ def test_every_public_function_class_and_method_has_a_docstring():
 
 
 def test_module_docstrings():
-    for mod in (sitl_mock, ardupilot, cli, clock, config, faults, fleet, geo, personalities, px4, server, vehicle):
+    for mod in (sitl_mock, ardupilot, cli, clock, config, dynamics, faults, fleet, geo, noise, personalities, px4, server, vehicle):
         assert (mod.__doc__ or "").strip(), mod.__name__
 
 
