@@ -1,0 +1,457 @@
+"""The identified velocity response of one vehicle: lag, pure delay, acceleration limit, gain, noise.
+
+The paper treats each follower as a double integrator that obeys its
+:math:`u_i` at once. A real autopilot tracks a horizontal velocity set-point
+:math:`c(t)` with a lag. The model here, per horizontal axis, is
+
+.. math::
+
+    v = \\xi_1 + \\xi_2, \\qquad
+    \\tau_1\\dot\\xi_1 = (1-f)K\\,c(t-d) - \\xi_1, \\qquad
+    \\tau_2\\dot\\xi_2 = fK\\,c(t-d) - \\xi_2,
+
+with the horizontal acceleration :math:`\\|\\dot v\\|` clamped to
+:math:`a_{\\max}` (both parts scaled together), i.e. the transfer function
+:math:`K e^{-sd}[(1-f)/(\\tau_1 s+1) + f/(\\tau_2 s+1)]` in the linear range.
+``f = 0`` is the plain first-order lag with pure delay (ArduCopter's shape);
+a slow part ``f > 0`` is PX4's "fast, then creeping" response. The
+telemetry's own velocity noise (white, per axis) is carried too.
+
+Fitting (:func:`fit_response`, :func:`select_model`) is nonlinear least squares
+(:func:`scipy.optimize.least_squares`) of the simulated response to the
+recorded one, both axes at once, for each candidate structure; the structure
+is chosen by BIC. Confidence intervals come from the Jacobian at the optimum,
+widened for the residuals' autocorrelation (AR(1) effective sample size).
+
+Everything here is pure: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.optimize import least_squares
+
+__all__ = [
+    "VehicleModel",
+    "STRUCTURES",
+    "simulate_velocity",
+    "FitResult",
+    "fit_response",
+    "select_model",
+    "telemetry_noise_m_s",
+    "normalized_rms_error",
+]
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """One vehicle's identified horizontal velocity response.
+
+    Parameters
+    ----------
+    lag_s : float
+        Time constant of the (fast) first-order part, :math:`\\tau_1`.
+    delay_s : float
+        Pure delay from set-point sent to velocity reported, :math:`d`.
+    gain : float
+        Steady-state gain :math:`K` (1: the commanded speed is held).
+    accel_max_m_s2 : float
+        Horizontal acceleration limit (``inf``: none).
+    slow_fraction : float
+        Share :math:`f` of the response that follows the slow pole (0: none).
+    slow_lag_s : float
+        Time constant of the slow part, :math:`\\tau_2` (unused when ``f = 0``).
+    noise_m_s : float
+        Standard deviation of the telemetry's velocity noise, per axis.
+    """
+
+    lag_s: float
+    delay_s: float = 0.0
+    gain: float = 1.0
+    accel_max_m_s2: float = math.inf
+    slow_fraction: float = 0.0
+    slow_lag_s: float = 1.0
+    noise_m_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.lag_s > 0 and math.isfinite(self.lag_s)):
+            raise ValueError(f"lag_s must be > 0, got {self.lag_s!r}")
+        if not (self.delay_s >= 0 and math.isfinite(self.delay_s)):
+            raise ValueError(f"delay_s must be >= 0, got {self.delay_s!r}")
+        if not (self.gain > 0 and math.isfinite(self.gain)):
+            raise ValueError(f"gain must be > 0, got {self.gain!r}")
+        if not self.accel_max_m_s2 > 0:
+            raise ValueError(f"accel_max_m_s2 must be > 0, got {self.accel_max_m_s2!r}")
+        if not 0.0 <= self.slow_fraction < 1.0:
+            raise ValueError(f"slow_fraction must be in [0, 1), got {self.slow_fraction!r}")
+        if not (self.slow_lag_s > 0 and math.isfinite(self.slow_lag_s)):
+            raise ValueError(f"slow_lag_s must be > 0, got {self.slow_lag_s!r}")
+        if not self.noise_m_s >= 0:
+            raise ValueError(f"noise_m_s must be >= 0, got {self.noise_m_s!r}")
+
+    @classmethod
+    def ideal(cls, velocity_time_constant_s: float) -> "VehicleModel":
+        """The vehicle the bridge's set-point rule assumes: a first-order lag of exactly T, no delay,
+        unit gain, no acceleration limit. With it the loop is the paper's double integrator."""
+        return cls(lag_s=velocity_time_constant_s)
+
+    @property
+    def has_slow_part(self) -> bool:
+        return self.slow_fraction > 0.0
+
+    def state_space(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, C) of the linear part without the delay: :math:`\\dot\\xi = A\\xi + B c(t-d)`, :math:`v = C\\xi`."""
+        k = self.gain
+        if not self.has_slow_part:
+            return np.array([[-1.0 / self.lag_s]]), np.array([[k / self.lag_s]]), np.array([[1.0]])
+        f = self.slow_fraction
+        a = np.diag([-1.0 / self.lag_s, -1.0 / self.slow_lag_s])
+        b = np.array([[(1.0 - f) * k / self.lag_s], [f * k / self.slow_lag_s]])
+        return a, b, np.array([[1.0, 1.0]])
+
+    def frequency_response(self, omega_rad_s: np.ndarray) -> np.ndarray:
+        """:math:`G(j\\omega)` of the linear part, delay included."""
+        s = 1j * np.asarray(omega_rad_s, float)
+        f = self.slow_fraction
+        g = (1.0 - f) / (self.lag_s * s + 1.0) + f / (self.slow_lag_s * s + 1.0)
+        return self.gain * np.exp(-s * self.delay_s) * g
+
+    def step_times_s(self) -> tuple[float, float]:
+        """Times to 50 % and 90 % of a small (linear-range) unit step's final value."""
+        t = np.arange(0.0, 20.0 * max(self.lag_s, self.slow_lag_s if self.has_slow_part else 0.0) + self.delay_s
+                      + 1.0, 0.002)
+        c = np.ones((t.size, 1))
+        v = simulate_velocity(replace(self, accel_max_m_s2=math.inf), t, c, np.zeros(1))[:, 0] / self.gain
+        return float(np.interp(0.5, v, t)), float(np.interp(0.9, v, t))
+
+    def to_dict(self) -> dict:
+        """The ``vehicle_model:`` section of a scenario (the keys :mod:`mavswarm.config` reads)."""
+        d = {"lag_s": self.lag_s, "delay_s": self.delay_s, "gain": self.gain,
+             "accel_max_m_s2": None if math.isinf(self.accel_max_m_s2) else self.accel_max_m_s2}
+        if self.has_slow_part:
+            d["slow_fraction"] = self.slow_fraction
+            d["slow_lag_s"] = self.slow_lag_s
+        d["noise_m_s"] = self.noise_m_s
+        return d
+
+
+# --------------------------------------------------------------------------- #
+# Simulation
+# --------------------------------------------------------------------------- #
+
+
+def _delayed(c: np.ndarray, delay_steps: float) -> np.ndarray:
+    """``c`` (K, m) on a uniform grid shifted right by a fractional number of steps (first value held)."""
+    if delay_steps <= 0.0:
+        return c
+    m = int(math.floor(delay_steps))
+    frac = delay_steps - m
+    pad = np.concatenate([np.repeat(c[:1], m + 1, axis=0), c], axis=0)
+    k = c.shape[0]
+    a = pad[1: 1 + k]  # c[k - m]
+    b = pad[0:k]  # c[k - m - 1]
+    return (1.0 - frac) * a + frac * b
+
+
+def simulate_velocity(model: VehicleModel, t_s: np.ndarray, cmd_m_s: np.ndarray,
+                      v0_m_s: np.ndarray | None = None) -> np.ndarray:
+    """Velocity response to a commanded velocity on a uniform time grid.
+
+    Parameters
+    ----------
+    model : VehicleModel
+    t_s : ndarray (K,)
+        Uniform grid.
+    cmd_m_s : ndarray (K, m)
+        Set-point held over each step (m = 1 or 2 horizontal axes; the
+        acceleration limit applies to the norm across them).
+    v0_m_s : ndarray (m,), optional
+        Initial velocity (default: the first command times the gain, at rest if 0).
+
+    Returns
+    -------
+    ndarray (K, m)
+        The velocity at each grid time. Each step is the exact discretisation
+        of the first-order parts (``1 - exp(-dt/tau)``), then the change is
+        scaled to ``accel_max * dt`` if larger — what ``sitl_mock`` does.
+    """
+    t = np.asarray(t_s, float)
+    c = np.asarray(cmd_m_s, float)
+    if c.ndim == 1:
+        c = c[:, None]
+    k, m = c.shape
+    dt = float(t[1] - t[0]) if t.size > 1 else 1.0
+    cd = _delayed(c, model.delay_s / dt) * model.gain
+    f = model.slow_fraction
+    a1 = 1.0 - math.exp(-dt / model.lag_s)
+    a2 = 1.0 - math.exp(-dt / model.slow_lag_s)
+    out = np.empty((k, m))
+    v0 = (c[0] * model.gain) if v0_m_s is None else np.asarray(v0_m_s, float)
+    if math.isinf(model.accel_max_m_s2):
+        # linear: a first-order recursion per part
+        from scipy.signal import lfilter
+
+        x1 = lfilter([a1], [1.0, a1 - 1.0], (1.0 - f) * cd, axis=0,
+                     zi=((1.0 - a1) * (1.0 - f) * v0)[None, :])[0]
+        if f > 0.0:
+            x2 = lfilter([a2], [1.0, a2 - 1.0], f * cd, axis=0, zi=((1.0 - a2) * f * v0)[None, :])[0]
+            x1 = x1 + x2
+        # lfilter's y[k] already includes input k: shift one step (the set-point acts over the step)
+        out[0] = v0
+        out[1:] = x1[:-1]
+        return out
+    lim = model.accel_max_m_s2 * dt
+    x1 = ((1.0 - f) * v0).tolist()
+    x2 = (f * v0).tolist()
+    rows = cd.tolist()
+    res = out
+    if m == 2:
+        x1n, x1e = x1
+        x2n, x2e = x2
+        for i in range(k):
+            res[i, 0] = x1n + x2n
+            res[i, 1] = x1e + x2e
+            cn, ce = rows[i]
+            d1n = ((1.0 - f) * cn - x1n) * a1
+            d1e = ((1.0 - f) * ce - x1e) * a1
+            d2n = (f * cn - x2n) * a2
+            d2e = (f * ce - x2e) * a2
+            h = math.hypot(d1n + d2n, d1e + d2e)
+            if h > lim:
+                s = lim / h
+                d1n *= s
+                d1e *= s
+                d2n *= s
+                d2e *= s
+            x1n += d1n
+            x1e += d1e
+            x2n += d2n
+            x2e += d2e
+        return res
+    for i in range(k):
+        res[i] = np.add(x1, x2)
+        cc = rows[i]
+        d1 = [((1.0 - f) * cj - xj) * a1 for cj, xj in zip(cc, x1)]
+        d2 = [(f * cj - xj) * a2 for cj, xj in zip(cc, x2)]
+        h = math.sqrt(sum((p + q) ** 2 for p, q in zip(d1, d2)))
+        s = lim / h if h > lim else 1.0
+        x1 = [xj + s * dj for xj, dj in zip(x1, d1)]
+        x2 = [xj + s * dj for xj, dj in zip(x2, d2)]
+    return res
+
+
+# --------------------------------------------------------------------------- #
+# Fitting
+# --------------------------------------------------------------------------- #
+
+#: Candidate model structures and their free parameters (in this order).
+STRUCTURES: dict[str, tuple[str, ...]] = {
+    "lag": ("gain", "lag_s", "delay_s"),
+    "lag+accel": ("gain", "lag_s", "delay_s", "accel_max_m_s2"),
+    "lag+slow": ("gain", "lag_s", "delay_s", "slow_fraction", "slow_lag_s"),
+    "lag+accel+slow": ("gain", "lag_s", "delay_s", "accel_max_m_s2", "slow_fraction", "slow_lag_s"),
+}
+
+_BOUNDS = {
+    "gain": (0.2, 2.0),
+    "lag_s": (0.02, 5.0),
+    "delay_s": (0.0, 1.0),
+    "accel_max_m_s2": (0.1, 30.0),
+    "slow_fraction": (0.0, 0.95),
+    "slow_lag_s": (0.5, 60.0),
+}
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """A fitted model and how well it fits.
+
+    Attributes
+    ----------
+    model : VehicleModel
+    structure : str
+        Key of :data:`STRUCTURES`.
+    params : dict
+        Fitted value per free parameter.
+    ci95 : dict
+        Half-width of the 95 % confidence interval per free parameter.
+    rms_residual_m_s : float
+        RMS of measured minus fitted velocity over the fitted samples.
+    n_samples : int
+        Residuals (both axes).
+    bic, aic : float
+        Information criteria (Gaussian likelihood).
+    """
+
+    model: VehicleModel
+    structure: str
+    params: dict
+    ci95: dict
+    rms_residual_m_s: float
+    n_samples: int
+    bic: float
+    aic: float
+    effective_samples: float = math.nan
+    candidates: dict = field(default_factory=dict)  # structure -> (bic, rms) of the ones compared
+
+
+def _grid(t_cmd_s: np.ndarray, cmd_m_s: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Commands (held between their time stamps) on a uniform grid."""
+    t0, t1 = float(t_cmd_s[0]), float(t_cmd_s[-1])
+    tg = np.arange(t0, t1 + dt_s / 2, dt_s)
+    idx = np.clip(np.searchsorted(t_cmd_s, tg + 1e-9, side="right") - 1, 0, len(t_cmd_s) - 1)
+    return tg, np.asarray(cmd_m_s, float)[idx]
+
+
+def _make_model(structure: str, x: np.ndarray, base: VehicleModel) -> VehicleModel:
+    kw = dict(zip(STRUCTURES[structure], (float(v) for v in x)))
+    if "accel_max_m_s2" not in kw:
+        kw["accel_max_m_s2"] = math.inf
+    if "slow_fraction" not in kw:
+        kw["slow_fraction"] = 0.0
+    return replace(base, **kw)
+
+
+def _predict(model: VehicleModel, tg: np.ndarray, cg: np.ndarray, t_meas: np.ndarray, v0: np.ndarray) -> np.ndarray:
+    v = simulate_velocity(model, tg, cg, v0)
+    return np.stack([np.interp(t_meas, tg, v[:, j]) for j in range(v.shape[1])], axis=1)
+
+
+def fit_response(
+    t_cmd_s: np.ndarray,
+    cmd_m_s: np.ndarray,
+    t_meas_s: np.ndarray,
+    vel_m_s: np.ndarray,
+    structure: str = "lag+accel",
+    mask: np.ndarray | None = None,
+    dt_s: float = 0.01,
+    noise_m_s: float = 0.0,
+) -> FitResult:
+    """Fit one model structure to a recorded excitation.
+
+    Parameters
+    ----------
+    t_cmd_s : ndarray (K,)
+        Times the set-points were sent (each held until the next).
+    cmd_m_s : ndarray (K, m)
+        The set-points, north and east.
+    t_meas_s, vel_m_s : ndarray (N,), (N, m)
+        Velocity telemetry and its receive times.
+    structure : str
+        A key of :data:`STRUCTURES`.
+    mask : ndarray of bool (N,), optional
+        Samples used in the fit (default all); the others (a held-out step) are
+        still simulated through, so the state at their end is right.
+    dt_s : float
+        Simulation grid.
+    noise_m_s : float
+        Telemetry noise to store in the model (see :func:`telemetry_noise_m_s`).
+    """
+    if structure not in STRUCTURES:
+        raise ValueError(f"structure must be one of {', '.join(STRUCTURES)}, got {structure!r}")
+    t_cmd = np.asarray(t_cmd_s, float)
+    cmd = np.asarray(cmd_m_s, float).reshape(t_cmd.size, -1)
+    t_meas = np.asarray(t_meas_s, float)
+    vel = np.asarray(vel_m_s, float).reshape(t_meas.size, -1)
+    use = np.ones(t_meas.size, bool) if mask is None else np.asarray(mask, bool)
+    tg, cg = _grid(t_cmd, cmd, dt_s)
+    inside = (t_meas >= tg[0]) & (t_meas <= tg[-1])
+    use = use & inside
+    v0 = vel[np.argmin(np.abs(t_meas - tg[0]))]
+    names = STRUCTURES[structure]
+    # starting point: a plain lag, the largest acceleration seen, a 20 % slow part
+    dv = np.diff(vel, axis=0) / np.maximum(np.diff(t_meas), 1e-3)[:, None]
+    a_seen = float(np.percentile(np.hypot(*dv.T) if dv.shape[1] == 2 else np.abs(dv[:, 0]), 99)) if dv.size else 2.0
+    start = {"gain": 1.0, "lag_s": 0.5, "delay_s": 0.1, "accel_max_m_s2": max(min(a_seen, 20.0), 0.5),
+             "slow_fraction": 0.2, "slow_lag_s": 5.0}
+    base = VehicleModel(lag_s=0.5, noise_m_s=noise_m_s)
+    lo = np.array([_BOUNDS[p][0] for p in names])
+    hi = np.array([_BOUNDS[p][1] for p in names])
+
+    def resid(x: np.ndarray) -> np.ndarray:
+        pred = _predict(_make_model(structure, x, base), tg, cg, t_meas[use], v0)
+        return (pred - vel[use]).ravel()
+
+    best = None
+    # the delay makes the cost multimodal: start from a few delays, keep the best
+    for d0 in (0.05, 0.2, 0.4):
+        x0 = np.array([start[p] if p != "delay_s" else d0 for p in names])
+        x0 = np.clip(x0, lo + 1e-6, hi - 1e-6)
+        r = least_squares(resid, x0, bounds=(lo, hi), x_scale="jac", diff_step=1e-3, max_nfev=200)
+        if best is None or r.cost < best.cost:
+            best = r
+    x = best.x
+    res = best.fun
+    n = res.size
+    p = len(names)
+    ssr = float(res @ res)
+    sigma2 = ssr / max(n - p, 1)
+    # residuals are coloured: widen the intervals by the AR(1) effective sample size, per axis series
+    rr = res.reshape(-1, vel.shape[1])
+    rho = np.mean([np.corrcoef(rr[:-1, j], rr[1:, j])[0, 1] for j in range(rr.shape[1]) if rr[:, j].std() > 0]
+                  or [0.0])
+    rho = float(np.clip(rho, 0.0, 0.999))
+    n_eff = n * (1.0 - rho) / (1.0 + rho)
+    inflate = n / max(n_eff, p + 1.0)
+    jac = best.jac
+    try:
+        cov = np.linalg.pinv(jac.T @ jac) * sigma2 * inflate
+        half = 1.96 * np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    except np.linalg.LinAlgError:  # pragma: no cover - degenerate
+        half = np.full(p, math.inf)
+    loglik_term = n * math.log(max(ssr / n, 1e-300))
+    bic = loglik_term + p * math.log(n)
+    aic = loglik_term + 2 * p
+    model = _make_model(structure, x, base)
+    return FitResult(model, structure, dict(zip(names, map(float, x))), dict(zip(names, map(float, half))),
+                     math.sqrt(ssr / n), n, bic, aic, n_eff)
+
+
+def select_model(
+    t_cmd_s: np.ndarray,
+    cmd_m_s: np.ndarray,
+    t_meas_s: np.ndarray,
+    vel_m_s: np.ndarray,
+    mask: np.ndarray | None = None,
+    structures: tuple[str, ...] = tuple(STRUCTURES),
+    noise_m_s: float = 0.0,
+    dt_s: float = 0.01,
+) -> FitResult:
+    """Fit every candidate structure and keep the one with the lowest BIC.
+
+    BIC (:math:`n\\ln(\\mathrm{SSR}/n) + p\\ln n`) penalises each extra
+    parameter by :math:`\\ln n` (about 9 for a minute of 20 Hz telemetry on two
+    axes): a slow pole or an acceleration limit is kept only when it explains
+    the data markedly better. A structure whose extra parameter sits on its
+    bound (an acceleration limit never reached, a vanishing slow part) is no
+    better than the simpler one and is not preferred over it.
+    """
+    fits = {s: fit_response(t_cmd_s, cmd_m_s, t_meas_s, vel_m_s, s, mask, dt_s, noise_m_s) for s in structures}
+    best = min(fits.values(), key=lambda f: f.bic)
+    cands = {s: (f.bic, f.rms_residual_m_s) for s, f in fits.items()}
+    return replace(best, candidates=cands)
+
+
+def telemetry_noise_m_s(vel_m_s: np.ndarray) -> float:
+    """Velocity noise of telemetry, per axis, from second differences (white-noise estimate).
+
+    For white noise :math:`\\sigma` on a smooth signal the second difference has
+    variance :math:`6\\sigma^2`; a robust scale (MAD) keeps steps out of it.
+    """
+    v = np.asarray(vel_m_s, float)
+    if v.ndim == 1:
+        v = v[:, None]
+    if v.shape[0] < 5:
+        return 0.0
+    d2 = v[2:] - 2.0 * v[1:-1] + v[:-2]
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0) * 1.4826
+    return float(np.sqrt(np.mean(mad ** 2)) / math.sqrt(6.0))
+
+
+def normalized_rms_error(measured: np.ndarray, predicted: np.ndarray, step_m_s: float) -> float:
+    """RMS of (predicted − measured) over a segment, as a fraction of the step's size."""
+    e = np.asarray(predicted, float) - np.asarray(measured, float)
+    return float(np.sqrt(np.mean(e ** 2)) / abs(step_m_s))
