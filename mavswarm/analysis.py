@@ -13,9 +13,17 @@ import numpy as np
 
 from . import reliability as rel
 from .config import Scenario
-from .stability import StabilityReport, analyze_axes
+from .stability import (
+    StabilityReport,
+    VehicleLoopReport,
+    analyze_axes,
+    analyze_axes_with_vehicles,
+    simulate_vehicle_loop,
+    steady_spacing_error_m,
+)
 
-__all__ = ["ReliabilityRow", "AnalysisReport", "analyze_scenario"]
+__all__ = ["ReliabilityRow", "AnalysisReport", "WithVehicle", "analyze_scenario", "with_vehicle",
+           "format_with_vehicle"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +39,124 @@ class ReliabilityRow:
 
 
 @dataclass(frozen=True)
+class WithVehicle:
+    """The with-vehicle numbers of a scenario that has a ``vehicle_model:`` section.
+
+    Attributes
+    ----------
+    loop : VehicleLoopReport
+        Margins of the paper's law closed through the bridge's rule and each follower's vehicle.
+    models : tuple of dict
+        The vehicle models used, per follower.
+    velocity_time_constant_s : float
+        The bridge's T.
+    steady_spacing_error_m : float
+        Largest standing spacing error a gain shortfall leaves at the leader's velocity.
+    peak_accel_m_s2 : float
+        Largest horizontal acceleration the law asks for in the reference simulation of the
+        scenario's initial conditions (with the vehicles, at the requirement).
+    accel_limit_m_s2 : float
+        The smaller of the bridge's clamp and the vehicles' identified limit.
+    """
+
+    loop: VehicleLoopReport
+    models: tuple
+    velocity_time_constant_s: float
+    steady_spacing_error_m: float
+    peak_accel_m_s2: float
+    accel_limit_m_s2: float
+
+    @property
+    def accel_limited(self) -> bool:
+        return self.peak_accel_m_s2 > self.accel_limit_m_s2
+
+    def to_dict(self) -> dict:
+        def num(x: float) -> float | str:
+            return "inf" if math.isinf(x) else ("nan" if math.isnan(x) else x)
+
+        lp = self.loop
+        r, r0 = lp.rightmost_root_at_requirement, lp.rightmost_root_no_link_delay
+        return {
+            "vehicle_models": [{k: num(v) if isinstance(v, float) else v for k, v in m.items()} for m in self.models],
+            "velocity_time_constant_s": self.velocity_time_constant_s,
+            "constant_delay_margin_s": num(lp.constant_delay_margin_s),
+            "stable_for_every_constant_delay": lp.delay_independent,
+            "time_varying_bound_s": num(lp.time_varying_bound_s),
+            "rightmost_root_at_requirement": [r.real, r.imag],
+            "rightmost_root_no_link_delay": [r0.real, r0.imag],
+            "stable_at_requirement": lp.stable_at_requirement,
+            "lag_interval_s": [num(lp.lag_interval_s[0]), num(lp.lag_interval_s[1])],
+            "max_vehicle_delay_s": num(lp.max_vehicle_delay_s),
+            "steady_spacing_error_m": self.steady_spacing_error_m,
+            "peak_accel_m_s2": self.peak_accel_m_s2,
+            "accel_limit_m_s2": num(self.accel_limit_m_s2),
+            "requirement_met": {
+                "time_varying_bound": lp.requirement_s < lp.time_varying_bound_s,
+                "constant_delay": lp.requirement_s < lp.constant_delay_margin_s,
+            },
+        }
+
+
+def with_vehicle(scenario: Scenario, limits: bool = True) -> WithVehicle | None:
+    """The with-vehicle analysis of a scenario (None without a ``vehicle_model:`` section)."""
+    models = scenario.vehicle_model
+    if models is None:
+        return None
+    req = scenario.stability.delay_requirement_s
+    T = scenario.bridge.velocity_time_constant_s
+    axes = scenario.axis_matrices()
+    loop = analyze_axes_with_vehicles(axes, models, T, req, limits=limits)
+    vbar = scenario.formation.leader_velocity_m_s
+    steady = max(float(np.abs(steady_spacing_error_m(axes[a][0], models, T, vbar[k])).max())
+                 for k, a in enumerate(("x", "y")))
+    # the law's demand along the scenario's own transient (linear loop, both axes, at the requirement)
+    n = len(models)
+    us = []
+    for a in ("x", "y"):
+        m1, m2 = axes[a]
+        t, e = simulate_vehicle_loop(m1, m2, models, T, scenario.initial_error_state(a),
+                                     min(scenario.simulation.duration_s, 30.0), dt_s=0.01,
+                                     delay_fn=lambda _t: req)
+        lag = int(round(req / 0.01))
+        ed = np.concatenate([np.repeat(e[:1], lag, axis=0), e[: e.shape[0] - lag]]) if lag else e
+        us.append(e @ m1[n:].T + ed @ m2[n:].T)
+    peak = float(np.hypot(us[0], us[1]).max()) if loop.stable_at_requirement else math.inf
+    limit = min([scenario.bridge.accel_max_m_s2] + [m.accel_max_m_s2 for m in models])
+    return WithVehicle(loop, tuple(m.to_dict() for m in models), T, steady, peak, limit)
+
+
+def format_with_vehicle(w: WithVehicle, requirement_s: float) -> list[str]:
+    """Lines for ``mavswarm analyze``: the with-vehicle numbers."""
+
+    def ms(x: float) -> str:
+        return "inf" if math.isinf(x) else ("n/a" if math.isnan(x) else f"{x * 1e3:.2f} ms")
+
+    lp = w.loop
+    r = lp.rightmost_root_at_requirement
+    lo, hi = lp.lag_interval_s
+    m = w.models[0]
+    same = all(mm == m for mm in w.models)
+    desc = (f"lag {m['lag_s']:.3f} s, delay {m['delay_s'] * 1e3:.0f} ms, gain {m['gain']:.3f}"
+            + (f", slow part {m['slow_fraction']:.2f} at {m['slow_lag_s']:.2f} s" if "slow_fraction" in m else "")
+            + (f", accel limit {m['accel_max_m_s2']:.2f} m/s^2" if m["accel_max_m_s2"] is not None else ""))
+    margin = ("stable for every constant delay" if lp.delay_independent else ms(lp.constant_delay_margin_s))
+    return [
+        "",
+        f"With the vehicles in the loop (bridge T = {w.velocity_time_constant_s:g} s; "
+        + (desc if same else "heterogeneous: " + "; ".join(f"lag {x['lag_s']:.3f} s, delay {x['delay_s'] * 1e3:.0f} ms"
+                                                            for x in w.models)) + ")",
+        f"  Exact constant-delay margin          {margin}",
+        f"  Certified bound, any time-varying delay in [0, h]: h < {ms(lp.time_varying_bound_s)}",
+        f"  Rightmost root at {ms(requirement_s)}: {r.real:.4f} {r.imag:+.4f}j"
+        f"   (without link delay: {lp.rightmost_root_no_link_delay.real:.4f})",
+        f"  Vehicle lag stable at {ms(requirement_s)}: {lo:.3g} s .. {hi:.3g} s;"
+        f" largest vehicle delay {ms(lp.max_vehicle_delay_s)}",
+        f"  Peak acceleration asked {w.peak_accel_m_s2:.2f} m/s^2 (limit {w.accel_limit_m_s2:.2f});"
+        f" standing spacing error from the gain {w.steady_spacing_error_m:.3f} m",
+    ]
+
+
+@dataclass(frozen=True)
 class AnalysisReport:
     scenario: str
     requirement_s: float
@@ -41,6 +167,7 @@ class AnalysisReport:
     max_spacing_exact_m: tuple[float, ...]
     densities_per_m2: tuple[float, ...]
     follower_spacing_m: float
+    vehicle: WithVehicle | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready dict (``inf`` becomes the string ``"inf"``)."""
@@ -50,7 +177,7 @@ class AnalysisReport:
             return "inf" if math.isinf(x) else ("nan" if math.isnan(x) else x)
 
         root = s.rightmost_root_at_requirement
-        return {
+        out = {
             "scenario": self.scenario,
             "delay_requirement_s": self.requirement_s,
             "stability": {
@@ -96,6 +223,9 @@ class AnalysisReport:
                 ],
             },
         }
+        if self.vehicle is not None:
+            out["with_vehicle"] = self.vehicle.to_dict()
+        return out
 
 
 def analyze_scenario(
@@ -142,4 +272,5 @@ def analyze_scenario(
     tgt = scenario.reliability.target if target is None else target
     smax_a = tuple(rel.max_spacing_m(tgt, lam, req, link, exact=False) for lam in dens)
     smax_e = tuple(rel.max_spacing_m(tgt, lam, req, link, exact=True) for lam in dens)
-    return AnalysisReport(scenario.name, req, stab, tuple(rows), tgt, smax_a, smax_e, dens, d0)
+    return AnalysisReport(scenario.name, req, stab, tuple(rows), tgt, smax_a, smax_e, dens, d0,
+                          with_vehicle(scenario))

@@ -89,6 +89,10 @@ def format_analysis(report) -> str:
     for lam, a, e in zip(report.densities_per_m2, report.max_spacing_approx_m, report.max_spacing_exact_m):
         lines.append(f"  {lam:>12.3g}  {_fmt_m(a):>9}  {_fmt_m(e):>9}")
     lines.append(f"  (configured follower spacing: {_fmt_m(report.follower_spacing_m)})")
+    if getattr(report, "vehicle", None) is not None:
+        from .analysis import format_with_vehicle
+
+        lines += format_with_vehicle(report.vehicle, req)
     return "\n".join(lines)
 
 

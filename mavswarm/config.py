@@ -429,6 +429,8 @@ class Scenario:
     raw_sections: dict = field(default_factory=dict, compare=False)
     source: str = field(default="<memory>", compare=False)
     shim: Any = field(default=None, compare=False)  # mavswarm.shim.ShimConfig when a shim: section is given
+    #: per follower (same order), the identified velocity response; None when no vehicle_model: section
+    vehicle_model: tuple | None = None
 
     def axis_matrices(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """M1, M2 (eq. 9) per axis."""
@@ -599,12 +601,13 @@ def _build(root: Node, allow_unstable: bool = False) -> Scenario:
 
     vehicles = _vehicles(root.child("vehicles", None), formation)
     bridge = _bridge(root.child("bridge", {}))
+    vmodel = _vehicle_model(root.child("vehicle_model", None), ids)
     # Sections validated by the modules that own them (e.g. the delay shim).
-    raw = {k: root.child(k).value for k in ("shim", "plan") if root.has(k)}
+    raw = {k: root.child(k).value for k in ("shim", "plan", "identify", "tune") if root.has(k)}
     root.done()
 
     scenario = Scenario(name, description, formation, stability, wireless, rel, simulation,
-                        vehicles, bridge, raw, root.source)
+                        vehicles, bridge, raw, root.source, vehicle_model=vmodel)
     if "shim" in raw:
         from .shim import parse_shim_section  # the shim module owns its section
 
@@ -622,6 +625,69 @@ def _build(root: Node, allow_unstable: bool = False) -> Scenario:
                 "followers",
             )
     return scenario
+
+
+_VM_KEYS = {  # key: (bounds); accel_max_m_s2 may be null (no limit)
+    "lag_s": dict(gt=0.0, le=60.0),
+    "delay_s": dict(ge=0.0, le=5.0),
+    "gain": dict(gt=0.0, le=5.0),
+    "accel_max_m_s2": dict(gt=0.0, le=100.0),
+    "slow_fraction": dict(ge=0.0, lt=1.0),
+    "slow_lag_s": dict(gt=0.0, le=600.0),
+    "noise_m_s": dict(ge=0.0, le=10.0),
+}
+
+
+def _vm_fields(node: Node, base: dict) -> dict:
+    out = dict(base)
+    for key, bounds in _VM_KEYS.items():
+        if not node.has(key):
+            continue
+        c = node.child(key)
+        out[key] = math.inf if key == "accel_max_m_s2" and c.value is None else c.as_float(**bounds)
+    return out
+
+
+def _vehicle_model(node: Node, ids: list[int]) -> tuple | None:
+    """``vehicle_model:`` — the followers' identified velocity response (what ``mavswarm identify`` writes).
+
+    The keys of :class:`mavswarm.vehicle_model.VehicleModel` (``lag_s`` required),
+    for every follower, with optional per-follower overrides under
+    ``followers: {<id>: {...}}``. Unknown keys are errors; ``source`` and
+    ``fit`` (what identify records about the fit) are accepted and ignored.
+    """
+    if node.value is None:
+        return None
+    from .vehicle_model import VehicleModel
+
+    node.child("lag_s")  # required
+    base = _vm_fields(node, {})
+    for k in ("source", "fit"):
+        node.child(k, None)
+    per = node.child("followers", {})
+    over: dict[int, tuple[dict, Node]] = {}
+    for key, value in per._mapping().items():
+        try:
+            fid = int(key)
+        except (TypeError, ValueError):
+            raise per.error(f"expected a follower id from {ids}, found {key!r}", str(key)) from None
+        if fid not in ids:
+            raise per.error(f"expected a follower id from {ids}, found {fid}", str(key))
+        fn = Node(value, per.source, per._join(str(key)))
+        fn._mapping()
+        over[fid] = (_vm_fields(fn, base), fn)
+        for k in _VM_KEYS:
+            fn.child(k, None)
+        fn.done()
+    node.done()
+    models = []
+    for fid in ids:
+        kw, where = over.get(fid, (base, node))
+        try:
+            models.append(VehicleModel(**kw))
+        except ValueError as exc:
+            raise where.error(str(exc)) from None
+    return tuple(models)
 
 
 def _endpoint(node: Node, role: str) -> Endpoint:

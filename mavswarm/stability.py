@@ -54,6 +54,7 @@ __all__ = [
     "lag_interval_s",
     "max_vehicle_delay_s",
     "analyze_axes_with_vehicles",
+    "steady_spacing_error_m",
 ]
 
 
@@ -953,3 +954,19 @@ def analyze_axes_with_vehicles(
         lag_interval_s=lag,
         max_vehicle_delay_s=dmax,
     )
+
+
+def steady_spacing_error_m(m1: np.ndarray, vehicles: Sequence["VehicleModel"], velocity_time_constant_s: float,
+                           leader_velocity_m_s: float) -> np.ndarray:
+    """Steady spacing errors δ* (one axis) a gain shortfall leaves at constant leader velocity.
+
+    A vehicle that holds only K of the commanded speed needs a standing
+    :math:`u^* = (1-K)\\bar v/(K T)` from the law, i.e. standing spacing errors
+    :math:`G_\\delta \\delta^* = u^*` (``G_delta``: the law's spacing gains, the
+    lower-left block of :math:`M_1`). Zero for K = 1.
+    """
+    m1 = np.asarray(m1, float)
+    n = m1.shape[0] // 2
+    T = float(velocity_time_constant_s)
+    u = np.array([(1.0 - v.gain) * leader_velocity_m_s / (v.gain * T) for v in vehicles])
+    return np.linalg.solve(m1[n:, :n], u)
