@@ -187,6 +187,34 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             v.close()
         for sig, h in old.items():
             signal.signal(sig, h)
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from .identify import run_command
+
+    over = {"altitude_m": args.altitude, "box_half_m": args.box, "large_step_m_s": args.step,
+            "hold_s": args.hold}
+    for k, v in over.items():
+        if v is not None and not (v > 0 and math.isfinite(v)):
+            raise UsageError(f"--{k.split('_')[0]} must be > 0, got {v:g}")
+    try:
+        return run_command(args.target, vehicle=args.vehicle, recording=args.recording, out=args.out,
+                           figures=not args.no_figures, as_json=args.json, speedup=args.speedup, overrides=over)
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise UsageError(str(exc)) from None
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from .tune import run_command
+
+    try:
+        return run_command(args.config, as_json=args.json, objective=args.objective)
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise UsageError(str(exc)) from None
+
+
 def _cmd_shim(args: argparse.Namespace) -> int:
     from .shim import load_shim_model
     from .shim_proxy import ProxyError, ShimProxy, format_summary, main_loop, parse_hostport, set_realtime
@@ -367,6 +395,40 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--log-dir", default="runs", metavar="DIR", help="where logs and figures go (default runs/)")
     dm.add_argument("--no-figures", action="store_true", help="skip the figures")
     dm.set_defaults(func=_cmd_demo)
+
+    idf = sub.add_parser(
+        "identify",
+        help="fly a short excitation on one vehicle and fit its velocity response (lag, delay, accel limit, gain)",
+        description="Steps and reversals on both horizontal axes at the formation altitude inside a box, then "
+        "a fit of the vehicle's velocity response with confidence intervals; writes a vehicle_model: YAML "
+        "fragment and a figure. Exit status: 0 fitted, 1 aborted by a guard, 2 bad input, 128+N signal N.",
+    )
+    idf.add_argument("target", nargs="?", default=None,
+                     help="scenario YAML with a vehicles: section, or a pymavlink connection string")
+    idf.add_argument("--vehicle", default="leader", metavar="NAME",
+                     help="which vehicle of the scenario: leader (default) or followerN")
+    idf.add_argument("--recording", default=None, metavar="CSV", help="fit a recording.csv instead of flying")
+    idf.add_argument("--altitude", type=float, default=None, metavar="M", help="flight altitude")
+    idf.add_argument("--box", type=float, default=None, metavar="M", help="half-size of the safety box (default 40)")
+    idf.add_argument("--step", type=float, default=None, metavar="M_S", help="large step size (default 4)")
+    idf.add_argument("--hold", type=float, default=None, metavar="S", help="hold of each step (default 3)")
+    idf.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/identify-TIME)")
+    idf.add_argument("--speedup", type=float, default=1.0, metavar="N", help="only against sitl-mock --speedup N")
+    idf.add_argument("--no-figures", action="store_true", help="skip the figure")
+    idf.add_argument("--json", action="store_true", help="print the fit as JSON")
+    idf.set_defaults(func=_cmd_identify)
+
+    tu = sub.add_parser(
+        "tune",
+        help="gains for the vehicle you have: maximise the certified delay bound or minimise settling time",
+        description="For the scenario's vehicle_model:, acceleration limit and delay requirement, search the "
+        "law's gains and compare them with the configured (Table I) gains side by side.",
+    )
+    tu.add_argument("config", help="scenario YAML with a vehicle_model: section")
+    tu.add_argument("--objective", choices=("margin", "settling"), default="settling",
+                    help="maximise the certified bound, or minimise the settling time (default)")
+    tu.add_argument("--json", action="store_true", help="print the comparison as JSON")
+    tu.set_defaults(func=_cmd_tune)
 
     sh = sub.add_parser(
         "shim",

@@ -306,6 +306,17 @@ def _grid(t_cmd_s: np.ndarray, cmd_m_s: np.ndarray, dt_s: float) -> tuple[np.nda
     return tg, np.asarray(cmd_m_s, float)[idx]
 
 
+def _accel_seen(t_meas: np.ndarray, vel: np.ndarray) -> float:
+    if t_meas.size < 10:
+        return 2.0
+    dt = float(np.median(np.diff(t_meas)))
+    w = max(int(round(0.3 / max(dt, 1e-3))), 1)
+    ker = np.ones(w) / w
+    sm = np.stack([np.convolve(vel[:, j], ker, mode="valid") for j in range(vel.shape[1])], axis=1)
+    acc = np.diff(sm, axis=0) / dt
+    return float(np.percentile(np.sqrt((acc ** 2).sum(axis=1)), 99))
+
+
 def _make_model(structure: str, x: np.ndarray, base: VehicleModel) -> VehicleModel:
     kw = dict(zip(STRUCTURES[structure], (float(v) for v in x)))
     if "accel_max_m_s2" not in kw:
@@ -329,6 +340,7 @@ def fit_response(
     mask: np.ndarray | None = None,
     dt_s: float = 0.01,
     noise_m_s: float = 0.0,
+    start: dict | None = None,
 ) -> FitResult:
     """Fit one model structure to a recorded excitation.
 
@@ -349,6 +361,9 @@ def fit_response(
         Simulation grid.
     noise_m_s : float
         Telemetry noise to store in the model (see :func:`telemetry_noise_m_s`).
+    start : dict, optional
+        Starting values (e.g. a simpler structure's fit); without it a few
+        starting delays are tried (the cost is multimodal in the delay).
     """
     if structure not in STRUCTURES:
         raise ValueError(f"structure must be one of {', '.join(STRUCTURES)}, got {structure!r}")
@@ -362,11 +377,11 @@ def fit_response(
     use = use & inside
     v0 = vel[np.argmin(np.abs(t_meas - tg[0]))]
     names = STRUCTURES[structure]
-    # starting point: a plain lag, the largest acceleration seen, a 20 % slow part
-    dv = np.diff(vel, axis=0) / np.maximum(np.diff(t_meas), 1e-3)[:, None]
-    a_seen = float(np.percentile(np.hypot(*dv.T) if dv.shape[1] == 2 else np.abs(dv[:, 0]), 99)) if dv.size else 2.0
-    start = {"gain": 1.0, "lag_s": 0.5, "delay_s": 0.1, "accel_max_m_s2": max(min(a_seen, 20.0), 0.5),
-             "slow_fraction": 0.2, "slow_lag_s": 5.0}
+    # starting point: a plain lag, the largest acceleration seen (on velocity smoothed over ~0.3 s,
+    # so that telemetry noise does not pose as acceleration), a 20 % slow part
+    a_seen = _accel_seen(t_meas, vel)
+    init = {"gain": 1.0, "lag_s": 0.5, "delay_s": 0.1, "accel_max_m_s2": float(np.clip(a_seen, 0.3, 20.0)),
+            "slow_fraction": 0.2, "slow_lag_s": 5.0}
     base = VehicleModel(lag_s=0.5, noise_m_s=noise_m_s)
     lo = np.array([_BOUNDS[p][0] for p in names])
     hi = np.array([_BOUNDS[p][1] for p in names])
@@ -376,9 +391,11 @@ def fit_response(
         return (pred - vel[use]).ravel()
 
     best = None
+    if start is not None:
+        init.update(start)
     # the delay makes the cost multimodal: start from a few delays, keep the best
-    for d0 in (0.05, 0.2, 0.4):
-        x0 = np.array([start[p] if p != "delay_s" else d0 for p in names])
+    for d0 in ((init["delay_s"],) if start is not None else (0.05, 0.2, 0.4)):
+        x0 = np.array([init[p] if p != "delay_s" else d0 for p in names])
         x0 = np.clip(x0, lo + 1e-6, hi - 1e-6)
         r = least_squares(resid, x0, bounds=(lo, hi), x_scale="jac", diff_step=1e-3, max_nfev=200)
         if best is None or r.cost < best.cost:
@@ -429,8 +446,20 @@ def select_model(
     bound (an acceleration limit never reached, a vanishing slow part) is no
     better than the simpler one and is not preferred over it.
     """
-    fits = {s: fit_response(t_cmd_s, cmd_m_s, t_meas_s, vel_m_s, s, mask, dt_s, noise_m_s) for s in structures}
-    best = min(fits.values(), key=lambda f: f.bic)
+    fits: dict[str, FitResult] = {}
+    for s in sorted(structures, key=lambda k: len(STRUCTURES[k])):
+        # each richer structure starts from the best simpler fit it contains
+        sub = [f for k, f in fits.items() if set(STRUCTURES[k]) <= set(STRUCTURES[s])]
+        hint = min(sub, key=lambda f: f.bic).params if sub else None
+        fits[s] = fit_response(t_cmd_s, cmd_m_s, t_meas_s, vel_m_s, s, mask, dt_s, noise_m_s, start=hint)
+    def degenerate(f: FitResult) -> bool:
+        # an extra part that the data did not use: an acceleration limit never reached, a vanishing slow part
+        p = f.params
+        return (p.get("slow_fraction", 1.0) < 0.01 or p.get("slow_lag_s", 0.0) > 0.99 * _BOUNDS["slow_lag_s"][1]
+                or p.get("accel_max_m_s2", 0.0) > 0.99 * _BOUNDS["accel_max_m_s2"][1])
+
+    usable = [f for f in fits.values() if not degenerate(f)] or list(fits.values())
+    best = min(usable, key=lambda f: f.bic)
     cands = {s: (f.bic, f.rms_residual_m_s) for s, f in fits.items()}
     return replace(best, candidates=cands)
 
