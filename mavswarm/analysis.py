@@ -23,7 +23,7 @@ from .stability import (
 )
 
 __all__ = ["ReliabilityRow", "AnalysisReport", "WithVehicle", "analyze_scenario", "with_vehicle",
-           "format_with_vehicle"]
+           "format_with_vehicle", "BindingLimit", "binding_limit"]
 
 
 @dataclass(frozen=True)
@@ -274,3 +274,60 @@ def analyze_scenario(
     smax_e = tuple(rel.max_spacing_m(tgt, lam, req, link, exact=True) for lam in dens)
     return AnalysisReport(scenario.name, req, stab, tuple(rows), tgt, smax_a, smax_e, dens, d0,
                           with_vehicle(scenario))
+
+
+@dataclass(frozen=True)
+class BindingLimit:
+    """Which limit binds the formation: the radio delay or the vehicle's response.
+
+    ``radio_factor``: the with-vehicle delay bound over the requirement (how
+    many times the link delay could grow). ``vehicle_factor``: how many times
+    the vehicles' pure delay could grow at the requirement (or, for a vehicle
+    without pure delay, how far its lag is from the nearer end of the stable
+    lag range). The smaller factor binds; ``ok`` is the GO/NO-GO of the
+    with-vehicle check (the requirement within the bound, stable at it).
+    """
+
+    ok: bool
+    bound_s: float
+    ideal_bound_s: float
+    radio_factor: float
+    vehicle_factor: float
+    binds: str  # "radio delay" | "vehicle response"
+    detail: str
+
+
+def binding_limit(scenario: Scenario, bound: str = "time_varying", ideal_bound_s: float | None = None,
+                  w: WithVehicle | None = None) -> BindingLimit | None:
+    """The with-vehicle margin check of a scenario with a ``vehicle_model:`` (None without one)."""
+    if scenario.vehicle_model is None:
+        return None
+    w = with_vehicle(scenario) if w is None else w
+    lp = w.loop
+    req = scenario.stability.delay_requirement_s
+    b = {"time_varying": lp.time_varying_bound_s, "constant": lp.constant_delay_margin_s}.get(
+        bound, lp.time_varying_bound_s)
+    if ideal_bound_s is None:
+        st = analyze_axes(scenario.axis_matrices(), None, max(scenario.stability.k, 1.0 + 1e-9), req)
+        ideal_bound_s = {"time_varying": st.time_varying_bound_s,
+                         "constant": st.constant_delay_margin_s}.get(bound, st.time_varying_bound_s)
+    radio = b / req if req > 0 else math.inf
+    d = min(m["delay_s"] for m in w.models)
+    lag = w.models[0]["lag_s"]
+    if not lp.stable_at_requirement:
+        veh = 0.0
+    elif d > 0 and math.isfinite(lp.max_vehicle_delay_s):
+        veh = lp.max_vehicle_delay_s / d
+    else:
+        lo, hi = lp.lag_interval_s
+        veh = min(hi / lag if math.isfinite(hi) else math.inf, lag / lo if lo > 0 else math.inf)
+    ok = lp.stable_at_requirement and req < b
+    binds = "vehicle response" if veh < radio else "radio delay"
+
+    def ms(x: float) -> str:
+        return "inf" if math.isinf(x) else f"{x * 1e3:.1f} ms"
+
+    detail = (f"requirement {ms(req)} vs with-vehicle bound {ms(b)} (ideal vehicle: {ms(ideal_bound_s)}); "
+              f"radio delay could grow {radio:.3g}x, vehicle delay {veh:.3g}x "
+              f"(largest vehicle delay {ms(lp.max_vehicle_delay_s)}): the {binds} binds")
+    return BindingLimit(ok, b, ideal_bound_s, radio, veh, binds, detail)

@@ -522,6 +522,22 @@ class PlanReport:
         return d
 
 
+def vehicle_margin_check(scenario: Scenario, bound: str, analysis: AnalysisReport | None = None,
+                         ideal_bound_s: float | None = None):
+    """The with-vehicle margin check when the scenario has a ``vehicle_model:`` (None otherwise).
+
+    Returns a :class:`mavswarm.analysis.BindingLimit`: GO/NO-GO of the requirement
+    against the with-vehicle bound (``corollary1`` falls back to the certified
+    time-varying bound: Corollary 1 has no with-vehicle form), and which limit —
+    radio delay or vehicle response — binds, by how much.
+    """
+    from .analysis import binding_limit
+
+    w = analysis.vehicle if analysis is not None else None
+    kind = "constant" if bound == "constant" else "time_varying"
+    return binding_limit(scenario, kind, ideal_bound_s if bound == kind else None, w)
+
+
 def _planned_links(scenario: Scenario) -> list[tuple[str, float, bool]]:
     """(name, target distance, follower-to-follower?) for every directed link a follower listens to."""
     out = []
@@ -565,6 +581,12 @@ def run_plan(
                        f"{'inf' if math.isinf(rep.bound_s) else f'{rep.bound_s * 1e3:.2f} ms'}"))
     if not ok:
         rep.reasons.append(f"the delay requirement {req * 1e3:.2f} ms exceeds the {label}")
+    vcheck = vehicle_margin_check(scenario, settings.bound, rep.analysis, rep.bound_s)  # issue 14
+    if vcheck is not None:
+        rep.checks.append(("delay requirement within the with-vehicle bound", vcheck.ok, vcheck.detail))
+        if not vcheck.ok:
+            rep.reasons.append(f"with the identified vehicle response the formation does not meet the delay "
+                               f"requirement: the {vcheck.binds} binds")
 
     # reliability of every link at the planned spacing, every planned density
     link = scenario.wireless.link
