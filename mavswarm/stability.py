@@ -582,6 +582,8 @@ def system_rightmost_root(sys: DelaySystem, tau_s: float, n_cheb: int | None = N
     larger dense eigenproblems are where a multithreaded BLAS starts costing
     more than it saves on a small, busy machine.
     """
+    if not (tau_s >= 0.0 and math.isfinite(tau_s)):
+        raise ValueError(f"tau_s must be finite and >= 0, got {tau_s}")
     d = sys.dim
     if n_cheb is None:
         n_cheb = max(8, 64 // d - 1)
@@ -800,7 +802,7 @@ def simulate_vehicle_loop(
             # exact step of the linear part with the command held over the step
             ad, bd = disc[i]
             xi[i] = ad @ xi[i] + bd * ci
-        delta = delta - dt_s * z  # delta' = -z (z held over the step: first-order accurate)
+        delta = delta - dt_s * 0.5 * (z + z_of())  # delta' = -z, trapezoidal
     return t, hist_e
 
 
