@@ -123,7 +123,7 @@ class VehicleModel:
         """Times to 50 % and 90 % of a small (linear-range) unit step's final value."""
         t = np.arange(0.0, 20.0 * max(self.lag_s, self.slow_lag_s if self.has_slow_part else 0.0) + self.delay_s
                       + 1.0, 0.002)
-        c = np.ones((t.size, 1))
+        c = (t > 0.0).astype(float)[:, None]  # at rest before t = 0 (the delay applies from there)
         v = simulate_velocity(replace(self, accel_max_m_s2=math.inf), t, c, np.zeros(1))[:, 0] / self.gain
         return float(np.interp(0.5, v, t)), float(np.interp(0.9, v, t))
 
