@@ -5,7 +5,11 @@
 Figures:
 * reliability on a 100 x 100 (spacing x density) grid, Lemma 1 and exact (target <= 20 ms);
 * Monte Carlo throughput in network draws per second on one core (target >= 1e6);
-* the exact stability analysis of the paper scenario, both axes (target <= 100 ms).
+* the exact stability analysis of the paper scenario, both axes (target <= 100 ms);
+* the same with the vehicles in the loop (three vehicles: two followers with an identified
+  lag, delay and acceleration limit, one of them with PX4's slow part), both axes: margin,
+  certified bound, rightmost roots (target <= 200 ms), and with the lag range and the
+  largest vehicle delay found by bisection as well (no target: reported).
 
 BLAS threads are pinned to one so that "one core" means one core.
 """
@@ -26,7 +30,8 @@ import numpy as np  # noqa: E402
 
 from mavswarm import reliability as rel  # noqa: E402
 from mavswarm.config import load_scenario  # noqa: E402
-from mavswarm.stability import analyze_axes  # noqa: E402
+from mavswarm.stability import analyze_axes, analyze_axes_with_vehicles  # noqa: E402
+from mavswarm.vehicle_model import VehicleModel  # noqa: E402
 
 
 def best_of(fn, repeat):
@@ -71,6 +76,12 @@ def main() -> None:
     }
     axes, printed = sc.axis_matrices(), sc.printed_axis_matrices()
     stab = best_of(lambda: analyze_axes(axes, printed, sc.stability.k, req), max(3, args.repeat // 2))
+    models = [VehicleModel(lag_s=0.45, delay_s=0.15, accel_max_m_s2=2.0),
+              VehicleModel(lag_s=0.35, delay_s=0.05, gain=0.95, accel_max_m_s2=3.0, slow_fraction=0.15,
+                           slow_lag_s=6.0)]
+    T = sc.bridge.velocity_time_constant_s
+    veh = best_of(lambda: analyze_axes_with_vehicles(axes, models, T, req, limits=False), max(3, args.repeat // 2))
+    veh_lim = best_of(lambda: analyze_axes_with_vehicles(axes, models, T, req, limits=True), 3)
 
     print(json.dumps({
         "machine": {"python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
@@ -86,7 +97,15 @@ def main() -> None:
             "includes": ["corollary1 (eq. 9 and printed M1)", "constant-delay margin sweep",
                          "H-infinity small-gain bound (both M1)", "rightmost root at the requirement"],
         },
-    }, indent=2))
+        "stability_with_vehicles_both_axes": {
+            "ms_best": veh[0] * 1e3, "ms_median": veh[1] * 1e3, "target_ms": 200.0,
+            "vehicles": 3, "followers": [m.to_dict() for m in models],
+            "includes": ["exact constant-delay margin (vehicle delays fixed)", "certified time-varying bound",
+                         "rightmost root without link delay and at the requirement"],
+            "with_limits_ms_best": veh_lim[0] * 1e3, "with_limits_ms_median": veh_lim[1] * 1e3,
+            "limits": ["stable lag range at the requirement", "largest vehicle delay at the requirement"],
+        },
+    }, indent=2, default=lambda o: None if o == float("inf") else str(o)))
 
 
 if __name__ == "__main__":
