@@ -322,7 +322,12 @@ def binding_limit(scenario: Scenario, bound: str = "time_varying", ideal_bound_s
         lo, hi = lp.lag_interval_s
         veh = min(hi / lag if math.isfinite(hi) else math.inf, lag / lo if lo > 0 else math.inf)
     ok = lp.stable_at_requirement and req < b
-    binds = "vehicle response" if veh < radio else "radio delay"
+    if not ok:
+        # failing: the vehicle's fault when the ideal vehicle would have met the requirement
+        binds = "vehicle response" if (req < ideal_bound_s or lp.rightmost_root_no_link_delay.real >= 0) \
+            else "radio delay"
+    else:
+        binds = "vehicle response" if veh < radio else "radio delay"
 
     def ms(x: float) -> str:
         return "inf" if math.isinf(x) else f"{x * 1e3:.1f} ms"
