@@ -504,6 +504,7 @@ def vehicle_loop_system(
     m2: np.ndarray,
     vehicles: "Sequence[VehicleModel]",
     velocity_time_constant_s: float,
+    setpoint_rule: str = "feedback",
 ) -> DelaySystem:
     """Close the paper's law (one axis, :math:`M_1, M_2`) through the bridge's rule and each follower's vehicle.
 
@@ -517,7 +518,15 @@ def vehicle_loop_system(
     velocity_time_constant_s : float
         The bridge's T in :math:`v_{cmd} = v + T u`. (T = 0 is the bridge's
         other rule, :math:`v_{cmd} = v + u\\,\\Delta t`; not modelled here.)
+    setpoint_rule : {"feedback", "integral"}
+        ``feedback`` is the bridge's :math:`v_{cmd} = v + T u` (the measured
+        velocity fed back: a first-order lag only rescales the gains by
+        :math:`T/\\tau`). ``integral`` is the naive alternative
+        :math:`\\dot v_{cmd} = u` (the paper's velocity, integrated open-loop
+        and handed to the autopilot), for comparison; T is unused there.
     """
+    if setpoint_rule not in ("feedback", "integral"):
+        raise ValueError(f"setpoint_rule must be feedback or integral, got {setpoint_rule!r}")
     m1 = np.asarray(m1, float)
     m2 = np.asarray(m2, float)
     n = m1.shape[0] // 2
@@ -528,8 +537,10 @@ def vehicle_loop_system(
         raise ValueError(f"velocity_time_constant_s must be > 0, got {T}")
     blocks = [v.state_space() for v in vehicles]
     sizes = [b[0].shape[0] for b in blocks]
-    N = n + sum(sizes)
+    integral = setpoint_rule == "integral"
+    N = n + sum(sizes) + (n if integral else 0)
     offs = np.cumsum([n] + sizes)[:-1]
+    c0 = n + sum(sizes)  # first command state (integral rule)
     # E: X -> e = [delta; z]
     E = np.zeros((2 * n, N))
     E[:n, :n] = np.eye(n)
@@ -540,6 +551,7 @@ def vehicle_loop_system(
     gx = m1[n:]  # u = gx e + gtau e(t - tau)
     gt = m2[n:]
     by_delay: dict[float, list] = {}
+    q0 = np.zeros((N, N))
     for i, (a, b, c) in enumerate(blocks):
         sl = slice(offs[i], offs[i] + sizes[i])
         a0[sl, sl] = a
@@ -547,12 +559,21 @@ def vehicle_loop_system(
         ez[n + i] = 1.0
         p = np.zeros((N, N))
         q = np.zeros((N, N))
-        p[sl] = b @ ((ez + T * gx[i])[None, :] @ E)
-        q[sl] = b @ ((T * gt[i])[None, :] @ E)
+        if integral:
+            # c_i' = u_i (undelayed by the vehicle); the vehicle follows c_i(t - d_i)
+            a0[c0 + i] = gx[i] @ E
+            q0[c0 + i] = gt[i] @ E
+            p[sl, c0 + i] = b[:, 0]
+        else:
+            p[sl] = b @ ((ez + T * gx[i])[None, :] @ E)
+            q[sl] = b @ ((T * gt[i])[None, :] @ E)
         d = float(vehicles[i].delay_s)
         acc = by_delay.setdefault(d, [np.zeros((N, N)), np.zeros((N, N))])
         acc[0] += p
         acc[1] += q
+    if integral:
+        acc = by_delay.setdefault(0.0, [np.zeros((N, N)), np.zeros((N, N))])
+        acc[1] += q0
     terms = tuple((d, pq[0], pq[1]) for d, pq in sorted(by_delay.items()))
     return DelaySystem(a0, terms, n, E[n:])
 
@@ -847,8 +868,8 @@ class VehicleLoopReport:
         return math.isinf(self.constant_delay_margin_s)
 
 
-def _stable_at(m1, m2, vehicles, T, tau_s) -> bool:
-    return system_rightmost_root(vehicle_loop_system(m1, m2, vehicles, T), tau_s).real < 0.0
+def _stable_at(m1, m2, vehicles, T, tau_s, rule: str = "feedback") -> bool:
+    return system_rightmost_root(vehicle_loop_system(m1, m2, vehicles, T, rule), tau_s).real < 0.0
 
 
 def _edge(pred, inside: float, outside: float, iters: int = 40, rel: bool = True) -> float:
@@ -866,7 +887,8 @@ def _edge(pred, inside: float, outside: float, iters: int = 40, rel: bool = True
 
 
 def lag_interval_s(m1, m2, vehicles, velocity_time_constant_s: float, tau_s: float,
-                   lag_range_s: tuple[float, float] = (1e-3, 100.0)) -> tuple[float, float]:
+                   lag_range_s: tuple[float, float] = (1e-3, 100.0),
+                   setpoint_rule: str = "feedback") -> tuple[float, float]:
     """Range of a common scale of every follower's lag in which the loop is stable at link delay ``tau_s``.
 
     Each follower's fast lag is multiplied by one factor (heterogeneous
@@ -881,7 +903,7 @@ def lag_interval_s(m1, m2, vehicles, velocity_time_constant_s: float, tau_s: flo
 
     def ok(lag: float) -> bool:
         k = lag / base
-        return _stable_at(m1, m2, [replace(v, lag_s=v.lag_s * k) for v in vehicles], T, tau_s)
+        return _stable_at(m1, m2, [replace(v, lag_s=v.lag_s * k) for v in vehicles], T, tau_s, setpoint_rule)
 
     if not ok(base):
         return (math.nan, math.nan)
@@ -892,7 +914,7 @@ def lag_interval_s(m1, m2, vehicles, velocity_time_constant_s: float, tau_s: flo
 
 
 def max_vehicle_delay_s(m1, m2, vehicles, velocity_time_constant_s: float, tau_s: float,
-                        limit_s: float = 2.0) -> float:
+                        limit_s: float = 2.0, setpoint_rule: str = "feedback") -> float:
     """Largest extra pure delay, added to every follower's identified delay, stable at link delay ``tau_s``
     — reported as the first follower's total delay (``inf``: none up to ``limit_s``; nan: unstable as is)."""
     from dataclasses import replace
@@ -901,7 +923,8 @@ def max_vehicle_delay_s(m1, m2, vehicles, velocity_time_constant_s: float, tau_s
     T = velocity_time_constant_s
 
     def ok(extra: float) -> bool:
-        return _stable_at(m1, m2, [replace(v, delay_s=v.delay_s + extra) for v in vehicles], T, tau_s)
+        return _stable_at(m1, m2, [replace(v, delay_s=v.delay_s + extra) for v in vehicles], T, tau_s,
+                          setpoint_rule)
 
     if not ok(0.0):
         return math.nan

@@ -194,3 +194,16 @@ def test_bad_input():
         vehicle_loop_system(m1, m2, [V(0.5)] * 2, 0.0)
     with pytest.raises(ValueError, match="tau_s"):
         system_rightmost_root(vehicle_loop_system(m1, m2, [V(0.5)] * 2, T), math.inf)
+
+
+def test_an_integrating_setpoint_rule_loses_stability_near_one_second_of_lag(paper_matrices):
+    # the naive rule v_cmd' = u (the paper's velocity integrated and handed over) is what lag destabilises:
+    # the issue's 4-state simulation (unstable at 1 s); the bridge's v + T u cancels the lag instead
+    m1, m2, _ = paper_matrices
+    near_ideal = vehicle_loop_system(m1, m2, [V(1e-4)] * 2, T, "integral")
+    assert system_rightmost_root(near_ideal, REQ) == pytest.approx(rightmost_root(m1, m2, REQ), abs=1e-4)
+    lo, hi = lag_interval_s(m1, m2, [V(0.5)] * 2, T, REQ, setpoint_rule="integral")
+    assert lo <= 1e-3 and 0.9 < hi < 1.0
+    assert math.isinf(lag_interval_s(m1, m2, [V(0.5)] * 2, T, REQ)[1])
+    with pytest.raises(ValueError, match="setpoint_rule"):
+        vehicle_loop_system(m1, m2, [V(0.5)] * 2, T, "bogus")
