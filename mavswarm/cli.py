@@ -208,7 +208,9 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     from .tune import run_command
 
     try:
-        return run_command(args.config, as_json=args.json, objective=args.objective)
+        if not args.evals >= 5:
+            raise UsageError(f"--evals must be >= 5, got {args.evals}")
+        return run_command(args.config, as_json=args.json, objective=args.objective, max_evals=args.evals)
     except ValueError as exc:
         if isinstance(exc, ConfigError):
             raise
@@ -427,6 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("config", help="scenario YAML with a vehicle_model: section")
     tu.add_argument("--objective", choices=("margin", "settling"), default="settling",
                     help="maximise the certified bound, or minimise the settling time (default)")
+    tu.add_argument("--evals", type=int, default=150, metavar="N", help="gain sets to try at most (default 150)")
     tu.add_argument("--json", action="store_true", help="print the comparison as JSON")
     tu.set_defaults(func=_cmd_tune)
 

@@ -53,7 +53,9 @@ __all__ = [
 
 
 class IdentifyAborted(Exception):
-    """A guard stopped the excitation (the vehicle was told to hold)."""
+    """A guard stopped the excitation (the vehicle was told to hold); ``recording``: what was flown."""
+
+    recording: "Recording | None" = None
 
 
 @dataclass(frozen=True)
@@ -295,15 +297,19 @@ def fly_excitation(
         run_segment(Segment("recentre", 30.0, 0.0, 0.0), cmd, until=lambda p: float(np.hypot(*p)) < 1.5)
         run_segment(Segment("stop", 2.0, 0.0, 0.0))
 
-    for seg in plan:
-        if seg.name.endswith("+large") or seg.name.startswith("held-out north"):
-            v.poll()
-            p = np.array(v.state.pos_ned_m[:2], float) - p0
-            if float(np.abs(p).max()) > 0.5 * s.box_half_m:
-                on_line(f"recentring from N {p[0]:+.1f} E {p[1]:+.1f} m")
-                recentre()
-        on_line(f"{seg.name}: N {seg.vn_m_s:+.2f} E {seg.ve_m_s:+.2f} m/s for {seg.duration_s:g} s")
-        run_segment(seg)
+    try:
+        for seg in plan:
+            if seg.name.endswith("+large") or seg.name.startswith("held-out north"):
+                v.poll()
+                p = np.array(v.state.pos_ned_m[:2], float) - p0
+                if float(np.abs(p).max()) > 0.5 * s.box_half_m:
+                    on_line(f"recentring from N {p[0]:+.1f} E {p[1]:+.1f} m")
+                    recentre()
+            on_line(f"{seg.name}: N {seg.vn_m_s:+.2f} E {seg.ve_m_s:+.2f} m/s for {seg.duration_s:g} s")
+            run_segment(seg)
+    except IdentifyAborted as exc:
+        exc.recording = rec  # what was flown is kept
+        raise
     v.send_velocity_ned(0.0, 0.0, 0.0)
     return rec
 
@@ -625,8 +631,9 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
         except (IdentifyAborted, VehicleError) as exc:
             print(f"mavswarm identify: aborted: {exc}", file=sys.stderr)
             _hold(v, clock)
-            if rec is not None:
-                write_recording(rec, out_dir / "recording.csv")
+            partial = getattr(exc, "recording", None)
+            if partial is not None and partial.segments:
+                write_recording(partial, out_dir / "recording.csv")
             return 128 + stop["signal"] if stop["signal"] else 1
         _hold(v, clock)
     finally:

@@ -301,14 +301,14 @@ def format_report(rep: TuneReport) -> str:
     return "\n".join(lines)
 
 
-def run_command(config: str, as_json: bool = False, objective: str = "settling",
+def run_command(config: str, as_json: bool = False, objective: str = "settling", max_evals: int = 150,
                 print_fn: Callable[[str], None] = print) -> int:
     from .config import load_scenario
 
     sc = load_scenario(config)
     if sc.vehicle_model is None:
         raise ValueError(f"{config}: no vehicle_model: section (write one with mavswarm identify)")
-    rep = tune_gains(sc, objective)
+    rep = tune_gains(sc, objective, max_evals=max_evals)
     print_fn(json.dumps(rep.to_dict(), indent=2) if as_json else format_report(rep))
     return 0
 

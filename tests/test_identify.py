@@ -163,3 +163,44 @@ def test_recorded_sitl_excitation_is_predicted_within_15_percent(name, tmp_path)
         assert res.fit.params[k] == pytest.approx(v, rel=0.02, abs=1e-3), k
     r = run_cli("identify", "--recording", str(path), "--out", str(tmp_path), "--no-figures")
     assert r.returncode == 0 and "held-out" in r.stdout, r.stderr
+
+
+def _mock(tmp_path, speedup="8"):
+    base = free_port_block(1)
+    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--count", "1", "--base-port", str(base),
+                             "--speedup", speedup, "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    wait_for(lambda: mock.stdout.readline(), 20, "sitl-mock ready line")
+    return mock, base
+
+
+def test_cli_identify_exit_1_when_a_guard_aborts(tmp_path):
+    mock, base = _mock(tmp_path)
+    try:
+        r = run_cli("identify", f"udpout:127.0.0.1:{base}", "--speedup", "8", "--box", "6",
+                    "--out", str(tmp_path / "id"), timeout=240)
+    finally:
+        stop_process(mock)
+    assert r.returncode == 1, (r.stdout[-1000:], r.stderr[-1000:])
+    assert "left the box" in r.stderr and "Traceback" not in r.stderr
+    assert (tmp_path / "id" / "recording.csv").exists()  # what was flown is kept
+
+
+def test_cli_identify_sigterm_holds_and_exits_143(tmp_path):
+    import signal
+
+    mock, base = _mock(tmp_path)
+    try:
+        p = subprocess.Popen([sys.executable, "-m", "mavswarm.cli", "identify", f"udpout:127.0.0.1:{base}",
+                              "--speedup", "8", "--out", str(tmp_path / "id")], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, cwd=REPO)
+        lines = []
+        wait_for(lambda: (lines.append(p.stdout.readline()) or "north +small" in lines[-1]), 120,
+                 "the excitation to start")
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=60)
+    finally:
+        stop_process(mock)
+    assert p.returncode == 143, (out[-1000:], err[-1000:])
+    assert "interrupted" in err and "Traceback" not in err
+    assert (tmp_path / "id" / "flight.tlog").stat().st_size > 0

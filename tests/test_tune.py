@@ -120,6 +120,17 @@ def test_vehicle_model_section_per_follower(tmp_path):
 
 
 def test_tune_cli(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "tune", str(PAPER)], capture_output=True, text=True,
-                       timeout=120)
+    def run(*a):
+        return subprocess.run([sys.executable, "-m", "mavswarm.cli", "tune", *a], capture_output=True, text=True,
+                              timeout=300)
+
+    r = run(str(PAPER))
     assert r.returncode == 2 and "no vehicle_model" in r.stderr and "Traceback" not in r.stderr
+    cfg = tmp_path / "v.yaml"
+    cfg.write_text(f"extends: {PAPER}\nvehicle_model: {{lag_s: 0.45, delay_s: 0.15, accel_max_m_s2: 2.0}}\n")
+    r = run(str(cfg), "--evals", "2")
+    assert r.returncode == 2 and "--evals" in r.stderr
+    r = run(str(cfg), "--evals", "6", "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["tuned"]["settling_time_s"] <= d["configured"]["settling_time_s"]
