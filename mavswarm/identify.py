@@ -439,17 +439,24 @@ def read_recording(path: str | Path) -> Recording:
     return rec
 
 
-def fragment_yaml(res: IdentifyResult, source: str) -> str:
-    """The ``vehicle_model:`` section for a scenario, with the fit recorded beside it."""
+def fragment_yaml(res: IdentifyResult, source: str, extends: str | None = None) -> str:
+    """The ``vehicle_model:`` section for a scenario, with the fit recorded beside it.
+
+    With ``extends`` (the scenario flown) the fragment is itself a scenario: that one with
+    the identified response, ready for ``mavswarm analyze`` / ``plan`` / ``tune``.
+    """
     f = res.fit
     m = f.model.to_dict()
     lines = [
         f"# mavswarm identify: {source}",
         f"# structure {f.structure} (lowest BIC of {', '.join(f.candidates)}); RMS residual "
         f"{f.rms_residual_m_s:.4f} m/s; held-out step predicted within {res.heldout_rms_fraction * 100:.1f} % RMS",
-        "# paste into a scenario, or `extends:` this file from one",
-        "vehicle_model:",
     ]
+    if extends is not None:
+        lines += [f"extends: {json.dumps(extends)}", "# the scenario flown, with the identified response:"]
+    else:
+        lines.append("# paste into a scenario (or put `extends: SCENARIO.yaml` on top of this file)")
+    lines.append("vehicle_model:")
     for k, v in m.items():
         ci = f.ci95.get(k)
         val = "null" if v is None else f"{v:.4g}"
@@ -462,14 +469,15 @@ def fragment_yaml(res: IdentifyResult, source: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(rec: Recording | None, res: IdentifyResult, out: Path, source: str, figures: bool = True) -> list:
+def write_outputs(rec: Recording | None, res: IdentifyResult, out: Path, source: str, figures: bool = True,
+                  extends: str | None = None) -> list:
     """recording.csv (when flown), vehicle_model.yaml, fit.json, identify.png; returns the paths written."""
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     if rec is not None:
         write_recording(rec, out / "recording.csv")
         paths.append(out / "recording.csv")
-    (out / "vehicle_model.yaml").write_text(fragment_yaml(res, source))
+    (out / "vehicle_model.yaml").write_text(fragment_yaml(res, source, extends))
     (out / "fit.json").write_text(json.dumps(res.to_dict(), indent=2))
     paths += [out / "vehicle_model.yaml", out / "fit.json"]
     if figures:
@@ -566,14 +574,14 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
 
     settings = IdentifySettings()
     conn = None
-    source = target or recording or "?"
+    extends = None
     if recording is not None:
         try:
             rec = read_recording(recording)
         except OSError as exc:
             raise ValueError(f"cannot read {recording}: {exc.strerror or exc}") from None
         res = fit_recording(rec)
-        return _report(None, res, rec, out, figures, as_json, str(recording), print_fn)
+        return _report(None, res, rec, out, figures, as_json, str(recording), print_fn, None)
     if target is None:
         raise ValueError("give a scenario YAML, a connection string or --recording CSV")
     looks_like_file = target.endswith((".yaml", ".yml")) or Path(target).is_file()
@@ -586,6 +594,7 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
             speed_max_m_s=b.speed_max_m_s, box_half_m=min(settings.box_half_m, b.geofence_radius_m),
             telemetry_rate_hz=b.telemetry_rate_hz or max(2.0 * b.rate_hz, 10.0))
         settings = parse_identify_section(sc.raw_sections.get("identify"), sc.source, settings)
+        extends = str(Path(target).resolve())
         if sc.vehicles is None:
             raise ConfigError(target, "vehicles", "required to identify: the endpoint to fly")
         eps = {"leader": sc.vehicles.leader, **{f"follower{ep.role.removeprefix('follower')}": ep
@@ -642,14 +651,14 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
         for sig, h in old.items():
             signal.signal(sig, h)
     res = fit_recording(rec)
-    return _report(rec, res, rec, str(out_dir), figures, as_json, f"{conn} ({rec.dialect})", print_fn)
+    return _report(rec, res, rec, str(out_dir), figures, as_json, f"{conn} ({rec.dialect})", print_fn, extends)
 
 
-def _report(rec_to_write, res, rec, out, figures, as_json, source, print_fn) -> int:
+def _report(rec_to_write, res, rec, out, figures, as_json, source, print_fn, extends) -> int:
     import time
 
     out_dir = Path(out) if out else Path("runs") / time.strftime("identify-%Y%m%d-%H%M%S")
-    paths = write_outputs(rec_to_write, res, out_dir, source, figures)
+    paths = write_outputs(rec_to_write, res, out_dir, source, figures, extends)
     if rec_to_write is None and figures:
         plot_fit(rec, res, out_dir / "identify.png", source)
     if as_json:
