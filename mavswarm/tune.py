@@ -255,8 +255,7 @@ def tune_gains(sc: Scenario, objective: str = "settling", max_evals: int = 150,
             cache[key] = evaluate_gains(sc, FollowerGains(float(a), float(b), float(ah), float(bh)))
         return cache[key]
 
-    def cost(x: np.ndarray) -> float:
-        e = ev(x)
+    def cost_of(e: GainsEval) -> float:
         if not math.isfinite(e.settling_time_s) or e.rightmost_root_real >= 0:
             return 1e6
         if objective == "settling":
@@ -266,13 +265,12 @@ def tune_gains(sc: Scenario, objective: str = "settling", max_evals: int = 150,
         return -e.time_varying_bound_s * 100.0 + 10.0 * over
 
     x0 = np.log([g0.a, g0.b, g0.a_hat, g0.b_hat])
-    res = minimize(cost, x0, method="Nelder-Mead",
-                   options={"maxfev": max_evals, "xatol": 1e-3, "fatol": 1e-3, "initial_simplex":
-                            np.vstack([x0] + [x0 + 0.4 * np.eye(4)[i] for i in range(4)])})
-    best = min(cache.values(), key=lambda e: cost(np.log([e.gains.a, e.gains.b, e.gains.a_hat, e.gains.b_hat])))
-    if cost(x0) <= cost(np.log([best.gains.a, best.gains.b, best.gains.a_hat, best.gains.b_hat])):
+    minimize(lambda x: cost_of(ev(x)), x0, method="Nelder-Mead",
+             options={"maxfev": max_evals, "xatol": 1e-3, "fatol": 1e-3, "initial_simplex":
+                      np.vstack([x0] + [x0 + 0.4 * np.eye(4)[i] for i in range(4)])})
+    best = min(list(cache.values()) + [base], key=cost_of)
+    if cost_of(base) <= cost_of(best):
         best = base
-    del res
     return TuneReport(objective, base, best, len(cache), req)
 
 
