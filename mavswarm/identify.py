@@ -219,20 +219,22 @@ def fly_excitation(
     st = v.state
     v.origin = (st.lat_deg, st.lon_deg, st.alt_m - st.relative_alt_m)
     period = 1.0 / s.rate_hz
+    airborne = v.armed and v.state.relative_alt_m > 1.0  # e.g. a second identify run: no take-off
     if takeoff:
-        if v.dialect == "px4":
+        if v.dialect == "px4" or airborne:
             end = clock.now() + 1.2
             while clock.now() < end:
                 v.poll()
                 v.send_velocity_ned(0.0, 0.0, 0.0)
                 clock.sleep(0.05)
-            v.set_mode("OFFBOARD")
-            v.arm()
+            v.set_mode("OFFBOARD" if v.dialect == "px4" else "GUIDED")
+            if not v.armed:
+                v.arm()
         else:
             v.set_mode("GUIDED")
             v.arm()
             v.takeoff(s.altitude_m)
-        on_line(f"armed; climbing to {s.altitude_m:g} m")
+        on_line(f"{'already flying' if airborne else 'armed'}; climbing to {s.altitude_m:g} m")
         deadline = clock.now() + 20.0 + s.altitude_m / 0.5
         while abs(v.state.relative_alt_m - s.altitude_m) >= 0.3:
             v.poll()
@@ -241,7 +243,7 @@ def fly_excitation(
             if stop_requested():
                 _hold(v, clock)
                 raise IdentifyAborted("interrupted during takeoff")
-            if v.dialect == "px4" or v.state.relative_alt_m > s.altitude_m - 0.5:
+            if v.dialect == "px4" or airborne or v.state.relative_alt_m > s.altitude_m - 0.5:
                 v.send_velocity_ned(0.0, 0.0, _vd(v, s))
             clock.sleep(period)
     v.poll()
@@ -459,7 +461,7 @@ def fragment_yaml(res: IdentifyResult, source: str, extends: str | None = None) 
     lines.append("vehicle_model:")
     for k, v in m.items():
         ci = f.ci95.get(k)
-        val = "null" if v is None else f"{v:.4g}"
+        val = "null" if v is None else ("0" if abs(v) < 1e-9 else f"{v:.4g}")
         lines.append(f"  {k}: {val}" + (f"    # ± {ci:.2g} (95 %)" if ci is not None else ""))
     lines += [
         f"  source: {json.dumps(source)}",
