@@ -24,7 +24,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -472,11 +472,11 @@ def fragment_yaml(res: IdentifyResult, source: str, extends: str | None = None) 
 
 
 def write_outputs(rec: Recording | None, res: IdentifyResult, out: Path, source: str, figures: bool = True,
-                  extends: str | None = None) -> list:
+                  extends: str | None = None, write_recording_csv: bool = True) -> list:
     """recording.csv (when flown), vehicle_model.yaml, fit.json, identify.png; returns the paths written."""
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    if rec is not None:
+    if rec is not None and write_recording_csv:
         write_recording(rec, out / "recording.csv")
         paths.append(out / "recording.csv")
     (out / "vehicle_model.yaml").write_text(fragment_yaml(res, source, extends))
@@ -548,9 +548,6 @@ def format_result(res: IdentifyResult) -> str:
     return "\n".join(lines)
 
 
-def settings_dict(s: IdentifySettings) -> dict:
-    return asdict(s)
-
 
 # --------------------------------------------------------------------------- #
 # The command
@@ -583,7 +580,7 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
         except OSError as exc:
             raise ValueError(f"cannot read {recording}: {exc.strerror or exc}") from None
         res = fit_recording(rec)
-        return _report(None, res, rec, out, figures, as_json, str(recording), print_fn, None)
+        return _report(rec, res, out, figures, as_json, str(recording), print_fn, None, flown=False)
     if target is None:
         raise ValueError("give a scenario YAML, a connection string or --recording CSV")
     looks_like_file = target.endswith((".yaml", ".yml")) or Path(target).is_file()
@@ -599,8 +596,6 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
         extends = str(Path(target).resolve())
         if sc.vehicles is None:
             raise ConfigError(target, "vehicles", "required to identify: the endpoint to fly")
-        eps = {"leader": sc.vehicles.leader, **{f"follower{ep.role.removeprefix('follower')}": ep
-                                                for ep in sc.vehicles.followers}}
         names = ["leader"] + [f"follower{f.id}" for f in sc.formation.followers]
         by_name = dict(zip(names, [sc.vehicles.leader, *sc.vehicles.followers]))
         if vehicle not in by_name:
@@ -608,7 +603,6 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
         ep = by_name[vehicle]
         conn, system_id, dialect = ep.connection, ep.system_id, sc.vehicles.dialect
         ready_timeout, hb_timeout = sc.vehicles.ready_timeout_s, sc.vehicles.heartbeat_timeout_s
-        del eps
     else:
         conn, ready_timeout, hb_timeout = target, 120.0, 15.0
     if overrides:
@@ -653,16 +647,14 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
         for sig, h in old.items():
             signal.signal(sig, h)
     res = fit_recording(rec)
-    return _report(rec, res, rec, str(out_dir), figures, as_json, f"{conn} ({rec.dialect})", print_fn, extends)
+    return _report(rec, res, str(out_dir), figures, as_json, f"{conn} ({rec.dialect})", print_fn, extends)
 
 
-def _report(rec_to_write, res, rec, out, figures, as_json, source, print_fn, extends) -> int:
+def _report(rec, res, out, figures, as_json, source, print_fn, extends, flown: bool = True) -> int:
     import time
 
     out_dir = Path(out) if out else Path("runs") / time.strftime("identify-%Y%m%d-%H%M%S")
-    paths = write_outputs(rec_to_write, res, out_dir, source, figures, extends)
-    if rec_to_write is None and figures:
-        plot_fit(rec, res, out_dir / "identify.png", source)
+    paths = write_outputs(rec, res, out_dir, source, figures, extends, write_recording_csv=flown)
     if as_json:
         print_fn(json.dumps(res.to_dict(), indent=2))
     else:

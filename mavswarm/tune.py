@@ -43,6 +43,9 @@ VELOCITY_TOL_M_S = 0.1
 
 @dataclass(frozen=True)
 class SimResult:
+    """What :func:`simulate_bridge_loop` returns: settling time (to the loop's equilibrium; ``inf``: never),
+    the peak acceleration the law asked for, the final spacing error, and the error histories."""
+
     settling_time_s: float
     peak_accel_m_s2: float
     final_spacing_error_m: float
@@ -226,6 +229,8 @@ def evaluate_gains(sc: Scenario, g: FollowerGains, duration_s: float = 40.0) -> 
 
 @dataclass(frozen=True)
 class TuneReport:
+    """The configured and the tuned gain sets, judged alike (:class:`GainsEval`)."""
+
     objective: str
     configured: GainsEval
     tuned: GainsEval
@@ -275,6 +280,7 @@ def tune_gains(sc: Scenario, objective: str = "settling", max_evals: int = 150,
 
 
 def format_report(rep: TuneReport) -> str:
+    """The side-by-side table ``mavswarm tune`` prints."""
     def ms(x: float) -> str:
         return "inf" if math.isinf(x) else f"{x * 1e3:.1f} ms"
 
@@ -301,6 +307,7 @@ def format_report(rep: TuneReport) -> str:
 
 def run_command(config: str, as_json: bool = False, objective: str = "settling", max_evals: int = 150,
                 print_fn: Callable[[str], None] = print) -> int:
+    """``mavswarm tune``: load, tune, print (exit status 0; bad input raises ValueError or ConfigError)."""
     from .config import load_scenario
 
     sc = load_scenario(config)

@@ -34,7 +34,8 @@ def test_readme_quick_start_installs_and_runs_the_main_job():
 
 PURE_MODULES = ["mavswarm.control", "mavswarm.stability", "mavswarm.reliability", "mavswarm.config",
                 "mavswarm.analysis", "mavswarm.clock", "mavswarm.vehicle", "mavswarm.bridge", "mavswarm.plan",
-                "mavswarm.demo", "mavswarm.figures", "mavwire"]
+                "mavswarm.demo", "mavswarm.figures", "mavwire", "mavswarm.vehicle_model", "mavswarm.identify",
+                "mavswarm.tune"]
 
 
 @pytest.mark.parametrize("modname", PURE_MODULES)
@@ -47,7 +48,8 @@ def test_every_public_function_is_documented(modname):
             assert obj.__doc__, f"{modname}.{name} has no docstring"
 
 
-@pytest.mark.parametrize("modname", ["mavswarm.control", "mavswarm.stability", "mavswarm.reliability"])
+@pytest.mark.parametrize("modname", ["mavswarm.control", "mavswarm.stability", "mavswarm.reliability",
+                                     "mavswarm.vehicle_model"])
 def test_math_modules_are_pure(modname):
     """No sockets, files or clocks in the math (ARCHITECTURE.md: the math is pure)."""
     src = inspect.getsource(importlib.import_module(modname))
