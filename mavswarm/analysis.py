@@ -140,6 +140,11 @@ def format_with_vehicle(w: WithVehicle, requirement_s: float) -> list[str]:
             + (f", slow part {m['slow_fraction']:.2f} at {m['slow_lag_s']:.2f} s" if "slow_fraction" in m else "")
             + (f", accel limit {m['accel_max_m_s2']:.2f} m/s^2" if m["accel_max_m_s2"] is not None else ""))
     margin = ("stable for every constant delay" if lp.delay_independent else ms(lp.constant_delay_margin_s))
+    if math.isnan(lo):
+        lag_range = "not even as identified"
+    else:
+        lag_range = (("any" if lo <= 1e-3 else f"{lo:.3g} s") + " .. "
+                     + ("no upper limit" if math.isinf(hi) else f"{hi:.3g} s"))
     return [
         "",
         f"With the vehicles in the loop (bridge T = {w.velocity_time_constant_s:g} s; "
@@ -149,8 +154,8 @@ def format_with_vehicle(w: WithVehicle, requirement_s: float) -> list[str]:
         f"  Certified bound, any time-varying delay in [0, h]: h < {ms(lp.time_varying_bound_s)}",
         f"  Rightmost root at {ms(requirement_s)}: {r.real:.4f} {r.imag:+.4f}j"
         f"   (without link delay: {lp.rightmost_root_no_link_delay.real:.4f})",
-        f"  Vehicle lag stable at {ms(requirement_s)}: {lo:.3g} s .. {hi:.3g} s;"
-        f" largest vehicle delay {ms(lp.max_vehicle_delay_s)}",
+        f"  Vehicle lag stable at {ms(requirement_s)}: {lag_range}; largest vehicle delay"
+        f" {ms(lp.max_vehicle_delay_s)}",
         f"  Peak acceleration asked {w.peak_accel_m_s2:.2f} m/s^2 (limit {w.accel_limit_m_s2:.2f});"
         f" standing spacing error from the gain {w.steady_spacing_error_m:.3f} m",
     ]
