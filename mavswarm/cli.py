@@ -187,14 +187,19 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             v.close()
         for sig, h in old.items():
             signal.signal(sig, h)
+
+
 def _cmd_identify(args: argparse.Namespace) -> int:
     from .identify import run_command
 
     over = {"altitude_m": args.altitude, "box_half_m": args.box, "large_step_m_s": args.step,
             "hold_s": args.hold}
+    lows = {"altitude_m": (1.0, 500.0), "box_half_m": (5.0, 1000.0), "large_step_m_s": (0.0, 15.0),
+            "hold_s": (0.5, 60.0)}  # as the identify: section
     for k, v in over.items():
-        if v is not None and not (v > 0 and math.isfinite(v)):
-            raise UsageError(f"--{k.split('_')[0]} must be > 0, got {v:g}")
+        lo, hi = lows[k]
+        if v is not None and not (lo < v <= hi):
+            raise UsageError(f"--{k.split('_')[0]} must be in ({lo:g}, {hi:g}], got {v:g}")
     try:
         return run_command(args.target, vehicle=args.vehicle, recording=args.recording, out=args.out,
                            figures=not args.no_figures, as_json=args.json, speedup=args.speedup, overrides=over)

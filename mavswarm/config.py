@@ -603,7 +603,7 @@ def _build(root: Node, allow_unstable: bool = False) -> Scenario:
     bridge = _bridge(root.child("bridge", {}))
     vmodel = _vehicle_model(root.child("vehicle_model", None), ids)
     # Sections validated by the modules that own them (e.g. the delay shim).
-    raw = {k: root.child(k).value for k in ("shim", "plan", "identify", "tune") if root.has(k)}
+    raw = {k: root.child(k).value for k in ("shim", "plan", "identify") if root.has(k)}
     root.done()
 
     scenario = Scenario(name, description, formation, stability, wireless, rel, simulation,
