@@ -279,6 +279,9 @@ def fly_draw(autopilot: str, binary: Path, spots, run_dir: Path, args) -> dict:
         row["outcome"] = f"no summary (fly exit {code}; see {run_dir / 'fly.log'})"
         return row
     s = json.loads(runs[-1].read_text())
+    if not (runs[-1].parent / "ticks.csv").exists():  # ended before the loop (setup failed)
+        row.update(outcome=s["outcome"], min_separation_m=s["min_separation_m"], run_dir=str(runs[-1].parent))
+        return row
     ticks = read_ticks(runs[-1].parent / "ticks.csv")
     row.update(outcome=s["outcome"], settling_time_s=s["settling_time_s"],
                worst_spacing_error_m=s["worst_spacing_error_m"], min_separation_m=s["min_separation_m"],

@@ -89,6 +89,10 @@ def format_analysis(report) -> str:
     for lam, a, e in zip(report.densities_per_m2, report.max_spacing_approx_m, report.max_spacing_exact_m):
         lines.append(f"  {lam:>12.3g}  {_fmt_m(a):>9}  {_fmt_m(e):>9}")
     lines.append(f"  (configured follower spacing: {_fmt_m(report.follower_spacing_m)})")
+    if getattr(report, "vehicle", None) is not None:
+        from .analysis import format_with_vehicle
+
+        lines += format_with_vehicle(report.vehicle, req)
     return "\n".join(lines)
 
 
@@ -193,6 +197,41 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             v.close()
         for sig, h in old.items():
             signal.signal(sig, h)
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from .identify import run_command
+
+    over = {"altitude_m": args.altitude, "box_half_m": args.box, "large_step_m_s": args.step,
+            "hold_s": args.hold}
+    lows = {"altitude_m": (1.0, 500.0), "box_half_m": (5.0, 1000.0), "large_step_m_s": (0.0, 15.0),
+            "hold_s": (0.5, 60.0)}  # as the identify: section
+    for k, v in over.items():
+        lo, hi = lows[k]
+        if v is not None and not (lo < v <= hi):
+            raise UsageError(f"--{k.split('_')[0]} must be in ({lo:g}, {hi:g}], got {v:g}")
+    try:
+        return run_command(args.target, vehicle=args.vehicle, recording=args.recording, out=args.out,
+                           figures=not args.no_figures, as_json=args.json, speedup=args.speedup, overrides=over)
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise UsageError(str(exc)) from None
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from .tune import run_command
+
+    try:
+        if not args.evals >= 5:
+            raise UsageError(f"--evals must be >= 5, got {args.evals}")
+        return run_command(args.config, as_json=args.json, objective=args.objective, max_evals=args.evals)
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise UsageError(str(exc)) from None
+
+
 def _cmd_shim(args: argparse.Namespace) -> int:
     from .shim import load_shim_model
     from .shim_proxy import ProxyError, ShimProxy, format_summary, main_loop, parse_hostport, set_realtime
@@ -401,6 +440,41 @@ def build_parser() -> argparse.ArgumentParser:
                         "(ticks.csv, summary.json; a plan's report.json).")
     rp.add_argument("run_dir", metavar="RUN_DIR", help="a runs/fly-*, runs/demo-* or plan folder")
     rp.set_defaults(func=_cmd_report)
+
+    idf = sub.add_parser(
+        "identify",
+        help="fly a short excitation on one vehicle and fit its velocity response (lag, delay, accel limit, gain)",
+        description="Steps and reversals on both horizontal axes at the formation altitude inside a box, then "
+        "a fit of the vehicle's velocity response with confidence intervals; writes a vehicle_model: YAML "
+        "fragment and a figure. Exit status: 0 fitted, 1 aborted by a guard, 2 bad input, 128+N signal N.",
+    )
+    idf.add_argument("target", nargs="?", default=None,
+                     help="scenario YAML with a vehicles: section, or a pymavlink connection string")
+    idf.add_argument("--vehicle", default="leader", metavar="NAME",
+                     help="which vehicle of the scenario: leader (default) or followerN")
+    idf.add_argument("--recording", default=None, metavar="CSV", help="fit a recording.csv instead of flying")
+    idf.add_argument("--altitude", type=float, default=None, metavar="M", help="flight altitude")
+    idf.add_argument("--box", type=float, default=None, metavar="M", help="half-size of the safety box (default 40)")
+    idf.add_argument("--step", type=float, default=None, metavar="M_S", help="large step size (default 4)")
+    idf.add_argument("--hold", type=float, default=None, metavar="S", help="hold of each step (default 3)")
+    idf.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/identify-TIME)")
+    idf.add_argument("--speedup", type=float, default=1.0, metavar="N", help="only against sitl-mock --speedup N")
+    idf.add_argument("--no-figures", action="store_true", help="skip the figure")
+    idf.add_argument("--json", action="store_true", help="print the fit as JSON")
+    idf.set_defaults(func=_cmd_identify)
+
+    tu = sub.add_parser(
+        "tune",
+        help="gains for the vehicle you have: maximise the certified delay bound or minimise settling time",
+        description="For the scenario's vehicle_model:, acceleration limit and delay requirement, search the "
+        "law's gains and compare them with the configured (Table I) gains side by side.",
+    )
+    tu.add_argument("config", help="scenario YAML with a vehicle_model: section")
+    tu.add_argument("--objective", choices=("margin", "settling"), default="settling",
+                    help="maximise the certified bound, or minimise the settling time (default)")
+    tu.add_argument("--evals", type=int, default=150, metavar="N", help="gain sets to try at most (default 150)")
+    tu.add_argument("--json", action="store_true", help="print the comparison as JSON")
+    tu.set_defaults(func=_cmd_tune)
 
     sh = sub.add_parser(
         "shim",

@@ -79,6 +79,7 @@ class AssemblyPlan:
         top = max([self.altitude_m, *self.formation_altitudes_m])
         self.layers_m = [top + self.layer_step_m * (i + 1) for i in range(n)]
         self.stage = ["climb"] * n
+        self._in_layer: set[int] = set()
         self.spots_m: list[tuple[float, float]] = []  # where each follower took off (NE)
         self.planned_m: dict[str, float] = {}
         self.kept_m: dict[str, float] = {s: math.inf for s in self.STAGES}
@@ -127,7 +128,9 @@ class AssemblyPlan:
                 self.kept_m[st] = separation_m
         out = []
         climbing = [i for i in range(self.n) if self.stage[i] == "climb"]
-        if climbing and all(abs(altitudes_m[i] - self.layers_m[i]) < LAYER_TOL_M for i in climbing):
+        # each counts once it has been in its layer (noisy altitude estimates: all at one instant is luck)
+        self._in_layer |= {i for i in climbing if abs(altitudes_m[i] - self.layers_m[i]) < LAYER_TOL_M}
+        if climbing and all(i in self._in_layer for i in climbing):
             for i in climbing:
                 self.stage[i] = "transit"
             out.append("every follower in its layer (" + ", ".join(

@@ -204,10 +204,14 @@ class Bridge:
         self._event(f"armed; climbing to {alt:g} m")
         # climb: PX4 by velocity set-points, ArduPilot by its takeoff; hold everyone meanwhile
         deadline = self.clock.now() + 20.0 + alt / 0.5
+        reached: set[int] = set()
         period = 1.0 / self.cfg.rate_hz
         while True:
             self._poll_all()
-            if all(abs(v.state.relative_alt_m - alt) < 0.3 for v in self.vehicles):
+            # each vehicle counts once it has been within 0.3 m: noisy altitude estimates (PX4 SIH: 0.4-0.5 m sd)
+            # make all three within 0.3 m at the same instant a matter of luck
+            reached |= {k for k, v in enumerate(self.vehicles) if abs(v.state.relative_alt_m - alt) < 0.3}
+            if len(reached) == len(self.vehicles):
                 break
             if self.clock.now() > deadline:
                 low = [f"{v.name} at {v.state.relative_alt_m:.1f} m" for v in self.vehicles]
