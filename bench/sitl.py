@@ -234,23 +234,26 @@ def assembly_min_separation(rows) -> float:
 
 
 # ---------------------------------------------------------------------------- one draw
-def draw_config(autopilot: str, run_dir: Path, overrides: list[str]) -> Path:
-    """The autopilot's config, or one that extends it with ``--bridge KEY=VALUE`` overrides."""
-    if not overrides:
+def draw_config(autopilot: str, run_dir: Path, overrides: list[str], override_file: str | None = None) -> Path:
+    """The autopilot's config, or one that extends it with ``--bridge KEY=VALUE`` overrides and the
+    sections of ``--override FILE`` (e.g. a formation: with other gains)."""
+    if not overrides and not override_file:
         return CONFIGS[autopilot]
     import yaml
 
-    bridge = {}
+    doc = yaml.safe_load(Path(override_file).read_text()) if override_file else {}
+    bridge = dict(doc.pop("bridge", None) or {})
     for kv in overrides:
         k, _, v = kv.partition("=")
         bridge[k.strip()] = yaml.safe_load(v)
+    doc.pop("extends", None)
     path = run_dir / "config.yaml"
-    path.write_text(yaml.safe_dump({"extends": str(CONFIGS[autopilot]), "bridge": bridge}))
+    path.write_text(yaml.safe_dump({"extends": str(CONFIGS[autopilot]), **doc, "bridge": bridge}))
     return path
 
 
 def fly_draw(autopilot: str, binary: Path, spots, run_dir: Path, args) -> dict:
-    config = draw_config(autopilot, run_dir, args.bridge)
+    config = draw_config(autopilot, run_dir, args.bridge, getattr(args, "override", None))
     sc = load_scenario(config)
     homes = [offset_home(HOMES[autopilot], n, e) for n, e in spots]
     starter = start_ardupilot if autopilot == "ardupilot" else start_px4
@@ -371,6 +374,8 @@ def main() -> int:
     ap.add_argument("--out", default=str(REPO / "runs" / f"sitl-{time.strftime('%Y%m%d-%H%M%S')}"))
     ap.add_argument("--bridge", action="append", default=[], metavar="KEY=VALUE",
                     help="override a bridge: key of the autopilot's config (repeatable; for experiments)")
+    ap.add_argument("--override", default=None, metavar="YAML",
+                    help="sections that replace the autopilot config's (e.g. formation: with tuned gains)")
     ap.add_argument("--figure", default=None, metavar="PNG",
                     help="also draw the first crossing draw that flew to the end (else the first draw) into PNG")
     ap.add_argument("--netns", default=None, help="make this loopback-only network namespace and run inside it")
@@ -393,7 +398,8 @@ def main() -> int:
     out = {"machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                        "python": platform.python_version()},
            "draws_per_autopilot": args.draws, "seed": args.seed, "duration_s": args.duration,
-           "speedup": args.speedup, "square_m": SQUARE_M, "min_apart_m": MIN_APART_M, "bridge_overrides": args.bridge}
+           "speedup": args.speedup, "square_m": SQUARE_M, "min_apart_m": MIN_APART_M, "bridge_overrides": args.bridge,
+           "override": args.override}
     for a in args.autopilot:
         out[a] = campaign(a, Path(binaries[a]), args)
         if args.figure:
