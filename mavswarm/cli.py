@@ -250,22 +250,53 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from .plan import load_plan, run_plan, write_report
+    from .checkpoint import Checkpoint, CheckpointMismatch
+    from .executors import ExecutorError
+    from .plan import SCHEDULER_RE, PlanError, load_plan, run_plan, write_report
 
     if args.runs is not None and args.runs < 0:
         raise UsageError(f"--runs must be >= 0, got {args.runs}")
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    if args.max_hours is not None and not args.max_hours > 0:
+        raise UsageError(f"--max-hours must be > 0, got {args.max_hours:g}")
+    if args.scheduler is not None and args.scheduler != "local" and not SCHEDULER_RE.match(args.scheduler):
+        raise UsageError(f"--scheduler: expected tcp://HOST:PORT or 'local', got {args.scheduler!r}")
+    if args.resume and args.out and Path(args.out) != Path(args.resume):
+        raise UsageError("--resume DIR writes the report into DIR: leave out --out")
     sc, settings = load_plan(args.plan)
-    if args.runs is not None:
-        settings = dataclasses.replace(settings, monte_carlo_runs=args.runs)
-    if args.workers is not None:
-        settings = dataclasses.replace(settings, workers=args.workers)
-    out = Path(args.out) if args.out else Path("runs") / time.strftime(f"plan-{sc.name}-%Y%m%d-%H%M%S")
+    for opt, name in ((args.runs, "monte_carlo_runs"), (args.workers, "workers"), (args.scheduler, "scheduler"),
+                      (args.max_hours, "monte_carlo_max_hours")):
+        if opt is not None:
+            settings = dataclasses.replace(settings, **{name: opt})
+    if args.replay is not None:
+        return _plan_replay(args, sc, settings)
+    if "sweep" in sc.raw_sections:
+        from .sweep import run_sweep_cli
+
+        return run_sweep_cli(args, sc, settings)
+    if args.resume:
+        out = Path(args.resume)
+        ck = Checkpoint(out)
+        if not ck.exists():
+            raise UsageError(f"--resume {out}: no Monte Carlo checkpoint there ({ck.path.name})")
+    else:
+        out = Path(args.out) if args.out else Path("runs") / time.strftime(f"plan-{sc.name}-%Y%m%d-%H%M%S")
+        ck = Checkpoint(out)
+        if ck.exists():  # a fresh plan into an old folder starts afresh
+            ck.path.unlink()
     t0 = time.perf_counter()
-    rep = run_plan(sc, settings, progress=lambda m: print(f"[{time.perf_counter() - t0:6.1f} s] {m}",
-                                                          file=sys.stderr, flush=True),
-                   figures=not args.no_figures)
+    try:
+        rep = run_plan(sc, settings, progress=lambda m: print(f"[{time.perf_counter() - t0:6.1f} s] {m}",
+                                                              file=sys.stderr, flush=True),
+                       figures=not args.no_figures, checkpoint=ck if settings.monte_carlo_runs > 0 else None)
+    except (PlanError, CheckpointMismatch, ExecutorError) as exc:
+        raise UsageError(str(exc)) from None
+    except BaseException:
+        if ck.saved_runs:
+            print(f"mavswarm plan: {ck.saved_runs} Monte Carlo runs saved in {out}; "
+                  f"'mavswarm plan {args.plan} --resume {out}' continues", file=sys.stderr, flush=True)
+        raise
     written = write_report(rep, out, figures=not args.no_figures)
     d = rep.to_dict()
     if args.json:
@@ -283,9 +314,44 @@ def _cmd_plan(args: argparse.Namespace) -> int:
                   f"(95 %: {num(mc['settling_time_s_p95'], '.2f')} s), min separation "
                   f"{num(mc['min_separation_m_min'], '.2f')} m, {num(mc['fraction_within_tau_max'], '.4f')} of "
                   f"{mc['messages']} messages within tau_max")
+            if mc["worst_runs"]:
+                w = mc["worst_runs"][0]
+                print(f"  worst run: K={w['run']} ({w['outcome']}, worst spacing error "
+                      f"{num(w['worst_spacing_error_m'], '.2f')} m); replay: mavswarm plan {args.plan} --replay {w['run']}")
         print(f"  report: {out / 'report.md'}" + (f"; figures skipped: {'; '.join(written['skipped'])}"
                                                  if written["skipped"] else ""))
     return EXIT_OK if rep.go else EXIT_FAILED
+
+
+def _plan_replay(args: argparse.Namespace, sc: Any, settings: Any) -> int:
+    """``mavswarm plan PLAN --replay K``: fly run K of the plan's Monte Carlo again and print its summary."""
+    from .montecarlo import replay_run, run_job
+    from .plan import monte_carlo_spec
+
+    spec = monte_carlo_spec(sc, settings)
+    if not 0 <= args.replay < spec.runs:
+        raise UsageError(f"--replay: the plan's Monte Carlo has runs 0..{spec.runs - 1}, not {args.replay}")
+    r = replay_run(spec, args.replay, record=False)
+    s = r.summary
+    ics = run_job(spec, args.replay).scenario.simulation.initial_conditions
+    out = {"run": args.replay, "seed": r.seed, "density_per_m2": r.density_per_m2, "outcome": s["outcome"],
+           "converged": s["converged"], "settling_time_s": s["settling_time_s"],
+           "worst_spacing_error_m": s["worst_spacing_error_m"], "min_separation_m": s["min_separation_m"],
+           "initial_conditions": [{"id": c.follower_id, "spacing_error_m": list(c.spacing_error_m),
+                                   "velocity_error_m_s": list(c.velocity_error_m_s)} for c in ics]}
+    if args.json:
+        print(json.dumps({**out, "summary": s}, indent=2, default=str))
+    else:
+        def num(x: Any) -> str:
+            return "n/a" if x is None else f"{x:.3f}"
+        print(f"run {args.replay} (seed {r.seed}, λ = {r.density_per_m2:g}): {s['outcome']}; settling "
+              f"{num(s['settling_time_s'])} s, worst spacing error {num(s['worst_spacing_error_m'])} m, "
+              f"min separation {num(s['min_separation_m'])} m")
+        print("  initial conditions: " + "; ".join(
+            f"follower {c['id']}: δ {c['spacing_error_m'][0]:+.3f}, {c['spacing_error_m'][1]:+.3f} m, "
+            f"z {c['velocity_error_m_s'][0]:+.3f}, {c['velocity_error_m_s'][1]:+.3f} m/s"
+            for c in out["initial_conditions"]))
+    return EXIT_OK if s["converged"] else EXIT_FAILED
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -339,12 +405,22 @@ def build_parser() -> argparse.ArgumentParser:
         "plan",
         help="field-plan dry run: stability, link reliability, dry runs, Monte Carlo, GO/NO-GO",
         description="Is this plan safe, and how much margin does it have? Exit status: 0 GO, 1 NO-GO, "
-        "2 bad input.",
+        "2 bad input, 130 / 143 stopped by Ctrl-C / SIGTERM (what was done is saved: --resume DIR continues).",
     )
     pl.add_argument("plan", help="plan YAML: a scenario with an optional plan: section")
     pl.add_argument("--out", default=None, metavar="DIR", help="report folder (default: runs/plan-NAME-TIME)")
     pl.add_argument("--runs", type=int, default=None, metavar="N", help="Monte Carlo dry runs (default: the plan's)")
-    pl.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: all cores)")
+    pl.add_argument("--workers", type=int, default=None, metavar="N",
+                    help="processes (default: all cores; with --scheduler local: Dask workers)")
+    pl.add_argument("--scheduler", default=None, metavar="ADDR",
+                    help="run the Monte Carlo on a Dask cluster: tcp://HOST:8786, or 'local' for a local one "
+                    "(needs the dask extra; default: a local process pool)")
+    pl.add_argument("--resume", default=None, metavar="DIR",
+                    help="continue the interrupted plan whose report folder is DIR (same plan file and options)")
+    pl.add_argument("--max-hours", type=float, default=None, metavar="H",
+                    help="refuse a Monte Carlo estimated to take longer (default: the plan's, 24)")
+    pl.add_argument("--replay", type=int, default=None, metavar="K",
+                    help="fly run K of the plan's Monte Carlo again (the report names its worst runs' K)")
     pl.add_argument("--no-figures", action="store_true", help="numbers only")
     pl.add_argument("--json", action="store_true", help="print the JSON report")
     pl.set_defaults(func=_cmd_plan)

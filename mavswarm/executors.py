@@ -1,0 +1,278 @@
+"""Where a plan's Monte Carlo chunks run: in this process, a local process pool, or a Dask cluster.
+
+Every executor has the same small interface: :meth:`~Executor.run_unordered`
+takes an iterator of ``(key, fn, args)`` tasks, keeps at most ``window`` of
+them in flight, and yields ``(key, result)`` as they finish, in any order;
+its wait never blocks for long (signals are handled within a fraction of a
+second). Used as a context manager it owns its workers: leaving the ``with``
+block by an exception (Ctrl-C, SIGTERM, an error) terminates them, so that no
+worker outlives the plan.
+
+* :class:`InProcess` — one worker, this process (tests, ``--workers 1``).
+* :class:`LocalPool` — a :mod:`multiprocessing` pool of forked processes (the default).
+* :class:`DaskExecutor` — a Dask ``distributed`` cluster: an existing scheduler
+  (``tcp://HOST:8786``) or a :class:`distributed.LocalCluster` it starts and stops.
+  Dask's own machinery does the work: futures, :func:`distributed.as_completed`,
+  rescheduling the tasks of a lost worker, retries; the nanny restarts a worker
+  process that died. Needs the ``dask`` extra (``pip install 'mavswarm[dask]'``).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+from typing import Any, Callable, Iterable, Iterator
+
+__all__ = ["Executor", "InProcess", "LocalPool", "DaskExecutor", "make_executor", "ExecutorError"]
+
+Task = tuple[Any, Callable[..., Any], tuple]
+
+
+class ExecutorError(RuntimeError):
+    """The executor cannot be set up (e.g. the Dask scheduler cannot be reached, Dask not installed)."""
+
+
+class Executor:
+    """Interface (see the module docstring)."""
+
+    workers: int = 1
+    name: str = "executor"
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.terminate()
+
+    def run_unordered(self, tasks: Iterable[Task], window: int) -> Iterator[tuple[Any, Any]]:  # pragma: no cover
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Finish normally: release the workers."""
+
+    def terminate(self) -> None:
+        """Stop now: no worker outlives this call."""
+
+    def describe(self) -> str:
+        return f"{self.workers} {'process' if self.workers == 1 else 'processes'}"
+
+
+class InProcess(Executor):
+    """Run each task in this process, in order."""
+
+    name = "in-process"
+
+    def run_unordered(self, tasks, window):
+        for key, fn, args in tasks:
+            yield key, fn(*args)
+
+    def describe(self) -> str:
+        return "1 process (this one)"
+
+
+def _pool_worker_init() -> None:
+    """Pool workers leave Ctrl-C to the plan (which then terminates them) and die on SIGTERM."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if hasattr(signal, "pthread_sigmask"):  # started with both held back (see hold_signals)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
+def hold_signals() -> Callable[[], None]:
+    """Hold Ctrl-C and SIGTERM back (POSIX); the returned function lets them through again, and a
+    signal that arrived meanwhile is then handled (at that call)."""
+    import signal
+
+    if not hasattr(signal, "pthread_sigmask"):
+        return lambda: None
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    return lambda: signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+class LocalPool(Executor):
+    """A pool of ``workers`` forked processes (spawned where fork is not available)."""
+
+    name = "local"
+
+    def __init__(self, workers: int, poll_s: float = 0.2) -> None:
+        import multiprocessing as mp
+
+        self.workers = workers
+        self._poll_s = poll_s
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+        # a signal while the workers start is handled once the pool exists (and can be terminated)
+        release = hold_signals()
+        self._pool = None
+        try:
+            self._pool = ctx.Pool(workers, initializer=_pool_worker_init)
+        except BaseException:
+            if self._pool is not None:  # pragma: no cover
+                self._pool.terminate()
+            raise
+        finally:
+            release()
+
+    def run_unordered(self, tasks, window):
+        done: queue.SimpleQueue = queue.SimpleQueue()
+        it = iter(tasks)
+        in_flight = 0
+        exhausted = False
+        while True:
+            while not exhausted and in_flight < window:
+                try:
+                    key, fn, args = next(it)
+                except StopIteration:
+                    exhausted = True
+                    break
+                self._pool.apply_async(fn, args, callback=lambda r, k=key: done.put((k, r, None)),
+                                       error_callback=lambda e, k=key: done.put((k, None, e)))
+                in_flight += 1
+            if in_flight == 0:
+                return
+            try:
+                key, res, err = done.get(timeout=self._poll_s)  # short waits: signals get through
+            except queue.Empty:
+                continue
+            in_flight -= 1
+            if err is not None:
+                raise err
+            yield key, res
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+            self._pool = None
+
+    def terminate(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+
+
+class DaskExecutor(Executor):
+    """Tasks as Dask futures on a ``distributed`` cluster.
+
+    Parameters
+    ----------
+    scheduler : str or None
+        ``tcp://HOST:8786`` of a running scheduler (its workers must have mavswarm installed), or
+        ``None`` / ``"local"`` for a :class:`distributed.LocalCluster` of ``workers`` processes on
+        127.0.0.1, one thread each, started here and closed with the executor.
+    workers : int, optional
+        Worker processes of the local cluster (default: the machine's cores).
+    retries : int
+        Times a task that raised is tried again. A task whose worker was lost is rescheduled by the
+        scheduler on its own (``distributed.scheduler.allowed-failures``); its result is counted once.
+    """
+
+    name = "dask"
+
+    def __init__(self, scheduler: str | None = None, workers: int | None = None, retries: int = 2,
+                 connect_timeout_s: float = 20.0) -> None:
+        try:
+            import distributed
+        except ImportError as exc:
+            raise ExecutorError("the Dask executor needs the dask extra: pip install 'mavswarm[dask]' "
+                                f"({exc.name} is not installed)") from None
+        self._distributed = distributed
+        self._retries = retries
+        self._cluster = None
+        self._client = None
+        release = hold_signals()  # as for the pool: a signal while the cluster starts waits for it to exist
+        try:
+            if scheduler in (None, "local"):
+                n = workers or os.cpu_count() or 1
+                self._cluster = distributed.LocalCluster(
+                    n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                    dashboard_address=None, worker_dashboard_address=None, silence_logs=40)
+                self._client = distributed.Client(self._cluster, timeout=connect_timeout_s)
+                self.address = self._cluster.scheduler_address
+            else:
+                try:
+                    self._client = distributed.Client(scheduler, timeout=connect_timeout_s)
+                except (OSError, TimeoutError) as exc:
+                    raise ExecutorError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+                self.address = scheduler
+                try:
+                    self._client.wait_for_workers(1, timeout=connect_timeout_s)
+                except (TimeoutError, OSError):
+                    raise ExecutorError(f"the Dask scheduler at {scheduler} has no workers "
+                                        f"(start some: dask worker {scheduler} --nthreads 1)") from None
+        except BaseException:
+            self.terminate()
+            raise
+        finally:
+            release()
+        self.workers = max(1, sum(self._client.nthreads().values()))
+
+    @property
+    def client(self):
+        return self._client
+
+    def describe(self) -> str:
+        where = "a local Dask cluster" if self._cluster is not None else f"the Dask cluster at {self.address}"
+        return f"{self.workers} worker threads on {where}"
+
+    def run_unordered(self, tasks, window):
+        d = self._distributed
+        it = iter(tasks)
+        keys: dict[str, Any] = {}
+        ac = d.as_completed()
+        exhausted = False
+
+        def fill() -> None:
+            nonlocal exhausted
+            while not exhausted and ac.count() < window:
+                try:
+                    key, fn, args = next(it)
+                except StopIteration:
+                    exhausted = True
+                    return
+                fut = self._client.submit(fn, *args, pure=False, retries=self._retries)
+                keys[fut.key] = key
+                ac.add(fut)
+
+        fill()
+        for fut in ac:  # waits in short steps (signals are handled between them)
+            res = fut.result()
+            key = keys.pop(fut.key)
+            fut.release()
+            yield key, res
+            fill()
+
+    def close(self) -> None:
+        self._shutdown()
+
+    def terminate(self) -> None:
+        self._shutdown()
+
+    def _shutdown(self) -> None:
+        client, cluster = self._client, self._cluster
+        self._client = self._cluster = None
+        if client is not None:
+            try:
+                client.close(timeout=2)
+            except Exception:  # noqa: BLE001 - a scheduler already gone is closed enough
+                pass
+        if cluster is not None:
+            try:
+                cluster.close(timeout=2)
+            except Exception:  # noqa: BLE001
+                pass
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None, tasks: int | None = None) -> Executor:
+    """The executor a plan asks for: Dask when ``scheduler`` is given (an address or ``"local"``), else a
+    local pool of ``workers`` processes (default: the cores; never more than ``tasks``), or this process
+    for one worker."""
+    if scheduler is not None:
+        return DaskExecutor(scheduler, workers)
+    n = max(1, min(workers or os.cpu_count() or 1, tasks if tasks else 1 << 30))
+    return InProcess() if n == 1 else LocalPool(n)
