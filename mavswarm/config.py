@@ -428,7 +428,7 @@ class Scenario:
     bridge: BridgeConfig = field(default_factory=BridgeConfig)
     raw_sections: dict = field(default_factory=dict, compare=False)
     source: str = field(default="<memory>", compare=False)
-    shim: Any = field(default=None, compare=False)  # mavswarm.shim.ShimConfig when a shim: section is given
+    shim: Any = field(default=None, compare=False)  # a ShimSection (or mavswarm.shim.ShimConfig) when given
 
     def axis_matrices(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """M1, M2 (eq. 9) per axis."""
@@ -489,6 +489,115 @@ def _pair_key(node: Node, key: str) -> tuple[int, int]:
     except ValueError:
         raise node.error(f"expected a key of the form 'j,i' (two follower ids), found {key!r}", key) from None
     return j, i
+
+
+# --------------------------------------------------------------------------- #
+# The shim: section (validated here, with the rest; mavswarm.shim builds its delay model from it)
+# --------------------------------------------------------------------------- #
+
+SHIM_MODES = ("model", "constant", "uniform", "trace")
+SHIM_POLICIES = ("deliver_late", "drop_late", "drop_below_sinr_floor")
+
+
+@dataclass(frozen=True)
+class ShimSection:
+    """A validated ``shim:`` section (SI units), plain data: :func:`mavswarm.shim.shim_config` makes the
+    delay lines' :class:`~mavswarm.shim.ShimConfig` (with its delay model) from it.
+
+    ``redraw`` is ``"per_packet"`` or ``"coherence_time"`` (then ``coherence_time_s`` is set).
+    ``trace_csv`` is resolved relative to the config file (checked to exist here; its rows are read
+    when the delay model is built). ``distance_m`` is the fixed distance the proxy uses until it has
+    seen positions on both sides (default: the scenario's follower spacing).
+    """
+
+    mode: str
+    tau_max_s: float
+    density_per_m2: float
+    redraw: str
+    coherence_time_s: float | None
+    policy: str
+    sinr_floor_db: float | None
+    preserve_order: bool
+    seed: int | None
+    constant_delay_s: float | None
+    uniform_max_s: float | None
+    trace_csv: Path | None
+    distance_m: float
+    link: LinkParams
+
+
+def parse_shim_section(node: Node, scenario: "Scenario", base_dir: str | Path | None = None) -> ShimSection:
+    """Validate a ``shim:`` section.
+
+    Parameters
+    ----------
+    node : Node
+        The section (its value may be ``None`` or ``{}`` for all defaults).
+    scenario : Scenario
+        Supplies the link parameters and defaults: ``tau_max_s`` = the delay
+        requirement, ``density_per_m2`` = the first interferer density,
+        ``uniform_max_s`` = ``tau_max_s``, ``distance_m`` = the follower spacing.
+    base_dir : path, optional
+        Directory ``trace_csv`` is relative to (default: the directory of ``node.source``).
+
+    Raises
+    ------
+    ConfigError
+        Naming the file and the key path, e.g. ``m.yaml: shim.policy: expected one of ...``.
+    """
+    if node.value is None:
+        node = Node({}, node.source, node.path)
+    node._mapping()  # type check with a clear message
+    mode = node.get_str("mode", "model", choices=SHIM_MODES)
+    tau_max = node.get_float("tau_max_s", scenario.stability.delay_requirement_s, gt=0.0, le=60.0)
+    dens = node.get_float("density_per_m2", scenario.wireless.interferer_densities_per_m2[0], ge=0.0, le=100.0)
+    redraw = node.get_str("redraw", "per_packet", choices=("per_packet", "coherence_time"))
+    ct_node = node.child("coherence_time_s", None)
+    ct = None if ct_node.value is None else ct_node.as_float(gt=0.0, le=3600.0)
+    if redraw == "coherence_time" and ct is None:
+        raise node.error("redraw: coherence_time needs coherence_time_s", "coherence_time_s")
+    if redraw == "per_packet" and ct is not None:
+        raise node.error("coherence_time_s is only used with redraw: coherence_time", "coherence_time_s")
+    policy = node.get_str("policy", "deliver_late", choices=SHIM_POLICIES)
+    fl_node = node.child("sinr_floor_db", None)
+    floor = None if fl_node.value is None else fl_node.as_float(ge=-100.0, le=100.0)
+    if policy == "drop_below_sinr_floor":
+        if floor is None:
+            raise node.error("policy drop_below_sinr_floor needs sinr_floor_db", "sinr_floor_db")
+        if mode != "model":
+            raise node.error(f"policy drop_below_sinr_floor needs mode: model (mode {mode} has no SINR)", "policy")
+    elif floor is not None:
+        raise node.error("sinr_floor_db is only used with policy: drop_below_sinr_floor", "sinr_floor_db")
+    preserve = node.get_bool("preserve_order", True)
+    seed_node = node.child("seed", None)
+    seed = None if seed_node.value is None else seed_node.as_int(ge=0)
+    const_node = node.child("constant_delay_s", None)
+    const = None if const_node.value is None else const_node.as_float(ge=0.0, le=60.0)
+    uni_node = node.child("uniform_max_s", None)
+    uni = None if uni_node.value is None else uni_node.as_float(gt=0.0, le=60.0)
+    tr_node = node.child("trace_csv", None)
+    trace_path = None
+    if tr_node.value is not None:
+        base = Path(base_dir) if base_dir is not None else Path(node.source).parent
+        trace_path = base / tr_node.as_str()
+    spacing = scenario.formation.follower_spacing_m()
+    dist = node.get_float("distance_m", spacing if spacing > 0 else 1.0, gt=0.0, le=1e6)
+    node.done()
+
+    if mode == "constant" and const is None:
+        raise node.error("mode constant needs constant_delay_s", "constant_delay_s")
+    if mode == "trace" and trace_path is None:
+        raise node.error("mode trace needs trace_csv", "trace_csv")
+    for key, val, want in (("constant_delay_s", const, "constant"), ("uniform_max_s", uni, "uniform"),
+                           ("trace_csv", trace_path, "trace")):
+        if val is not None and mode != want:
+            raise node.error(f"{key} is only used with mode: {want} (mode is {mode})", key)
+    if mode == "uniform" and uni is None:
+        uni = tau_max
+    if mode == "trace" and not trace_path.is_file():
+        raise node.error(f"no such file {trace_path}", "trace_csv")
+    return ShimSection(mode, tau_max, dens, redraw, ct, policy, floor, preserve, seed, const, uni,
+                       trace_path, dist, scenario.wireless.link)
 
 
 def _build(root: Node, allow_unstable: bool = False) -> Scenario:
@@ -599,15 +708,13 @@ def _build(root: Node, allow_unstable: bool = False) -> Scenario:
 
     vehicles = _vehicles(root.child("vehicles", None), formation)
     bridge = _bridge(root.child("bridge", {}))
-    # Sections validated by the modules that own them (e.g. the delay shim).
+    # Sections parsed once the scenario exists (they take defaults from it); plan: is the plan module's.
     raw = {k: root.child(k).value for k in ("shim", "plan") if root.has(k)}
     root.done()
 
     scenario = Scenario(name, description, formation, stability, wireless, rel, simulation,
                         vehicles, bridge, raw, root.source)
     if "shim" in raw:
-        from .shim import parse_shim_section  # the shim module owns its section
-
         shim = parse_shim_section(Node(raw["shim"], root.source, "shim"), scenario)
         scenario = dataclasses.replace(scenario, shim=shim)
     for axis, (m1, m2) in scenario.axis_matrices().items():

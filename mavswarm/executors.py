@@ -110,9 +110,9 @@ class LocalPool(Executor):
         self._pool = None
         try:
             self._pool = ctx.Pool(workers, initializer=_pool_worker_init)
+            release()  # a signal held back meanwhile is raised here, where the pool can be terminated
         except BaseException:
-            if self._pool is not None:  # pragma: no cover
-                self._pool.terminate()
+            self.terminate()
             raise
         finally:
             release()
@@ -205,6 +205,7 @@ class DaskExecutor(Executor):
                 except (TimeoutError, OSError):
                     raise ExecutorError(f"the Dask scheduler at {scheduler} has no workers "
                                         f"(start some: dask worker {scheduler} --nthreads 1)") from None
+            release()
         except BaseException:
             self.terminate()
             raise

@@ -54,7 +54,8 @@ import numpy as np
 from .clock import Clock as _Clock
 from .clock import VirtualClock as _VirtualClock
 from .clock import WallClock as _WallClock
-from .config import ConfigError, Node, Scenario, load_scenario, parse_yaml
+from .config import SHIM_MODES, SHIM_POLICIES, ConfigError, Node, Scenario, ShimSection, load_scenario, parse_yaml
+from .config import parse_shim_section as _parse_shim_section
 from .reliability import LinkParams, reliability_approx, reliability_exact, sample_sinr
 
 __all__ = [
@@ -76,14 +77,15 @@ __all__ = [
     "LinkStats",
     "ShimConfig",
     "parse_shim_section",
+    "shim_config",
     "load_shim_model",
     "make_rng",
     "format_link_summary",
     "formation_delay_lines",
 ]
 
-MODES = ("model", "constant", "uniform", "trace")
-POLICIES = ("deliver_late", "drop_late", "drop_below_sinr_floor")
+MODES = SHIM_MODES  # the config module validates the section; the names stay here for the shim's users
+POLICIES = SHIM_POLICIES
 _LN2 = math.log(2.0)
 
 
@@ -850,101 +852,48 @@ class ShimConfig:
         return d
 
 
-_SHIM_KEYS = (
-    "mode", "tau_max_s", "density_per_m2", "redraw", "coherence_time_s", "policy", "sinr_floor_db",
-    "preserve_order", "seed", "trace_csv", "constant_delay_s", "uniform_max_s", "distance_m",
-)
+def shim_config(section: "ShimSection | ShimConfig") -> ShimConfig:
+    """The :class:`ShimConfig` (with its delay model) of a validated ``shim:`` section
+    (:class:`mavswarm.config.ShimSection`); a ShimConfig is returned as it is.
+
+    Raises
+    ------
+    ConfigError
+        A trace CSV that cannot be read (named by file and line).
+    """
+    if isinstance(section, ShimConfig):
+        return section
+    sec = section
+    if sec.mode == "trace":
+        model: DelayModel = TraceDelayModel(load_delay_trace(sec.trace_csv, str(sec.trace_csv)))
+    else:
+        model = make_delay_model(sec.mode, params=sec.link, density_per_m2=sec.density_per_m2,
+                                 coherence_time_s=sec.coherence_time_s if sec.redraw == "coherence_time" else None,
+                                 constant_delay_s=sec.constant_delay_s, uniform_max_s=sec.uniform_max_s)
+    return ShimConfig(sec.mode, sec.tau_max_s, sec.density_per_m2, sec.redraw, sec.coherence_time_s, sec.policy,
+                      sec.sinr_floor_db, sec.preserve_order, sec.seed, sec.constant_delay_s, sec.uniform_max_s,
+                      sec.trace_csv, sec.distance_m, sec.link, model)
 
 
 def parse_shim_section(node: Node, scenario: Scenario, base_dir: str | Path | None = None) -> ShimConfig:
-    """Validate a ``shim:`` section.
-
-    Parameters
-    ----------
-    node : mavswarm.config.Node
-        The section (its value may be ``None`` or ``{}`` for all defaults).
-    scenario : Scenario
-        Supplies the link parameters and defaults: ``tau_max_s`` = the delay
-        requirement, ``density_per_m2`` = the first interferer density,
-        ``uniform_max_s`` = ``tau_max_s``, ``distance_m`` = the follower spacing.
-    base_dir : path, optional
-        Directory ``trace_csv`` is relative to (default: the directory of ``node.source``).
+    """Validate a ``shim:`` section (:func:`mavswarm.config.parse_shim_section`) and build its delay model.
 
     Raises
     ------
     ConfigError
         Naming the file and the key path, e.g. ``m.yaml: shim.policy: expected one of ...``.
     """
-    if node.value is None:
-        node = Node({}, node.source, node.path)
-    node._mapping()  # type check with a clear message
-    mode = node.get_str("mode", "model", choices=MODES)
-    tau_max = node.get_float("tau_max_s", scenario.stability.delay_requirement_s, gt=0.0, le=60.0)
-    dens = node.get_float("density_per_m2", scenario.wireless.interferer_densities_per_m2[0], ge=0.0, le=100.0)
-    redraw = node.get_str("redraw", "per_packet", choices=("per_packet", "coherence_time"))
-    ct_node = node.child("coherence_time_s", None)
-    ct = None if ct_node.value is None else ct_node.as_float(gt=0.0, le=3600.0)
-    if redraw == "coherence_time" and ct is None:
-        raise node.error("redraw: coherence_time needs coherence_time_s", "coherence_time_s")
-    if redraw == "per_packet" and ct is not None:
-        raise node.error("coherence_time_s is only used with redraw: coherence_time", "coherence_time_s")
-    policy = node.get_str("policy", "deliver_late", choices=POLICIES)
-    fl_node = node.child("sinr_floor_db", None)
-    floor = None if fl_node.value is None else fl_node.as_float(ge=-100.0, le=100.0)
-    if policy == "drop_below_sinr_floor":
-        if floor is None:
-            raise node.error("policy drop_below_sinr_floor needs sinr_floor_db", "sinr_floor_db")
-        if mode != "model":
-            raise node.error(f"policy drop_below_sinr_floor needs mode: model (mode {mode} has no SINR)", "policy")
-    elif floor is not None:
-        raise node.error("sinr_floor_db is only used with policy: drop_below_sinr_floor", "sinr_floor_db")
-    preserve = node.get_bool("preserve_order", True)
-    seed_node = node.child("seed", None)
-    seed = None if seed_node.value is None else seed_node.as_int(ge=0)
-    const_node = node.child("constant_delay_s", None)
-    const = None if const_node.value is None else const_node.as_float(ge=0.0, le=60.0)
-    uni_node = node.child("uniform_max_s", None)
-    uni = None if uni_node.value is None else uni_node.as_float(gt=0.0, le=60.0)
-    tr_node = node.child("trace_csv", None)
-    trace_path = None
-    if tr_node.value is not None:
-        base = Path(base_dir) if base_dir is not None else Path(node.source).parent
-        trace_path = base / tr_node.as_str()
-    spacing = scenario.formation.follower_spacing_m()
-    dist = node.get_float("distance_m", spacing if spacing > 0 else 1.0, gt=0.0, le=1e6)
-    node.done()
-
-    if mode == "constant" and const is None:
-        raise node.error("mode constant needs constant_delay_s", "constant_delay_s")
-    if mode == "trace" and trace_path is None:
-        raise node.error("mode trace needs trace_csv", "trace_csv")
-    for key, val, want in (("constant_delay_s", const, "constant"), ("uniform_max_s", uni, "uniform"),
-                           ("trace_csv", trace_path, "trace")):
-        if val is not None and mode != want:
-            raise node.error(f"{key} is only used with mode: {want} (mode is {mode})", key)
-    if mode == "uniform" and uni is None:
-        uni = tau_max
-    link = scenario.wireless.link
-    if mode == "trace":
-        if not trace_path.is_file():
-            raise node.error(f"no such file {trace_path}", "trace_csv")
-        trace = load_delay_trace(trace_path, str(trace_path))
-        model: DelayModel = TraceDelayModel(trace)
-    else:
-        model = make_delay_model(mode, params=link, density_per_m2=dens,
-                                 coherence_time_s=ct if redraw == "coherence_time" else None,
-                                 constant_delay_s=const, uniform_max_s=uni)
-    return ShimConfig(mode, tau_max, dens, redraw, ct, policy, floor, preserve, seed, const, uni,
-                      trace_path, dist, link, model)
+    return shim_config(_parse_shim_section(node, scenario, base_dir))
 
 
-def formation_delay_lines(cfg: ShimConfig, scenario: Scenario, clock: Clock | None = None,
+def formation_delay_lines(cfg: ShimConfig | ShimSection, scenario: Scenario, clock: Clock | None = None,
                           leader_id: int = 1) -> dict[tuple[int, int], DelayLine]:
     """The delay lines the paper's control law needs: ``(1, i)`` and ``(j, i)`` for each follower i.
 
     Keys are ``(src_id, dst_id)``; each line is named ``"src->dst"`` (its random
     stream and its trace rows follow that name).
     """
+    cfg = shim_config(cfg)
     lines: dict[tuple[int, int], DelayLine] = {}
     for f in scenario.formation.followers:
         for src in (leader_id, *f.neighbours):

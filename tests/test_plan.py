@@ -183,11 +183,13 @@ def test_a_run_that_fails_is_reported_not_fatal(monkeypatch):
     import numpy as np
 
     from mavswarm.bridge import Bridge
-    from mavswarm.plan import _Job, _mc_base, _mc_chunk, _random_initial_conditions
+    from mavswarm.dryrun import _Job
+    from mavswarm.montecarlo import fly_jobs, random_initial_conditions
+    from mavswarm.plan import _mc_base
 
     sc = _mc_base(scenario(paper_dict()), dataclasses.replace(QUICK, runup_s=12.0))
     rng = np.random.default_rng(3)
-    jobs = [_Job(_random_initial_conditions(sc, rng, 0.5, 0.5), 70 + k, 0.05) for k in range(3)]
+    jobs = [_Job(random_initial_conditions(sc, rng, 0.5, 0.5), 70 + k, 0.05) for k in range(3)]
     resume, calls = Bridge.resume, []
 
     def flaky(self):  # the second run of the chunk fails
@@ -197,7 +199,7 @@ def test_a_run_that_fails_is_reported_not_fatal(monkeypatch):
         return resume(self)
 
     monkeypatch.setattr(Bridge, "resume", flaky)
-    runs = _mc_chunk((sc, jobs, 8.0, 12.0, "ardupilot", 2, 2.0))
+    runs = fly_jobs(sc, jobs, 8.0, 12.0, "ardupilot", 2, 2.0)
     assert [r.seed for r in runs] == [70, 71, 72]
     assert runs[1].summary["outcome"] == "aborted: injected fault" and not runs[1].summary["converged"]
     assert runs[0].summary["outcome"] == runs[2].summary["outcome"] == "converged"
@@ -210,12 +212,14 @@ def test_a_long_monte_carlo_chunk_does_not_accumulate_memory(monkeypatch):
 
     import numpy as np
 
-    from mavswarm import plan as planmod
-    from mavswarm.plan import _Job, _mc_base, _mc_chunk, _random_initial_conditions
+    from mavswarm import dryrun as planmod
+    from mavswarm.dryrun import _Job
+    from mavswarm.montecarlo import fly_jobs, random_initial_conditions
+    from mavswarm.plan import _mc_base
 
     sc = _mc_base(scenario(paper_dict()), dataclasses.replace(QUICK, runup_s=12.0))
     rng = np.random.default_rng(9)
-    jobs = [_Job(_random_initial_conditions(sc, rng, 0.5, 0.5), 40 + k, 0.05) for k in range(25)]
+    jobs = [_Job(random_initial_conditions(sc, rng, 0.5, 0.5), 40 + k, 0.05) for k in range(25)]
     live: list[int] = []
     copy = planmod._World.copy
 
@@ -224,7 +228,7 @@ def test_a_long_monte_carlo_chunk_does_not_accumulate_memory(monkeypatch):
         return copy(self)
 
     monkeypatch.setattr(planmod._World, "copy", counting_copy)
-    runs = _mc_chunk((sc, jobs, 8.0, 12.0, "ardupilot", 2, 2.0))
+    runs = fly_jobs(sc, jobs, 8.0, 12.0, "ardupilot", 2, 2.0)
     assert len(runs) == 25 and all(r.summary["outcome"] != "" for r in runs)
     per_run = (live[25] - live[5]) / 20  # live[0]: the copy at the branch point
     assert per_run < 50, live
@@ -285,11 +289,12 @@ def test_monte_carlo_sized_initial_conditions_come_in_over_a_shorter_run_up(pers
     and still start the formation where they were drawn."""
     import numpy as np
 
-    from mavswarm.plan import _mc_base, _random_initial_conditions
+    from mavswarm.montecarlo import random_initial_conditions
+    from mavswarm.plan import _mc_base
 
     base = _mc_base(scenario(paper_dict()), PlanSettings())
     assert 4.0 < base.bridge.runup_ic_s < 5.0
-    sc = _random_initial_conditions(base, np.random.default_rng(11), 0.5, 0.5)
+    sc = random_initial_conditions(base, np.random.default_rng(11), 0.5, 0.5)
     r = dry_run(sc, seed=1, duration_s=0.5, runup_s=20.0, personality=personality, record=True)
     err = r.trajectory["err"][0]
     want = np.array([list(c.spacing_error_m) + list(c.velocity_error_m_s) for c in sc.simulation.initial_conditions])
@@ -302,14 +307,16 @@ def test_monte_carlo_runs_from_the_shared_prefix_are_exactly_runs_flown_from_the
     cold run's, whatever ran from the same copy before (each job gets a fresh copy)."""
     import numpy as np
 
-    from mavswarm.plan import _Job, _mc_base, _mc_chunk, _random_initial_conditions
+    from mavswarm.dryrun import _Job
+    from mavswarm.montecarlo import fly_jobs, random_initial_conditions
+    from mavswarm.plan import _mc_base
 
     sc = _mc_base(scenario(paper_dict()), dataclasses.replace(QUICK, runup_s=12.0))
     assert sc.bridge.runup_ic_s < 6.0  # small initial errors come in quicker than the paper's
     rng = np.random.default_rng(5)
-    jobs = [_Job(_random_initial_conditions(sc, rng, 0.5, 0.5), 11 + k, lam)
+    jobs = [_Job(random_initial_conditions(sc, rng, 0.5, 0.5), 11 + k, lam)
             for k, lam in enumerate((0.05, 0.1, 0.01))]
-    runs = _mc_chunk((sc, jobs, 12.0, 12.0, "ardupilot", 2, 3.0))
+    runs = fly_jobs(sc, jobs, 12.0, 12.0, "ardupilot", 2, 3.0)
     assert len(runs) == 3
     for job, got in zip(jobs, runs):
         cold = dry_run(job.scenario, job.seed, job.density_per_m2, 12.0, 12.0, prefix_seed=2, settle_hold_s=3.0,
@@ -326,5 +333,5 @@ def test_monte_carlo_runs_from_the_shared_prefix_are_exactly_runs_flown_from_the
     assert len({r.summary["worst_spacing_error_m"] for r in runs}) == 3
     assert len({json.dumps(r.summary["links"], sort_keys=True) for r in runs}) == 3
     # nothing of one run leaks into the next from the same copy: another order, a repeat, the same results
-    again = _mc_chunk((sc, [jobs[2], jobs[0], jobs[2]], 12.0, 12.0, "ardupilot", 2, 3.0))
+    again = fly_jobs(sc, [jobs[2], jobs[0], jobs[2]], 12.0, 12.0, "ardupilot", 2, 3.0)
     assert [r.summary for r in again] == [runs[2].summary, runs[0].summary, runs[2].summary]
