@@ -274,7 +274,12 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if "sweep" in sc.raw_sections:
         from .sweep import run_sweep_cli
 
-        return run_sweep_cli(args, sc, settings)
+        try:
+            return run_sweep_cli(args, sc, settings)
+        except (PlanError, CheckpointMismatch, ExecutorError, ValueError) as exc:
+            if isinstance(exc, ConfigError):
+                raise
+            raise UsageError(str(exc)) from None
     if args.resume:
         out = Path(args.resume)
         ck = Checkpoint(out)

@@ -709,7 +709,7 @@ def _build(root: Node, allow_unstable: bool = False) -> Scenario:
     vehicles = _vehicles(root.child("vehicles", None), formation)
     bridge = _bridge(root.child("bridge", {}))
     # Sections parsed once the scenario exists (they take defaults from it); plan: is the plan module's.
-    raw = {k: root.child(k).value for k in ("shim", "plan") if root.has(k)}
+    raw = {k: root.child(k).value for k in ("shim", "plan", "sweep") if root.has(k)}
     root.done()
 
     scenario = Scenario(name, description, formation, stability, wireless, rel, simulation,
