@@ -156,6 +156,14 @@ class LocalPool(Executor):
             self._pool = None
 
 
+# Dask worker settings for pure-Python CPU-bound tasks: the statistical profiler samples every thread's
+# stack every 10 ms and the GIL monitor every 1 ms; each needs the GIL the dry runs hold (together
+# ~30 % of a 2-worker LocalCluster's time in bench/plan.py). For a cluster started by hand:
+# DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__GIL__ENABLED=False
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False,
+                 "distributed.admin.system-monitor.gil.enabled": False}
+
+
 class DaskExecutor(Executor):
     """Tasks as Dask futures on a ``distributed`` cluster.
 
@@ -188,10 +196,13 @@ class DaskExecutor(Executor):
         release = hold_signals()  # as for the pool: a signal while the cluster starts waits for it to exist
         try:
             if scheduler in (None, "local"):
+                import dask
+
                 n = workers or os.cpu_count() or 1
-                self._cluster = distributed.LocalCluster(
-                    n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                    dashboard_address=None, worker_dashboard_address=None, silence_logs=40)
+                with dask.config.set(WORKER_CONFIG):  # passed on to the worker processes by their nannies
+                    self._cluster = distributed.LocalCluster(
+                        n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        dashboard_address="127.0.0.1:0", worker_dashboard_address=None, silence_logs=40)
                 self._client = distributed.Client(self._cluster, timeout=connect_timeout_s)
                 self.address = self._cluster.scheduler_address
             else:
