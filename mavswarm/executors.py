@@ -183,7 +183,7 @@ class DaskExecutor(Executor):
     name = "dask"
 
     def __init__(self, scheduler: str | None = None, workers: int | None = None, retries: int = 2,
-                 connect_timeout_s: float = 20.0) -> None:
+                 connect_timeout_s: float = 10.0) -> None:
         try:
             import distributed
         except ImportError as exc:

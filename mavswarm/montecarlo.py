@@ -80,7 +80,8 @@ class MonteCarloSpec:
     def fingerprint(self) -> str:
         """A digest of everything that decides the results (not the run count: a plan resumed with more
         runs is not the same plan; the checkpoint compares the two separately)."""
-        return hashlib.sha256(repr(dataclasses.replace(self, runs=0, chunk_size=1)).encode()).hexdigest()[:16]
+        base = dataclasses.replace(self.base, raw_sections={}, source="")  # the numbers, not where they came from
+        return hashlib.sha256(repr(dataclasses.replace(self, base=base, runs=0, chunk_size=1)).encode()).hexdigest()[:16]
 
 
 def monte_carlo_base(scenario: Scenario, runup_s: float, spacing_error_m: float, velocity_error_m_s: float) -> Scenario:

@@ -18,7 +18,7 @@ the GO / NO-GO checks, the worst follower link's reliability, the stability
 margin and the Monte Carlo's convergence rate (with its 95 % interval) and
 settling quantiles; :func:`write_sweep` writes them as ``sweep.csv``,
 ``sweep.json`` and ``sweep.md`` with the design rule, and ``sweep.png`` (the
-convergence rate over the two main axes). All points share one executor
+reliability margin, the convergence rate and the verdict over the two main axes). All points share one executor
 (:mod:`mavswarm.executors`: a local pool or a Dask cluster); each point's Monte
 Carlo keeps its own checkpoint (``point-NNN.checkpoint``), so an interrupted
 sweep resumes where it stopped.
@@ -291,7 +291,9 @@ def _main_axes(rep: SweepReport) -> list[str]:
 
 
 def sweep_figure(rep: SweepReport, path: Path) -> None:
-    """The convergence rate over the two main axes (the first two that vary), NO-GO points marked."""
+    """Over the two main axes (the first two that vary): the reliability margin (the worst follower link's
+    reliability minus the target) as colour, the Monte Carlo convergence rate and the verdict as text;
+    over one axis: the convergence rate with its 95 % interval and the margin."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -299,44 +301,63 @@ def sweep_figure(rep: SweepReport, path: Path) -> None:
     import numpy as np
 
     axes = _main_axes(rep)
-    fig, ax = plt.subplots(figsize=(7.0, 4.8), constrained_layout=True)
+
+    def fmt(v: Any) -> str:
+        return f"{v:g}" if isinstance(v, float) else str(v)
+
+    def margin(r: dict) -> float:
+        w = r["worst_follower_link_reliability"]
+        return np.nan if w is None else w - r["reliability_target"]
+
+    runs = rep.rows[0]["monte_carlo_runs"] if rep.rows else 0
+    fig, ax = plt.subplots(figsize=(7.5, 5.0), constrained_layout=True)
     if len(axes) == 2:
         xa, ya = axes
         xs = sorted({r[xa] for r in rep.rows})
         ys = sorted({r[ya] for r in rep.rows})
-        grid = np.full((len(ys), len(xs)), np.nan)
-        nogo = np.zeros_like(grid, dtype=bool)
-        for r in rep.rows:  # with other axes too: the worst over them
+        marg = np.full((len(ys), len(xs)), np.nan)
+        conv = np.full_like(marg, np.nan)
+        nogo = np.zeros_like(marg, dtype=bool)
+        for r in rep.rows:  # with more axes: the worst over the others
             i, j = ys.index(r[ya]), xs.index(r[xa])
-            v = r["convergence_rate"] if r["convergence_rate"] is not None else np.nan
-            grid[i, j] = v if np.isnan(grid[i, j]) else min(grid[i, j], v)
+            m = margin(r)
+            c = np.nan if r["convergence_rate"] is None else r["convergence_rate"]
+            marg[i, j] = m if np.isnan(marg[i, j]) else min(marg[i, j], m)
+            conv[i, j] = c if np.isnan(conv[i, j]) else min(conv[i, j], c)
             nogo[i, j] |= r["verdict"] != "GO"
-        im = ax.imshow(grid, origin="lower", cmap="RdYlGn", vmin=max(0.0, np.nanmin(grid) - 0.01) if
-                       np.isfinite(np.nanmin(grid)) else 0.0, vmax=1.0, aspect="auto")
+        lim = float(np.nanmax(np.abs(marg))) if np.isfinite(marg).any() else 1.0
+        im = ax.imshow(marg, origin="lower", cmap="RdYlGn", vmin=-lim, vmax=lim, aspect="auto")
         for i in range(len(ys)):
             for j in range(len(xs)):
-                txt = "n/a" if np.isnan(grid[i, j]) else f"{grid[i, j]:.1%}"
-                ax.text(j, i, txt + ("\nNO-GO" if nogo[i, j] else ""), ha="center", va="center", fontsize=8)
-        ax.set_xticks(range(len(xs)), [f"{x:g}" if isinstance(x, float) else str(x) for x in xs])
-        ax.set_yticks(range(len(ys)), [f"{y:g}" if isinstance(y, float) else str(y) for y in ys])
+                txt = "n/a" if np.isnan(conv[i, j]) else f"conv. {conv[i, j]:.1%}"
+                ax.text(j, i, f"{txt}\n{'NO-GO' if nogo[i, j] else 'GO'}", ha="center", va="center", fontsize=8,
+                        fontweight="bold" if nogo[i, j] else "normal")
+        ax.set_xticks(range(len(xs)), [fmt(x) for x in xs])
+        ax.set_yticks(range(len(ys)), [fmt(y) for y in ys])
         ax.set_xlabel(xa)
         ax.set_ylabel(ya)
-        fig.colorbar(im, ax=ax, label="Monte Carlo convergence rate")
+        fig.colorbar(im, ax=ax, label="worst follower-link reliability − target")
+        ax.set_title(f"{rep.scenario.name}: reliability margin (colour), Monte Carlo convergence "
+                     f"({runs} runs a point)", fontsize=10)
     else:
         xa = axes[0] if axes else "spacing_m"
         rows = sorted(rep.rows, key=lambda r: r[xa])
-        xs = [r[xa] for r in rows]
-        ys = [r["convergence_rate"] for r in rows]
-        lo = [r["convergence_rate_ci_low"] for r in rows]
-        hi = [r["convergence_rate_ci_high"] for r in rows]
-        ax.plot(range(len(xs)), ys, "o-")
-        ax.fill_between(range(len(xs)), lo, hi, alpha=0.25, label="95 % interval")
-        ax.set_xticks(range(len(xs)), [f"{x:g}" if isinstance(x, float) else str(x) for x in xs])
+        x = np.arange(len(rows))
+        ys = [np.nan if r["convergence_rate"] is None else r["convergence_rate"] for r in rows]
+        lo = [np.nan if r["convergence_rate_ci_low"] is None else r["convergence_rate_ci_low"] for r in rows]
+        hi = [np.nan if r["convergence_rate_ci_high"] is None else r["convergence_rate_ci_high"] for r in rows]
+        ax.plot(x, ys, "o-", label="Monte Carlo convergence rate")
+        ax.fill_between(x, lo, hi, alpha=0.25, label="95 % interval")
+        ax2 = ax.twinx()
+        ax2.plot(x, [margin(r) for r in rows], "s--", color="tab:red", label="reliability margin")
+        ax2.axhline(0.0, color="tab:red", lw=0.8)
+        ax2.set_ylabel("worst follower-link reliability − target")
+        ax.set_xticks(x, [fmt(r[xa]) for r in rows])
         ax.set_xlabel(xa)
-        ax.set_ylabel("Monte Carlo convergence rate")
-        ax.legend()
-    ax.set_title(f"{rep.scenario.name}: convergence rate per point "
-                 f"({rep.rows[0]['monte_carlo_runs'] if rep.rows else 0} runs each)")
+        ax.set_ylabel("convergence rate")
+        ax.legend(loc="lower left")
+        ax2.legend(loc="lower right")
+        ax.set_title(f"{rep.scenario.name}: {runs} Monte Carlo runs a point", fontsize=10)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 

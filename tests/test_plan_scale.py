@@ -355,3 +355,23 @@ print(json.dumps({"main": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
         peaks[n] = json.loads(r.stdout.strip().splitlines()[-1])
     for who in ("main", "worker"):
         assert peaks[1500][who] <= 1.2 * peaks[150][who], peaks
+
+
+def test_an_unreachable_scheduler_is_one_line_and_exit_2(tmp_path):
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))  # a port nobody listens on
+    port = s.getsockname()[1]
+    s.close()
+    f = _plan_file(tmp_path, 4)
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "plan", str(f), "--no-figures", "--out",
+                        str(tmp_path / "o"), "--scheduler", f"tcp://127.0.0.1:{port}"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith(f"mavswarm plan: cannot reach the Dask scheduler at "
+                                                        f"tcp://127.0.0.1:{port}")
+    assert "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "plan", str(f), "--scheduler", "127.0.0.1:8786"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--scheduler: expected tcp://HOST:PORT" in r.stderr
