@@ -193,6 +193,9 @@ class DaskExecutor(Executor):
         self._retries = retries
         self._cluster = None
         self._client = None
+        import multiprocessing
+
+        self._children_before = {c.pid for c in multiprocessing.active_children()}
         release = hold_signals()  # as for the pool: a signal while the cluster starts waits for it to exist
         try:
             if scheduler in (None, "local"):
@@ -263,20 +266,34 @@ class DaskExecutor(Executor):
         self._shutdown()
 
     def terminate(self) -> None:
-        self._shutdown()
+        """Stop now. A local cluster's worker processes (children of this one) are killed first: a worker
+        busy in a chunk would not hear its nanny's close request before the chunk ends. On a remote
+        cluster the plan's pending chunks are released (the client closes) and its workers stay up."""
+        if self._cluster is not None:
+            import multiprocessing
 
-    def _shutdown(self) -> None:
+            mine = [c for c in multiprocessing.active_children() if c.pid not in self._children_before]
+            for child in mine:
+                try:
+                    child.kill()
+                except (OSError, ValueError):  # already gone
+                    pass
+            for child in mine:
+                child.join(timeout=1.0)  # reaped: no zombie outlives the plan
+        self._shutdown(timeout_s=1.0)
+
+    def _shutdown(self, timeout_s: float = 5.0) -> None:
         client, cluster = self._client, self._cluster
         self._client = self._cluster = None
+        if cluster is not None:  # first: with its workers gone the client has nothing to wait for
+            try:
+                cluster.close(timeout=timeout_s)
+            except Exception:  # noqa: BLE001 - workers already gone are closed enough
+                pass
         if client is not None:
             try:
-                client.close(timeout=2)
+                client.close(timeout=timeout_s)
             except Exception:  # noqa: BLE001 - a scheduler already gone is closed enough
-                pass
-        if cluster is not None:
-            try:
-                cluster.close(timeout=2)
-            except Exception:  # noqa: BLE001
                 pass
 
 

@@ -375,3 +375,32 @@ def test_an_unreachable_scheduler_is_one_line_and_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "plan", str(f), "--scheduler", "127.0.0.1:8786"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--scheduler: expected tcp://HOST:PORT" in r.stderr
+
+
+def test_sigterm_on_a_local_dask_cluster_stops_every_worker_within_2_s(tmp_path):
+    """The plan's own LocalCluster: its workers are busy in chunks, so they are killed, not asked to close."""
+    from mockutil import wait_for
+
+    f = _plan_file(tmp_path, 400)
+    p = subprocess.Popen([sys.executable, "-m", "mavswarm.cli", "plan", str(f), "--no-figures", "--scheduler", "local",
+                          "--out", str(tmp_path / "o")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    try:
+        for line in p.stderr:  # into the Monte Carlo, with runs done
+            if "/400 runs (" in line:
+                break
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        wait_for(lambda: p.poll() is not None, 30, "the plan to exit on SIGTERM")
+        took = time.monotonic() - t0
+        err = p.stderr.read()
+        assert p.returncode == 143, err
+        assert took < 2.0, f"SIGTERM took {took:.2f} s"
+        assert "Traceback" not in err and err.strip().splitlines()[-1] == "mavswarm: terminated"
+        wait_for(lambda: _session_gone(p.pid), 10, "every process of the plan's session to exit")
+        assert (tmp_path / "o" / "monte-carlo.checkpoint").exists()
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+        p.stdout.close()
+        p.stderr.close()
