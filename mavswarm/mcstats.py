@@ -8,7 +8,7 @@ their order (so the floating-point sums, and with them the report, are the same
 bit for bit whatever order the chunks finished in).
 
 Settling-time quantiles are exact while the values are few (up to
-:data:`EXACT_CAP`, 80 kB of floats) and come from a DDSketch beyond (the
+:data:`EXACT_CAP`, about 300 kB of floats) and come from a DDSketch beyond (the
 ``ddsketch`` package: a mergeable sketch with relative accuracy 0.5 %,
 a few kB whatever the count).
 """
