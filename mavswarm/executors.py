@@ -272,6 +272,10 @@ class DaskExecutor(Executor):
         if self._cluster is not None:
             import multiprocessing
 
+            from distributed.core import Status
+
+            for nanny in list(self._cluster.workers.values()):  # a killed worker is not restarted: its nanny
+                nanny.status = Status.closing_gracefully       # closes instead (Nanny._on_worker_exit)
             mine = [c for c in multiprocessing.active_children() if c.pid not in self._children_before]
             for child in mine:
                 try:
@@ -280,7 +284,7 @@ class DaskExecutor(Executor):
                     pass
             for child in mine:
                 child.join(timeout=1.0)  # reaped: no zombie outlives the plan
-        self._shutdown(timeout_s=1.0)
+        self._shutdown(timeout_s=2.0)
 
     def _shutdown(self, timeout_s: float = 5.0) -> None:
         client, cluster = self._client, self._cluster
