@@ -269,6 +269,11 @@ class DaskExecutor(Executor):
         """Stop now. A local cluster's worker processes (children of this one) are killed first: a worker
         busy in a chunk would not hear its nanny's close request before the chunk ends. On a remote
         cluster the plan's pending chunks are released (the client closes) and its workers stay up."""
+        import logging
+
+        # what distributed says of the comms this closes on purpose (CommClosedError from its batched
+        # sender, with a traceback) is not the user's business: the plan prints its own one line
+        logging.getLogger("distributed").setLevel(logging.CRITICAL + 1)
         if self._cluster is not None:
             import multiprocessing
 
