@@ -324,3 +324,23 @@ def test_a_vehicle_taken_out_of_its_mode_stops_the_run(personality, mode, tmp_pa
     t_left = next(t for t, e in summary.events if e.startswith("hold: follower3 left"))
     assert t_left - bridge.t_engage_s == pytest.approx(3.0, abs=1.5)  # within a heartbeat or so
     assert bridge.vehicles[0].mode == bridge.vehicles[0].hold_mode()
+
+
+def test_a_failsafe_during_the_climb_ends_the_take_off_at_once(tmp_path):
+    """PX4 SITL once lost its simulated baro after arming and its failsafe took it: the bridge waited out
+    the take-off deadline (40 s). The mode guard watches the climb too."""
+    sc = mock_scenario()
+    fleet, clock, bridge, _ = in_memory("px4", sc, tmp_path)
+    gcs = Vehicle("gcs", MemoryTransport(fleet.memory_link(0, "gcs"), "gcs"), clock, 1)
+    sent = []
+
+    def hook(_dt):
+        if not sent and any(e.startswith("armed; climbing") for _, e in bridge.summary.events):
+            sent.append(clock.now())
+            gcs.poll()
+            gcs.request_mode("AUTO.LOITER")
+    clock.on_advance(hook)
+    reason = bridge.try_setup()
+    assert reason is not None and reason.startswith("leader left OFFBOARD (now AUTO.LOITER"), reason
+    assert clock.now() - sent[0] < 5.0  # not the 40 s take-off deadline
+    assert bridge.summary.outcome.startswith("aborted: leader left OFFBOARD")

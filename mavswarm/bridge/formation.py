@@ -206,8 +206,10 @@ class Bridge:
         deadline = self.clock.now() + 20.0 + alt / 0.5
         reached: set[int] = set()
         period = 1.0 / self.cfg.rate_hz
+        self.modes.arm()  # a failsafe during the climb (PX4 SIH: "No valid data from Baro") ends it at once
         while True:
             self._poll_all()
+            self.modes.check(self.clock.now())
             # each vehicle counts once it has been within 0.3 m: noisy altitude estimates (PX4 SIH: 0.4-0.5 m sd)
             # make all three within 0.3 m at the same instant a matter of luck
             reached |= {k for k, v in enumerate(self.vehicles) if abs(v.state.relative_alt_m - alt) < 0.3}
