@@ -228,6 +228,29 @@ def constant_delay_margin(m1: np.ndarray, m2: np.ndarray, n_omega: int = 1500) -
     return DelayMargin(best_tau, best_w, min_mod)
 
 
+def _sigma_peak(sigma: Callable[[np.ndarray], np.ndarray], ws: np.ndarray, iters: int) -> tuple[float, float]:
+    """The largest of ``sigma`` over the grid ``ws``, refined by a golden-section search between the grid
+    points beside its largest value: (peak, frequency of the refined point)."""
+    sv = sigma(ws)
+    i = int(np.argmax(sv))
+    lo = ws[max(i - 1, 0)]
+    hi = ws[min(i + 1, ws.size - 1)]
+    gr = (math.sqrt(5) - 1) / 2
+    c, d = hi - gr * (hi - lo), lo + gr * (hi - lo)
+    fc, fd = sigma(np.array([c]))[0], sigma(np.array([d]))[0]
+    for _ in range(iters):
+        if fc > fd:
+            hi, d, fd = d, c, fc
+            c = hi - gr * (hi - lo)
+            fc = sigma(np.array([c]))[0]
+        else:
+            lo, c, fc = c, d, fd
+            d = lo + gr * (hi - lo)
+            fd = sigma(np.array([d]))[0]
+    peak_w = 0.5 * (lo + hi)
+    return max(float(sv[i]), float(sigma(np.array([peak_w]))[0])), peak_w
+
+
 def hinf_norm_delay_loop(m1: np.ndarray, m2: np.ndarray, n_omega: int = 2000) -> tuple[float, float]:
     """:math:`\\|s(sI - A)^{-1} M_2\\|_\\infty` with :math:`A = M_1 + M_2`, and the peak frequency.
 
@@ -249,25 +272,7 @@ def hinf_norm_delay_loop(m1: np.ndarray, m2: np.ndarray, n_omega: int = 2000) ->
         g = s[:, None, None] * np.linalg.solve(mats, np.broadcast_to(m2, mats.shape).astype(complex))
         return np.linalg.svd(g, compute_uv=False)[:, 0]
 
-    ws = np.concatenate([[0.0], np.logspace(-3, 4, n_omega)])
-    sv = sigma(ws)
-    i = int(np.argmax(sv))
-    lo = ws[max(i - 1, 0)]
-    hi = ws[min(i + 1, ws.size - 1)]
-    gr = (math.sqrt(5) - 1) / 2
-    c, d = hi - gr * (hi - lo), lo + gr * (hi - lo)
-    fc, fd = sigma(np.array([c]))[0], sigma(np.array([d]))[0]
-    for _ in range(80):
-        if fc > fd:
-            hi, d, fd = d, c, fc
-            c = hi - gr * (hi - lo)
-            fc = sigma(np.array([c]))[0]
-        else:
-            lo, c, fc = c, d, fd
-            d = lo + gr * (hi - lo)
-            fd = sigma(np.array([d]))[0]
-    peak_w = 0.5 * (lo + hi)
-    peak = max(float(sv[i]), float(sigma(np.array([peak_w]))[0]))
+    peak, peak_w = _sigma_peak(sigma, np.concatenate([[0.0], np.logspace(-3, 4, n_omega)]), 80)
     inf_val = float(np.linalg.norm(m2, 2))
     if inf_val >= peak:
         return inf_val, float("inf")
@@ -737,24 +742,7 @@ def system_time_varying_bound(sys: DelaySystem, n_omega: int = 1500, root0: comp
         g = s[:, None, None] * np.linalg.solve(mats, m2)
         return np.linalg.svd(g, compute_uv=False)[:, 0]
 
-    ws = np.concatenate([[0.0], np.logspace(-3, 3, n_omega)])
-    sv = sigma(ws)
-    i = int(np.argmax(sv))
-    lo = ws[max(i - 1, 0)]
-    hi = ws[min(i + 1, ws.size - 1)]
-    gr = (math.sqrt(5) - 1) / 2
-    c, d = hi - gr * (hi - lo), lo + gr * (hi - lo)
-    fc, fd = sigma(np.array([c]))[0], sigma(np.array([d]))[0]
-    for _ in range(60):
-        if fc > fd:
-            hi, d, fd = d, c, fc
-            c = hi - gr * (hi - lo)
-            fc = sigma(np.array([c]))[0]
-        else:
-            lo, c, fc = c, d, fd
-            d = lo + gr * (hi - lo)
-            fd = sigma(np.array([d]))[0]
-    peak = max(float(sv.max()), float(sigma(np.array([0.5 * (lo + hi)]))[0]))
+    peak, _ = _sigma_peak(sigma, np.concatenate([[0.0], np.logspace(-3, 3, n_omega)]), 60)
     # as w -> inf the delayed terms oscillate; sigma_max over the tail is covered by the sweep up to 1e3
     return 1.0 / peak if peak > 0 else math.inf
 
