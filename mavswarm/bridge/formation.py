@@ -480,7 +480,8 @@ class Bridge:
         return self.assembly.done
 
     def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None) -> None:
-        if self.jumps.held and self._k(v) in self.jumps.held:
+        k = self._k(v)
+        if self.jumps.held and k in self.jumps.held:
             # acting on a jumped position: keep the velocity (it is not affected), no climb or descent
             vn, ve = v.state.vel_ned_m_s[:2]
             v.send_velocity_ned(float(vn), float(ve), 0.0)
@@ -491,18 +492,19 @@ class Bridge:
         if sp > top:
             vn, ve = vn * (top / sp), ve * (top / sp)
         # the set-point that makes it fly that (setpoint.py): plus the shortfall bias, over the loop's gain
-        comp = self.compensators[self._k(v)]
+        now = self.clock.now()
+        comp = self.compensators[k]
         if comp.gain_1_s > 0.0:
             vel = v.state.vel_ned_m_s
-            vn, ve = comp.command(self.clock.now(), vn, ve, float(vel[0]), float(vel[1]), clamped=sp > top)
+            vn, ve = comp.command(now, vn, ve, float(vel[0]), float(vel[1]), clamped=sp > top)
         if self.cfg.velocity_gain != 1.0:
-            vn, ve = self.gain_filters[self._k(v)].command(self.clock.now(), vn, ve)
+            vn, ve = self.gain_filters[k].command(now, vn, ve)
+        target = self.altitudes_m[k] if altitude_m is None else altitude_m
         if self.cfg.altitude_hold == "autopilot" and v.dialect == "px4":
             # PX4 holds the altitude itself: z in its local frame, whose origin is (about) its home
-            target = self.altitudes_m[self._k(v)] if altitude_m is None else altitude_m
             v.send_velocity_xy_z(vn, ve, -target)
         else:
-            v.send_velocity_ned(vn, ve, self._vd(v, altitude_m))
+            v.send_velocity_ned(vn, ve, self._vd(v, target))
 
     def hold_all(self, reason: str) -> None:
         """Command every reachable vehicle to stop and hold (zero velocity, then BRAKE/LOITER)."""
