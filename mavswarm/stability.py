@@ -198,7 +198,19 @@ def constant_delay_margin(m1: np.ndarray, m2: np.ndarray, n_omega: int = 1500) -
         return DelayMargin(0.0, 0.0, float("nan"))
     wmax = _omega_max(m1, m2)
     omegas = np.linspace(0.0, wmax, n_omega)
-    mods = _z_moduli(m1, m2, omegas)
+    return _margin_from_crossings(omegas, _z_moduli(m1, m2, omegas),
+                                  lambda w, col: _z_moduli(m1, m2, np.array([w]))[0, col],
+                                  lambda w: _mu_eigs(m1, m2, np.array([w]))[0])
+
+
+def _margin_from_crossings(omegas: np.ndarray, mods: np.ndarray, modulus: Callable[[float, int], float],
+                           mu_at: Callable[[float], np.ndarray]) -> DelayMargin:
+    """The smallest delay at which an eigenvalue branch crosses the unit circle.
+
+    ``mods``: the branches' moduli |z| on the grid ``omegas`` (one column per branch); each sign change
+    of |z| - 1 is refined by bisection on ``modulus(w, branch)``, and the crossing's phase, from the
+    eigenvalue ``mu`` of ``mu_at(w)`` nearest the unit circle (z = 1/mu), gives the delay phase / w.
+    """
     finite = mods[np.isfinite(mods)]
     min_mod = float(finite.min()) if finite.size else float("inf")
     g = mods - 1.0
@@ -210,19 +222,17 @@ def constant_delay_margin(m1: np.ndarray, m2: np.ndarray, n_omega: int = 1500) -
             glo = gc[i]
             for _ in range(60):
                 mid = 0.5 * (lo + hi)
-                gm = _z_moduli(m1, m2, np.array([mid]))[0, col] - 1.0
+                gm = modulus(mid, col) - 1.0
                 if np.sign(gm) == np.sign(glo):
                     lo, glo = mid, gm
                 else:
                     hi = mid
             w = 0.5 * (lo + hi)
-            # the eigenvalue z = 1/mu with |z| ~ 1 gives the phase
-            mu = _mu_eigs(m1, m2, np.array([w]))[0]
-            z = 1.0 / mu[np.argmin(np.abs(np.abs(mu) - 1.0))]
             if w < 1e-12:
-                continue  # s = 0 would be a root for every delay; M1+M2 Hurwitz excludes it
-            phase = (-np.angle(z)) % (2 * np.pi)
-            tau = phase / w
+                continue  # s = 0 would be a root for every delay; a stable tau = 0 system excludes it
+            mu = mu_at(w)
+            z = 1.0 / mu[np.argmin(np.abs(np.abs(mu) - 1.0))]
+            tau = ((-np.angle(z)) % (2 * np.pi)) / w
             if tau < best_tau:
                 best_tau, best_w = tau, w
     return DelayMargin(best_tau, best_w, min_mod)
@@ -693,34 +703,13 @@ def system_delay_margin(sys: DelaySystem, n_omega: int = 1500, root0: complex | 
                                                   for _, p, q in sys.terms)
     wmax = norm * 1.01 + 1e-9
     omegas = np.linspace(0.0, wmax, n_omega)
-    mods, _ = _system_z_moduli(sys, omegas)
-    finite = mods[np.isfinite(mods)]
-    min_mod = float(finite.min()) if finite.size else float("inf")
-    g = mods - 1.0
-    best_tau, best_w = math.inf, math.nan
-    for col in range(mods.shape[1]):
-        gc = g[:, col]
-        for i in np.nonzero(np.isfinite(gc[:-1]) & np.isfinite(gc[1:]) & (np.sign(gc[:-1]) != np.sign(gc[1:])))[0]:
-            lo, hi = omegas[i], omegas[i + 1]
-            glo = gc[i]
-            for _ in range(60):
-                mid = 0.5 * (lo + hi)
-                gm = _system_z_moduli(sys, np.array([mid]))[0][0, col] - 1.0
-                if np.sign(gm) == np.sign(glo):
-                    lo, glo = mid, gm
-                else:
-                    hi = mid
-            w = 0.5 * (lo + hi)
-            if w < 1e-12:
-                continue
-            _, mu = _system_z_moduli(sys, np.array([w]))
-            mu = mu[0]
-            mu = mu[np.abs(mu) > 1e-12]
-            z = 1.0 / mu[np.argmin(np.abs(np.abs(mu) - 1.0))]
-            tau = ((-np.angle(z)) % (2 * np.pi)) / w
-            if tau < best_tau:
-                best_tau, best_w = tau, w
-    return DelayMargin(best_tau, best_w, min_mod)
+
+    def mu_at(w: float) -> np.ndarray:
+        mu = _system_z_moduli(sys, np.array([w]))[1][0]
+        return mu[np.abs(mu) > 1e-12]
+
+    return _margin_from_crossings(omegas, _system_z_moduli(sys, omegas)[0],
+                                  lambda w, col: _system_z_moduli(sys, np.array([w]))[0][0, col], mu_at)
 
 
 def system_time_varying_bound(sys: DelaySystem, n_omega: int = 1500, root0: complex | None = None) -> float:
