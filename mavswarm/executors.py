@@ -19,11 +19,12 @@ worker outlives the plan.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 from typing import Any, Callable, Iterable, Iterator
 
-__all__ = ["Executor", "InProcess", "LocalPool", "DaskExecutor", "make_executor", "ExecutorError"]
+__all__ = ["Executor", "InProcess", "LocalPool", "DaskExecutor", "make_executor", "executor_for", "ExecutorError"]
 
 Task = tuple[Any, Callable[..., Any], tuple]
 
@@ -314,3 +315,20 @@ def make_executor(workers: int | None = None, scheduler: str | None = None, task
         return DaskExecutor(scheduler, workers)
     n = max(1, min(workers or os.cpu_count() or 1, tasks if tasks else 1 << 30))
     return InProcess() if n == 1 else LocalPool(n)
+
+
+@contextlib.contextmanager
+def executor_for(executor: Executor | None, make: Callable[[], Executor]) -> Iterator[Executor]:
+    """The caller's ``executor`` as it is, or one made by ``make()`` for this work alone: closed when the
+    work ends, terminated at once when it raises (a signal included)."""
+    if executor is not None:
+        yield executor
+        return
+    ex = make()
+    try:
+        yield ex
+    except BaseException:
+        ex.terminate()
+        raise
+    else:
+        ex.close()

@@ -384,15 +384,13 @@ def check_run_count(rep: PlanReport, spec: MonteCarloSpec, executor: Any, say: C
 def run_monte_carlo_of(rep: PlanReport, say: Callable[[str], None], executor: Any = None,
                        checkpoint: Any = None) -> None:
     """The plan's Monte Carlo, on ``executor`` (default: the plan's: a local pool, or Dask with ``scheduler``)."""
-    from .executors import make_executor
+    from .executors import executor_for, make_executor
     from .montecarlo import run_monte_carlo
 
     settings = rep.settings
     spec = monte_carlo_spec(rep.scenario, settings)
     t0 = time.perf_counter()
-    own = executor is None
-    ex = make_executor(settings.workers, settings.scheduler, spec.chunks) if own else executor
-    try:
+    with executor_for(executor, lambda: make_executor(settings.workers, settings.scheduler, spec.chunks)) as ex:
         state_runs = 0
         if checkpoint is not None:
             st = checkpoint.load(spec)
@@ -404,12 +402,6 @@ def run_monte_carlo_of(rep: PlanReport, say: Callable[[str], None], executor: An
             f"{f', ending {spec.hold_s:g} s after settling' if spec.hold_s else ''}) on {ex.describe()}"
             + (f"; resuming after {state_runs} done" if state_runs else ""))
         rep.monte_carlo = run_monte_carlo(spec, ex, say, checkpoint)
-    except BaseException:
-        if own:
-            ex.terminate()
-        raise
-    if own:
-        ex.close()
     rep.monte_carlo_wall_s = time.perf_counter() - t0
 
 

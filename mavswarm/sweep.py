@@ -209,7 +209,7 @@ def run_sweep(scenario: Scenario, settings: Any, sweep: SweepSettings, executor:
               progress: Callable[[str], None] | None = None, checkpoint_dir: str | Path | None = None) -> SweepReport:
     """The plan at every point of the sweep (checks, reliability, Monte Carlo) on one executor."""
     from .checkpoint import Checkpoint
-    from .executors import make_executor
+    from .executors import executor_for, make_executor
     from .plan import run_plan
 
     say = progress or (lambda _m: None)
@@ -218,9 +218,7 @@ def run_sweep(scenario: Scenario, settings: Any, sweep: SweepSettings, executor:
         settings = dataclasses.replace(settings, monte_carlo_runs=sweep.monte_carlo_runs)
     rep = SweepReport(scenario, settings, sweep)
     t0 = time.perf_counter()
-    own = executor is None
-    ex = make_executor(settings.workers, settings.scheduler) if own else executor
-    try:
+    with executor_for(executor, lambda: make_executor(settings.workers, settings.scheduler)) as ex:
         rep.executor = ex.describe()
         for i, point in enumerate(pts):
             label = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in point.items())
@@ -232,12 +230,6 @@ def run_sweep(scenario: Scenario, settings: Any, sweep: SweepSettings, executor:
             rate = rep.rows[-1]["convergence_rate"]
             say(f"point {i + 1}/{len(pts)} ({label}): {rep.rows[-1]['verdict']}, convergence "
                 + ("n/a" if rate is None else f"{rate:.1%}"))
-    except BaseException:
-        if own:
-            ex.terminate()
-        raise
-    if own:
-        ex.close()
     rep.wall_s = time.perf_counter() - t0
     return rep
 
