@@ -95,6 +95,35 @@ def hold_signals() -> Callable[[], None]:
     return lambda: signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
+@contextlib.contextmanager
+def deferred_signals() -> Iterator[None]:
+    """Ctrl-C and SIGTERM wait until the block is done, then are handled as they would have been.
+
+    For a few calls that must not be cut in half by the exception a handler raises: ``Client.submit``
+    interrupted inside ``Future.__init__`` leaves a half-made Future whose ``__del__`` prints a traceback.
+    (Unlike :func:`hold_signals`, this works with other threads about: their mask does not matter.)"""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    old = {sig: signal.signal(sig, lambda signum, _frame: caught.append(signum)) for sig in sigs}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        for signum in caught[:1]:  # the first is enough: it ends the work
+            handler = old[signum]
+            if callable(handler):
+                handler(signum, None)
+            elif handler == signal.SIG_DFL:
+                os.kill(os.getpid(), signum)
+
+
 class LocalPool(Executor):
     """A pool of ``workers`` forked processes (spawned where fork is not available)."""
 
@@ -251,9 +280,10 @@ class DaskExecutor(Executor):
                 except StopIteration:
                     exhausted = True
                     return
-                fut = self._client.submit(fn, *args, pure=False, retries=self._retries)
-                keys[fut.key] = key
-                ac.add(fut)
+                with deferred_signals():  # a Future is made whole, and tracked, or not at all
+                    fut = self._client.submit(fn, *args, pure=False, retries=self._retries)
+                    keys[fut.key] = key
+                    ac.add(fut)
 
         fill()
         for fut in ac:  # waits in short steps (signals are handled between them)

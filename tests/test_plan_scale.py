@@ -404,3 +404,32 @@ def test_sigterm_on_a_local_dask_cluster_stops_every_worker_within_2_s(tmp_path)
             os.killpg(p.pid, signal.SIGKILL)
         p.stdout.close()
         p.stderr.close()
+
+
+def test_a_signal_inside_a_deferred_block_is_handled_once_the_block_is_done():
+    """Client.submit cut in half by SIGTERM left a half-made Future that printed a traceback (seen in CI):
+    the submit runs with signals deferred; the signal is then handled by the handler it would have met."""
+    from mavswarm.executors import deferred_signals
+
+    class Stop(BaseException):
+        pass
+
+    seen: list[str] = []
+
+    def handler(signum, _frame):
+        raise Stop(signum)
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        with pytest.raises(Stop):
+            with deferred_signals():
+                os.kill(os.getpid(), signal.SIGTERM)
+                for _ in range(1000):  # the Python-level handler would have run by now
+                    seen.append("x")
+                seen.append("block done")
+        assert seen[-1] == "block done" and len(seen) == 1001
+        assert signal.getsignal(signal.SIGTERM) is handler  # restored
+        with deferred_signals():  # nothing pending: nothing raised
+            pass
+    finally:
+        signal.signal(signal.SIGTERM, old)
