@@ -15,7 +15,8 @@ __all__ = ["MockConfig", "ConfigError", "load_config"]
 #: fields whose default (None) is the personality's calibrated value (or, with ``ideal``, the ideal one)
 RESPONSE_FIELDS = ("velocity_tau_s", "velocity_tau_z_s", "accel_max_m_s2", "accel_max_z_m_s2", "climb_speed_m_s",
                    "xy_fast_gain", "xy_creep_tau_s", "gps_noise_m", "gps_noise_tau_s", "velocity_noise_m_s",
-                   "velocity_noise_tau_s")
+                   "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s", "velocity_delay_s",
+                   "velocity_delay_s")
 
 
 class ConfigError(ValueError):
@@ -64,6 +65,16 @@ class MockConfig:
         horizontal; tau 0: white).
     velocity_noise_m_s, velocity_noise_tau_s : float or None
         The same for the reported velocity.
+    velocity_wobble, velocity_wobble_tau_s : float or None
+        True motion, not telemetry: a Gauss-Markov disturbance on the velocity the
+        vehicle's loop tracks, per horizontal axis, with a standard deviation of
+        this fraction of the horizontal speed.  PX4 SIH wobbles like this in
+        cruise (±0.12 m/s at 5 m/s, ±0.16 m/s at (5, 5) m/s; position-derived,
+        not an estimate); ArduCopter SITL does not.
+    velocity_delay_s : float or None
+        Dead time between a horizontal set-point and the velocity loop's first
+        response (PX4 SIH: 0.22 s identified, its attitude loop; ArduCopter's
+        ramp is calibrated without one).
     ideal : bool
         The ideal vehicle: every response and noise field left at ``None``
         takes the ideal value (a first-order lag of 0.6 s with a 1.6 m/s²
@@ -147,6 +158,9 @@ class MockConfig:
     gps_noise_tau_s: float | None = None
     velocity_noise_m_s: float | None = None
     velocity_noise_tau_s: float | None = None
+    velocity_wobble: float | None = None
+    velocity_wobble_tau_s: float | None = None
+    velocity_delay_s: float | None = None
     ideal: bool = False
     speed_max_m_s: float = 10.0
     descent_speed_m_s: float = 1.5
@@ -186,7 +200,7 @@ class MockConfig:
                     "offboard_min_rate_hz", "battery_capacity_mah", "physics_dt_s", "peer_timeout_s")
         non_negative = ("land_slow_alt_m", "rtl_alt_m", "boot_delay_s", "ekf_ready_delay_s", "disarm_delay_s",
                         "land_disarm_delay_s", "gps_noise_m", "gps_noise_tau_s", "gps_glitch_reset_s",
-                        "velocity_noise_m_s", "velocity_noise_tau_s",
+                        "velocity_noise_m_s", "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s",
                         "wind_tracking_error", "hover_current_a")
         if not isinstance(self.ideal, bool):
             raise ConfigError(f"ideal: expected true or false, got {self.ideal!r}")

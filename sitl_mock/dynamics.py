@@ -30,6 +30,7 @@ IDEAL = {
     "velocity_tau_s": 0.6, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 1.6, "accel_max_z_m_s2": 2.5,
     "climb_speed_m_s": 2.5, "xy_fast_gain": 1.0, "xy_creep_tau_s": 5.0,
     "gps_noise_m": 0.0, "gps_noise_tau_s": 0.0, "velocity_noise_m_s": 0.0, "velocity_noise_tau_s": 0.0,
+    "velocity_wobble": 0.0, "velocity_wobble_tau_s": 0.0, "velocity_delay_s": 0.0,
 }
 
 

@@ -40,9 +40,11 @@ def px4_mode_name(main: int, sub: int) -> str | None:
 #: The response and noise this personality reproduces (PX4 SITL (SIH), fitted with bench/probe.py to the
 #: step response in tests/data; see tests/data/README.md).  MockConfig fields left at None take these.
 CALIBRATED = {
-    "velocity_tau_s": 0.15, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 4.0, "accel_max_z_m_s2": 2.5,
+    "velocity_tau_s": 0.3, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 5.0, "accel_max_z_m_s2": 2.5,
     "climb_speed_m_s": 1.5, "xy_fast_gain": 0.68, "xy_creep_tau_s": 7.0,
     "gps_noise_m": 0.035, "gps_noise_tau_s": 0.7, "velocity_noise_m_s": 0.055, "velocity_noise_tau_s": 0.4,
+    "velocity_wobble": 0.042, "velocity_wobble_tau_s": 0.45,
+    "velocity_delay_s": 0.22,
 }
 
 

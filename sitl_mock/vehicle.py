@@ -215,6 +215,7 @@ class MockVehicle:
         self.has_flown = False
         self._landed_since_s = self.t_s
         self._armed_at_s = self.t_s
+        self._cmd_line: collections.deque = collections.deque()  # horizontal set-points (velocity_delay_s)
         self._climb_commanded = False
         self.consumed_mah = 0.0
         self.mode = self.initial_mode()
@@ -522,6 +523,20 @@ class MockVehicle:
                 cn += w[0] * k
                 ce += w[1] * k
                 cd += w[2] * k
+            if not self.landed and cfg.velocity_wobble > 0.0:
+                # the airframe's own wobble in cruise, in proportion to the speed (true motion)
+                s = math.hypot(self.vn, self.ve)
+                wn, we, _ = self.wobble.sample(self.t_s)
+                cn += wn * s
+                ce += we * s
+            if cfg.velocity_delay_s > 0.0:
+                # the dead time of the inner loops: the velocity loop acts on the set-point of delay ago
+                line = self._cmd_line
+                line.append((self.t_s, cn, ce))
+                cut = self.t_s - cfg.velocity_delay_s + 1e-9
+                while len(line) > 1 and line[1][0] <= cut:
+                    line.popleft()
+                _, cn, ce = line[0]
             dvn, dve, dvd = self.response.step(cn, ce, cd, self.vn, self.ve, self.vd, dt)
             self.an, self.ae, self.ad = dvn / dt, dve / dt, dvd / dt
             self.vn += dvn
@@ -531,6 +546,7 @@ class MockVehicle:
                 self.vn = self.ve = self.vd = 0.0
                 self.an = self.ae = self.ad = 0.0
                 self.response.reset()
+                self._cmd_line.clear()
         self.pn += self.vn * dt
         self.pe += self.ve * dt
         self.pd += self.vd * dt
@@ -663,6 +679,9 @@ class MockVehicle:
         cfg = self.cfg
         self.position_noise = GaussMarkov3(self.rng, cfg.gps_noise_m, cfg.gps_noise_tau_s, sd_d_factor=1.5)
         self.velocity_noise = GaussMarkov3(self.rng, cfg.velocity_noise_m_s, cfg.velocity_noise_tau_s)
+        # its own generator: the telemetry noise draws the same numbers with or without it
+        self.wobble = GaussMarkov3(random.Random(self.seed * 1000003 + self.index + 0x5EED5), cfg.velocity_wobble,
+                                   cfg.velocity_wobble_tau_s)
 
     # ------------------------------------------------------------ messages
     def _noisy_position(self, offset: tuple[float, float, float] | None = None) -> tuple[float, float, float]:

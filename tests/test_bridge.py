@@ -291,7 +291,9 @@ def test_a_follower_that_reboots_mid_flight_aborts_the_run(tmp_path, personality
 
     PX4 streams after boot without being asked; ArduPilot streams nothing until the bridge, seeing
     heartbeats but no position, asks for GLOBAL_POSITION_INT again."""
-    sc = mock_scenario(lost_link_timeout_s=1.0, lost_link_abort_s=10.0)
+    # PX4 SIH wobbles ±0.18 m/s in cruise: the 1.41 m slots need the layers its profile flies (px4-sitl.yaml)
+    sc = mock_scenario(lost_link_timeout_s=1.0, lost_link_abort_s=10.0,
+                       formation_layer_m=2.5 if personality == "px4" else 0.0)
     fleet, clock, bridge, _ = in_memory(personality, sc, tmp_path)
     bridge.setup()
     at_formation_time(clock, bridge, 5.0, lambda: fleet.restart(1))

@@ -100,8 +100,8 @@ def test_offboard_requires_setpoint_stream():
     for _ in range(80):
         c.velocity(1.0, 0.0, 0.0)
         c.step(0.05)
-    # flown, with PX4's calibrated shortfall: ~0.4 at once, then a slow creep (74 % after 4 s)
-    assert 0.65 <= v.vn <= 0.85, v.vn
+    # flown, with PX4's calibrated shortfall: ~0.7 after its 0.22 s dead time and lag, then a slow creep
+    assert 0.65 <= v.vn <= 0.9, v.vn
     # a stale stream (last set-point older than 0.5 s = 2 Hz) no longer allows entering OFFBOARD
     assert px4_set_mode(c, "AUTO.LOITER") == M.MAV_RESULT_ACCEPTED
     c.step(0.05, 12)

@@ -151,3 +151,91 @@ def test_probe_reads_back_what_it_writes(tmp_path):
     for k in ("t50_s", "t90_s", "held_mean_m_s"):
         assert m1[k] == pytest.approx(m2[k], abs=0.01)  # t is rounded to 1 ms in the file
     assert p.read_text().startswith("# recorded by a test\n# second line\nt_s,")
+
+
+# ---------------------------------------------------------------------------- cruise wobble (true motion)
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cruise_wobble(vel):
+    """(sd, sd of 1-s means) of a velocity trace (rows of vn, ve at 20 Hz) about its mean: the median axis."""
+    import numpy as np
+
+    d = np.asarray(vel, float) - np.mean(vel, axis=0)
+    c = np.cumsum(np.vstack([np.zeros((1, 2)), d]), axis=0)
+    means = (c[20:] - c[:-20]) / 20.0
+    return float(np.median(d.std(axis=0))), float(np.median(means.std(axis=0)))
+
+
+def _recorded_cruise():
+    import csv
+
+    with open(REPO / "tests" / "data" / "px4-cruise-leader.csv") as fh:
+        rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
+    draws = sorted({r["draw"] for r in rows})
+    return [_cruise_wobble([(float(r["vn_m_s"]), float(r["ve_m_s"])) for r in rows if r["draw"] == d]) for d in draws]
+
+
+def _mock_cruise(personality, config, seed, mock_config=None):
+    """The leader's velocity over the last 10 s of the run-up of `mavswarm fly config` on the mock (in memory),
+    as the recorded one was logged on PX4 SITL; and its true positions."""
+    import csv
+    import tempfile
+
+    from mavswarm.bridge import Bridge
+    from mavswarm.clock import VirtualClock as BridgeClock
+    from mavswarm.config import load_scenario
+    from mavswarm.vehicle import MemoryTransport, Vehicle
+
+    fleet = Fleet(count=3, personality=personality, clock=VirtualClock(), config=mock_config, seed=seed)
+    clock = BridgeClock()
+    truth = []
+
+    def step(dt_s):
+        fleet.step(dt_s)
+        truth.append((clock.now(), *fleet.vehicles[0].position_ned_m[:2]))
+
+    clock.on_advance(step)
+    vs = [Vehicle(n, MemoryTransport(fleet.memory_link(i), f"mem{i}"), clock, i + 1)
+          for i, n in enumerate(("leader", "follower2", "follower3"))]
+    with tempfile.TemporaryDirectory() as d:
+        bridge = Bridge(load_scenario(REPO / "configs" / config), vs, clock, log_dir=Path(d))
+        bridge.setup()
+        bridge.run(0.5)
+        rows = [r for r in csv.DictReader(open(Path(d) / "ticks.csv")) if r["phase"] == "runup"][-200:]
+    t0, t1 = float(rows[0]["t_s"]), float(rows[-1]["t_s"])
+    vel = [(float(r["leader_vn_m_s"]), float(r["leader_ve_m_s"])) for r in rows]
+    return vel, [p for p in truth if p[0] >= t0 - 1e-9 and p[0] <= t1 + 1e-9]
+
+
+def test_px4_wobbles_in_cruise_like_the_recorded_leader():
+    """PX4 SIH at the paper's (5, 5) m/s wobbles ±0.18 m/s (tilt 35 ± 4°) with a constant set-point: the
+    recorded leader of four real draws, against the mock's leader flown by the same bridge and config."""
+    rec = _recorded_cruise()
+    rec_sd, rec_mean_sd = statistics.median(r[0] for r in rec), statistics.median(r[1] for r in rec)
+    assert 0.12 < rec_sd < 0.25  # the recording is what this test says it is
+    got = [_cruise_wobble(_mock_cruise("px4", "px4-sitl.yaml", seed)[0]) for seed in range(4)]
+    sd, mean_sd = statistics.median(g[0] for g in got), statistics.median(g[1] for g in got)
+    assert sd == pytest.approx(rec_sd, rel=0.25), (got, rec)
+    assert mean_sd == pytest.approx(rec_mean_sd, rel=0.25), (got, rec)
+
+
+def test_the_wobble_is_true_motion_and_absent_on_ardupilot():
+    import numpy as np
+
+    # telemetry noise off: the truth itself wobbles (0.5-s differences of the true position)
+    _, truth = _mock_cruise("px4", "px4-sitl.yaml", 1, MockConfig(velocity_noise_m_s=0.0, gps_noise_m=0.0))
+    p = np.array(truth)
+    k = np.searchsorted(p[:, 0], p[:, 0] + 0.5)
+    ok = k < len(p)
+    v = (p[k[ok], 1:] - p[ok, 1:]) / (p[k[ok], 0] - p[ok, 0])[:, None]
+    assert v.std(axis=0).min() > 0.08
+    # ... and without the wobble it does not
+    _, truth = _mock_cruise("px4", "px4-sitl.yaml", 1, MockConfig(velocity_noise_m_s=0.0, gps_noise_m=0.0,
+                                                                   velocity_wobble=0.0))
+    p = np.array(truth)
+    v = (p[k[ok], 1:] - p[ok, 1:]) / (p[k[ok], 0] - p[ok, 0])[:, None]
+    assert v.std(axis=0).max() < 0.03
+    # ArduCopter SITL holds 5.02 ± 0.016 m/s: its personality does not wobble
+    vel, _ = _mock_cruise("ardupilot", "ardupilot-sitl.yaml", 1)
+    assert _cruise_wobble(vel)[0] < 0.03
