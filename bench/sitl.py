@@ -215,8 +215,9 @@ def reference_rms(sc, rows, response: dict | None = None) -> float:
     return float(np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / max(np.linalg.norm(E[0]), 1e-9))
 
 
-def reference_settling_s(sc, rows, response: dict | None = None) -> float:
-    """Settling time (0.2 m / 0.1 m/s) of the reference simulator from the logged engagement state."""
+def reference_settling_s(sc, rows, response: dict | None = None, tol_m: float = 0.2, tol_m_s: float = 0.1) -> float:
+    """Settling time of the reference simulator from the logged engagement state, by the flight's own
+    tolerances (0.2 m / 0.1 m/s, or the ones the flight raised to its noise floor: settle_floor_k)."""
     names = [f"follower{f.id}" for f in sc.formation.followers]
     r0 = next((r for r in rows if r["phase"] == "formation"), None)
     if r0 is None:
@@ -224,7 +225,8 @@ def reference_settling_s(sc, rows, response: dict | None = None) -> float:
     P = np.array([[float(r0[f"{nm}_n_m"]), float(r0[f"{nm}_e_m"])] for nm in ["leader", *names]])
     V = np.array([[float(r0[f"{nm}_vn_m_s"]), float(r0[f"{nm}_ve_m_s"])] for nm in ["leader", *names]])
     ft = _reference(sc, P, V, 60.0, response)
-    bad = (np.abs(ft.spacing_error_m).max(axis=(1, 2)) >= 0.2) | (np.abs(ft.velocity_error_m_s).max(axis=(1, 2)) >= 0.1)
+    bad = ((np.abs(ft.spacing_error_m).max(axis=(1, 2)) >= tol_m)
+           | (np.abs(ft.velocity_error_m_s).max(axis=(1, 2)) >= tol_m_s))
     return float(ft.t_s[np.flatnonzero(bad)[-1]]) if bad.any() else 0.0
 
 
@@ -286,12 +288,15 @@ def fly_draw(autopilot: str, binary: Path, spots, run_dir: Path, args) -> dict:
         row.update(outcome=s["outcome"], min_separation_m=s["min_separation_m"], run_dir=str(runs[-1].parent))
         return row
     ticks = read_ticks(runs[-1].parent / "ticks.csv")
+    tol = dict(tol_m=s.get("settle_tolerance_m") or 0.2, tol_m_s=s.get("settle_tolerance_m_s") or 0.1)
     row.update(outcome=s["outcome"], settling_time_s=s["settling_time_s"],
+               settle_tolerance_m=tol["tol_m"], settle_tolerance_m_s=tol["tol_m_s"],
+               noise_floor_m_s=s.get("noise_floor_m_s"),
                worst_spacing_error_m=s["worst_spacing_error_m"], min_separation_m=s["min_separation_m"],
                assembly_min_separation_m=assembly_min_separation(ticks),
                reference_rms=reference_rms(sc, ticks, RESPONSE[autopilot]),
-               reference_settling_s=reference_settling_s(sc, ticks, RESPONSE[autopilot]),
-               ideal_settling_s=reference_settling_s(sc, ticks),
+               reference_settling_s=reference_settling_s(sc, ticks, RESPONSE[autopilot], **tol),
+               ideal_settling_s=reference_settling_s(sc, ticks, **tol),
                run_dir=str(runs[-1].parent))
     return row
 
@@ -356,6 +361,14 @@ def campaign(autopilot: str, binary: Path, args) -> dict:
         "converged": sum(r.get("outcome") == "converged" for r in rows),
         "aborted": sum(str(r.get("outcome", "")).startswith("aborted") for r in rows),
         "aborted_by_separation_guard": sum("minimum separation" in str(r.get("outcome", "")) for r in rows),
+        # issue 12's bar per draw: settled within 1.5x the reference simulator's time (same tolerances), and
+        # the logged errors within 25 % RMS of its trajectory
+        "settled_within_1_5x_reference": sum(
+            r.get("outcome") == "converged" and r.get("settling_time_s") is not None
+            and r.get("reference_settling_s") is not None
+            and r["settling_time_s"] <= 1.5 * max(r["reference_settling_s"], 1.0 / 20) for r in rows),
+        "rms_within_25_percent": sum(isinstance(r.get("reference_rms"), float) and r["reference_rms"] <= 0.25
+                                     for r in rows),
         "min_separation_m": min(seps) if seps else None,
         "guard_m": guard,
         "rows": rows,

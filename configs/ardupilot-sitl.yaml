@@ -25,6 +25,9 @@ bridge:
   # both autopilots). Follower 3 flies 1.5 m above follower 2 (the law is planar; the height is real
   # separation)
   formation_layer_m: 1.5
+  # the settle rule for real telemetry (docs/bridge.md): the band is at least 3 x the noise floor measured
+  # on the flight; ArduCopter's wobble (< 0.01 m/s) leaves the nominal 0.2 m / 0.1 m/s
+  settle_floor_k: 3.0
   lost_link_timeout_s: 1.0
   lost_link_abort_s: 5.0
   geofence_radius_m: 1000

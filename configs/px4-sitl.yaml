@@ -30,4 +30,10 @@ bridge:
   velocity_gain: 0.70
   velocity_gain_tau_s: 5.9
   shortfall_gain_1_s: 0.3
+  # PX4 SIH wobbles in cruise (±0.18 m/s at (5, 5) m/s, tilt 35 ± 4°: true motion) and its inner loops
+  # answer 0.22 s late: the set-point's base velocity follows the measured one over 2 s only, so PX4's own
+  # loop rejects the wobble instead of being handed it back (docs/bridge.md)
+  velocity_base_s: 2.0
+  # the settle rule's band is at least 3 x the floor that wobble sets, measured on the flight (docs/bridge.md)
+  settle_floor_k: 3.0
   on_exit: hold                     # AUTO.LOITER

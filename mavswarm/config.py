@@ -416,6 +416,8 @@ class BridgeConfig:
     shortfall_max_m_s: float = 2.0  # ... and its largest bias
     altitude_hold: str = "bridge"  # bridge (climb-rate set-points) | autopilot (PX4: a z position set-point)
     formation_layer_m: float = 0.0  # follower i (0-based) flies the formation this much higher per index
+    velocity_base_s: float = 0.0  # the set-point's base velocity follows the measured one over ... s (0: is it)
+    settle_floor_k: float = 0.0  # each settle tolerance >= k x the noise floor of the leader's wobble (0: nominal)
     settle_window_s: float = 1.0  # the settle rule judges each error's mean over this window (0: the raw errors)
     origin: tuple[float, float, float] | None = None  # None: the leader's first fix
     gcs: str | None = None  # ground-station connection string the swarm's traffic is forwarded to (mavswarm.gcs)
@@ -909,6 +911,8 @@ def _bridge(node: Node) -> BridgeConfig:
         shortfall_max_m_s=node.get_float("shortfall_max_m_s", d.shortfall_max_m_s, ge=0.0, le=20.0),
         altitude_hold=node.get_str("altitude_hold", d.altitude_hold, choices=("bridge", "autopilot")),
         formation_layer_m=node.get_float("formation_layer_m", d.formation_layer_m, ge=0.0, le=50.0),
+        velocity_base_s=node.get_float("velocity_base_s", d.velocity_base_s, ge=0.0, le=60.0),
+        settle_floor_k=node.get_float("settle_floor_k", d.settle_floor_k, ge=0.0, le=10.0),
         settle_window_s=node.get_float("settle_window_s", d.settle_window_s, ge=0.0, le=30.0),
         origin=origin,
         gcs=None if node.child("gcs", None).value is None else node.get_str("gcs"),

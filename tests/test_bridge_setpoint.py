@@ -95,3 +95,62 @@ def test_a_gap_in_the_set_points_restarts_the_nominal_response():
 def test_gain_zero_is_the_plain_rule():
     comp = ShortfallCompensator(0.6, 1.6, gain_1_s=0.0, bias_max_m_s=2.0)
     assert comp.command(0.0, 3.0, -1.0, 0.0, 0.0) == (3.0, -1.0)
+
+
+# ---------------------------------------------------------------------------- the set-point's base velocity
+def _fly_px4_mock(seed, ideal=False, **bridge):
+    """configs/px4-sitl.yaml's bridge on three mock PX4 vehicles in memory (calibrated: with PX4 SIH's cruise
+    wobble; or ideal), from crossing take-off spots; the formation's logged errors after its first 20 s."""
+    import csv
+    import dataclasses
+    import tempfile
+    from pathlib import Path
+
+    from mavswarm.bridge import Bridge
+    from mavswarm.clock import VirtualClock
+    from mavswarm.config import load_scenario
+    from mavswarm.vehicle import MemoryTransport, Vehicle
+    from sitl_mock import Fleet, MockConfig
+    from sitl_mock import VirtualClock as MockClock
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "configs" / "px4-sitl.yaml")
+    sc = dataclasses.replace(sc, bridge=dataclasses.replace(sc.bridge, **bridge))
+    fleet = Fleet(count=3, personality="px4", clock=MockClock(), config=MockConfig(ideal=ideal), seed=seed,
+                  homes_ned_m=[(0, 0, 0), (-6, -2, 0), (-2, -7, 0)])
+    clock = VirtualClock()
+    clock.on_advance(fleet.step)
+    names = ("leader", "follower2", "follower3")
+    vs = [Vehicle(n, MemoryTransport(fleet.memory_link(i), f"mem{i}"), clock, i + 1) for i, n in enumerate(names)]
+    with tempfile.TemporaryDirectory() as d:
+        bridge = Bridge(sc, vs, clock, log_dir=Path(d))
+        bridge.setup()
+        summary = bridge.run(40.0)
+        rows = [r for r in csv.DictReader(open(Path(d) / "ticks.csv")) if r["phase"] == "formation"]
+    t = np.array([float(r["t_s"]) for r in rows])
+    cols = [f"follower{i}_{k}" for i in (2, 3) for k in ("dx_m", "dy_m", "zx_m_s", "zy_m_s")]
+    E = np.array([[float(r[c]) for c in cols] for r in rows])
+    return summary, t - t[0], E
+
+
+def test_a_reference_base_lets_the_autopilot_reject_its_own_wobble():
+    """PX4 SIH wobbles ±0.18 m/s in cruise (true motion). ``v + T·u`` on the measured velocity hands the wobble
+    back to the autopilot as its set-point; a base that integrates the law's acceleration and follows the
+    measurement over 2 s does not, and the spacing errors late in the formation shrink."""
+    sd = {}
+    for base in (0.0, 2.0):
+        runs = [_fly_px4_mock(seed, velocity_base_s=base) for seed in (0, 1)]
+        assert all(s.outcome != "aborted" and not s.outcome.startswith("aborted") for s, _, _ in runs)
+        sd[base] = np.mean([E[t >= 20.0][:, [0, 1, 4, 5]].std() for _, t, E in runs])
+    assert sd[2.0] < 0.85 * sd[0.0], sd
+
+
+def test_on_a_vehicle_without_wobble_the_base_changes_little():
+    """The ideal vehicle flies the nominal lag (T = its 0.6 s, its full gain, no bias): the base stays on the
+    measured velocity and the formation flies as with ``v + T·u`` (the logged errors within 2 % of the
+    initial error)."""
+    nominal = dict(velocity_time_constant_s=0.6, velocity_gain=1.0, shortfall_gain_1_s=0.0)
+    _, t0, E0 = _fly_px4_mock(0, ideal=True, velocity_base_s=0.0, **nominal)
+    _, t1, E1 = _fly_px4_mock(0, ideal=True, velocity_base_s=2.0, **nominal)
+    n = min(len(E0), len(E1))
+    rel = np.sqrt(((E1[:n] - E0[:n]) ** 2).sum(axis=1).mean()) / np.linalg.norm(E0[0])
+    assert rel < 0.02, rel

@@ -39,6 +39,8 @@ __all__ = ["Bridge", "FormationAborted", "phase_of"]
 
 ASSEMBLE_TIMEOUT_S = 120.0
 SPACING_TOL_M = 0.2
+#: the run-up's last seconds over which the leader's wobble is measured (bridge.settle_floor_k)
+FLOOR_WINDOW_S = 10.0
 HOLD_CONFIRM_S = 3.0  # how long hold_all waits for every vehicle's heartbeat to report the hold/land mode
 VELOCITY_TOL_M_S = 0.1
 
@@ -127,6 +129,11 @@ class Bridge:
         self.compensators = [ShortfallCompensator(self.cfg.velocity_time_constant_s, self.cfg.accel_max_m_s2,
                                                   self.cfg.shortfall_gain_1_s, self.cfg.shortfall_max_m_s)
                              for _ in self.vehicles]
+        #: the settle rule's tolerances (see _set_settle_tolerances) and the leader's run-up samples for its floor
+        self.tol_m, self.tol_m_s = SPACING_TOL_M, VELOCITY_TOL_M_S
+        self.summary.settle_tolerance_m, self.summary.settle_tolerance_m_s = self.tol_m, self.tol_m_s
+        self._floor_samples: list | None = [] if self.cfg.settle_floor_k > 0 else None
+        self._vbase: tuple = (None, -math.inf, None)  # the set-points' base velocities (_velocity_base)
         self.gain_filters = [FastLoopGain(self.cfg.velocity_gain, self.cfg.velocity_gain_tau_s) for _ in self.vehicles]
         # the settle rule's moving averages of the largest spacing and velocity errors (see _loop)
         self._settle_window: deque = deque()
@@ -438,6 +445,40 @@ class Bridge:
     # 0.18 m of apparent spacing error. Bounded by MAX_EXTRAPOLATION_S (older data is a
     # lost link anyway).
 
+    def _set_settle_tolerances(self) -> None:
+        """At engagement: raise the settle tolerances to ``settle_floor_k`` times the noise floor.
+
+        The floor is what the vehicles' own wobble leaves in the errors the rule judges, measured on
+        this flight: the leader flies a constant set-point over the run-up's last ``FLOOR_WINDOW_S``; the
+        spread (sd, about a straight-line fit, the larger axis) of its velocity's ``settle_window_s``
+        means is one vehicle's wobble σ. A follower's velocity error is the difference of two such
+        vehicles (√2·σ), and the law turns a velocity error into spacing over b/a seconds (its slowest
+        follower). With k = 3 the band holds the floor's excursions over a minute; below the floor
+        no settling time exists. See docs/bridge.md, "Settling on real telemetry"."""
+        samples, self._floor_samples = self._floor_samples, None
+        w = max(self.cfg.settle_window_s, 1.0 / self.cfg.rate_hz)
+        if not samples or samples[-1][0] - samples[0][0] < 3.0 * w:
+            self._event("settle rule: too short a run-up to measure the noise floor; nominal tolerances")
+            return
+        a = np.array(samples)
+        t = a[:, 0] - a[0, 0]
+        slope, icpt = np.polyfit(t, a[:, 1:], 1)  # the leader's slow creep is not wobble
+        resid = a[:, 1:] - (slope[None, :] * t[:, None] + icpt[None, :])
+        c = np.vstack([np.zeros((1, 2)), np.cumsum(resid, axis=0)])
+        k = max(1, int(round(w * self.cfg.rate_hz)))
+        means = (c[k:] - c[:-k]) / k
+        sigma = float(means.std(axis=0).max())
+        tau_s = max(max(g.b / g.a for g in (f.gains_x, f.gains_y)) for f in self.sc.formation.followers)
+        floor_v = math.sqrt(2.0) * sigma
+        kf = self.cfg.settle_floor_k
+        self.tol_m_s = max(VELOCITY_TOL_M_S, kf * floor_v)
+        self.tol_m = max(SPACING_TOL_M, kf * floor_v * tau_s)
+        s = self.summary
+        s.noise_floor_m_s, s.settle_tolerance_m, s.settle_tolerance_m_s = sigma, self.tol_m, self.tol_m_s
+        self._event(f"settle rule: within {self.tol_m:.2f} m / {self.tol_m_s:.2f} m/s ({kf:g} x the floor of the "
+                    f"leader's wobble, {sigma:.3f} m/s sd of {w:g}-s means in the run-up; nominal "
+                    f"{SPACING_TOL_M:g} m / {VELOCITY_TOL_M_S:g} m/s)")
+
     def _settle_errors(self, now: float, e_spacing: np.ndarray, e_vel: np.ndarray) -> tuple[float, float]:
         """The largest spacing and velocity errors the settle rule judges: each error's mean over the
         last ``settle_window_s`` (telemetry noise averages out; a real offset does not), or the
@@ -478,6 +519,31 @@ class Bridge:
     def _assembled(self) -> bool:
         """Every follower joined its slot at the formation altitude (the plan's last stage)."""
         return self.assembly.done
+
+    def _velocity_base(self, now: float, fvel: np.ndarray, accel: np.ndarray) -> np.ndarray:
+        """The velocity each follower's set-point adds the law's step to (docs/bridge.md).
+
+        With ``velocity_base_s = 0`` the measured velocity: ``v_cmd = v + T·u``. Otherwise a reference
+        velocity that integrates the acceleration the law asked for and follows the measured velocity
+        only over ``velocity_base_s``: the autopilot's own velocity loop then rejects what disturbs the
+        vehicle faster than that (on PX4 SIH ±0.2 m/s at 0.5-0.7 Hz, which ``v + T·u`` passes straight
+        back into the set-point), while a vehicle that flies the nominal lag sees the same set-points.
+        Restarts from the measurement after a gap (a hold, a rejoin) longer than half a second."""
+        tau = self.cfg.velocity_base_s
+        if tau <= 0.0:
+            return fvel
+        base, t_prev, acc_prev = self._vbase
+        dt = now - t_prev
+        if base is None or not 0.0 <= dt <= 0.5:
+            base = fvel.copy()
+        else:
+            base = base + acc_prev * dt
+            base += (fvel - base) * (1.0 - math.exp(-dt / tau))
+        if self.jumps.held:  # flown on its measured velocity meanwhile (_send)
+            rows = [k - 1 for k in self.jumps.held]
+            base[rows] = fvel[rows]
+        self._vbase = (base, now, np.array(accel, dtype=float))
+        return base
 
     def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None) -> None:
         k = self._k(v)
@@ -717,10 +783,17 @@ class Bridge:
                     self._event(f"assembled at hover (separation kept: {self.assembly.kept_summary()}); "
                                 f"running up for {cfg.runup_s:g} s")
                     phase = "runup" if cfg.runup_s > 0 else "formation"
+                    if self._floor_samples is not None:
+                        self._floor_samples.clear()
                 elif now > assemble_deadline:
                     raise FormationAborted(f"followers did not reach their slots within {ASSEMBLE_TIMEOUT_S:g} s")
             else:
                 phase = "runup" if now < self.t_engage_s else "formation"
+                if self._floor_samples is not None:  # the noise floor of the settle rule (settle_floor_k)
+                    if phase == "formation":
+                        self._set_settle_tolerances()
+                    elif now >= self.t_engage_s - FLOOR_WINDOW_S:
+                        self._floor_samples.append((now, float(vel[0, 0]), float(vel[0, 1])))
             # leader: hover while assembling, then its target velocity (the current leg's after t = 0)
             if phase == "assemble":
                 self.vbar = np.zeros(2)
@@ -759,9 +832,9 @@ class Bridge:
                     norm = np.hypot(step[:, 0], step[:, 1])[:, None]
                     lim = T * cfg.accel_max_m_s2
                     step = np.where(norm > lim, step * (lim / np.maximum(norm, 1e-12)), step)
-                    cmds = fvel + step
+                    cmds = self._velocity_base(now, fvel, step / T) + step
                 else:
-                    cmds = fvel + us * period
+                    cmds = self._velocity_base(now, fvel, us) + us * period
                 for i in range(n):
                     self._send(self.vehicles[i + 1], cmds[i])
             else:
@@ -800,7 +873,7 @@ class Bridge:
                 worst = max(worst, float(np.abs(e_spacing).max()))
                 err_s, err_v = self._settle_errors(now, e_spacing, e_vel)
                 self.summary.worst_spacing_error_m = worst
-                if err_s >= SPACING_TOL_M or err_v >= VELOCITY_TOL_M_S:
+                if err_s >= self.tol_m or err_v >= self.tol_m_s:
                     last_bad = now
                 self.summary.final_spacing_error_m = err_s
                 self.summary.final_velocity_error_m_s = err_v
@@ -836,8 +909,8 @@ class Bridge:
             next_tick += period
             self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
         self.summary.converged = (
-            self.summary.final_spacing_error_m < SPACING_TOL_M
-            and self.summary.final_velocity_error_m_s < VELOCITY_TOL_M_S
+            self.summary.final_spacing_error_m < self.tol_m
+            and self.summary.final_velocity_error_m_s < self.tol_m_s
         )
         self.summary.settling_time_s = max(last_bad - self.t_engage_s, 0.0) if self.summary.converged else math.nan
         self.summary.outcome = "converged" if self.summary.converged else "not converged"

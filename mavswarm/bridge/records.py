@@ -30,6 +30,9 @@ class RunSummary:
     formation_duration_s: float = 0.0
     ticks: int = 0
     stale_holds: int = 0  # times a follower held its velocity on stale information
+    settle_tolerance_m: float = math.nan  # the settle rule's tolerances (nominal, or raised to the noise floor)
+    settle_tolerance_m_s: float = math.nan
+    noise_floor_m_s: float = math.nan  # the leader's own wobble in the run-up (settle_window_s means), if measured
     events: list[tuple[float, str]] = field(default_factory=list)
     links: dict = field(default_factory=dict)
     counters: dict = field(default_factory=dict)
@@ -49,6 +52,9 @@ class RunSummary:
             "formation_duration_s": self.formation_duration_s,
             "ticks": self.ticks,
             "stale_holds": self.stale_holds,
+            "settle_tolerance_m": num(self.settle_tolerance_m),
+            "settle_tolerance_m_s": num(self.settle_tolerance_m_s),
+            "noise_floor_m_s": num(self.noise_floor_m_s),
             "events": [{"t_s": t, "event": e} for t, e in self.events],
             "links": self.links,
             "counters": self.counters,

@@ -1,0 +1,76 @@
+"""The settle rule for real telemetry (bridge.settle_floor_k; docs/bridge.md, "Settling on real telemetry").
+
+PX4 SIH wobbles in cruise (true motion, ±0.18 m/s at the paper's (5, 5) m/s): no follower's velocity
+error can stay inside 0.1 m/s on 1-s means, so the nominal band has no settling time at all. The
+rule raises each tolerance to k times the floor that wobble sets, measured on the same flight.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import statistics
+
+import numpy as np
+import pytest
+
+from test_bridge_setpoint import _fly_px4_mock
+from test_mock_response import REPO, _recorded_cruise
+
+
+def _floor_of_recorded_leader():
+    """The floor as the bridge measures it (detrended 1-s means, the larger axis), on the recorded PX4 leader."""
+    with open(REPO / "tests" / "data" / "px4-cruise-leader.csv") as fh:
+        rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
+    out = []
+    for d in sorted({r["draw"] for r in rows}):
+        a = np.array([(float(r["t_s"]), float(r["vn_m_s"]), float(r["ve_m_s"])) for r in rows if r["draw"] == d])
+        t = a[:, 0]
+        slope, icpt = np.polyfit(t, a[:, 1:], 1)
+        resid = a[:, 1:] - (slope[None, :] * t[:, None] + icpt[None, :])
+        c = np.vstack([np.zeros((1, 2)), np.cumsum(resid, axis=0)])
+        out.append(float(((c[20:] - c[:-20]) / 20).std(axis=0).max()))
+    return out
+
+
+def test_on_px4_the_floor_is_measured_and_raises_the_band():
+    rec = statistics.median(_floor_of_recorded_leader())
+    assert len(_recorded_cruise()) == 4 and 0.08 < rec < 0.25
+    runs = [_fly_px4_mock(seed) for seed in (0, 1, 2)]
+    floors = [s.noise_floor_m_s for s, _, _ in runs]
+    # the mock's leader wobbles as the recorded one: the floor the bridge measures matches the recording's
+    assert statistics.median(floors) == pytest.approx(rec, rel=0.35), (floors, rec)
+    for s, _, _ in runs:
+        # 3 x sqrt(2) x floor, and the spacing band through b/a = 1 s (Table I gains)
+        assert s.settle_tolerance_m_s == pytest.approx(3 * math.sqrt(2) * s.noise_floor_m_s)
+        assert s.settle_tolerance_m == pytest.approx(s.settle_tolerance_m_s)
+        assert any("settle rule: within" in e for _, e in s.events)
+        # and by that band the formation settles, early (the reference simulator: ~5 s)
+        assert s.outcome == "converged" and s.settling_time_s < 15.0, (s.outcome, s.settling_time_s)
+
+
+def test_without_the_floor_the_nominal_band_never_settles_on_px4():
+    """The reason for the rule: the same flights judged by 0.2 m / 0.1 m/s do not settle."""
+    for seed in (0, 1):
+        s, t, E = _fly_px4_mock(seed, settle_floor_k=0.0)
+        assert s.outcome == "not converged"
+        assert s.settle_tolerance_m == 0.2 and s.settle_tolerance_m_s == 0.1 and math.isnan(s.noise_floor_m_s)
+        # not a slow convergence: the errors' 1-s means keep leaving the band to the end
+        late = E[t >= 30.0]
+        c = np.vstack([np.zeros((1, late.shape[1])), np.cumsum(late, axis=0)])
+        means = np.abs((c[20:] - c[:-20]) / 20)
+        assert means[:, [2, 3, 6, 7]].max() > 0.1
+
+
+def test_on_a_vehicle_without_wobble_the_band_stays_nominal():
+    """The ideal vehicle (and ArduCopter, < 0.01 m/s) has no floor to speak of: the nominal band is kept."""
+    s, _, _ = _fly_px4_mock(0, ideal=True)
+    assert s.noise_floor_m_s < 0.01
+    assert s.settle_tolerance_m == 0.2 and s.settle_tolerance_m_s == 0.1
+    assert s.outcome == "converged"
+
+
+def test_a_run_up_too_short_to_measure_keeps_the_nominal_band():
+    s, _, _ = _fly_px4_mock(0, runup_s=1.0)
+    assert s.settle_tolerance_m == 0.2 and s.settle_tolerance_m_s == 0.1
+    assert any("too short a run-up" in e for _, e in s.events)
