@@ -31,10 +31,12 @@ def _fly(personality, tmp_path, homes_ned_m=None, duration_s=40.0):
     return fleet, bridge.run(duration_s)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12: the formation does not settle on PX4's velocity response")
+@pytest.mark.xfail(strict=True, reason="issue 12: PX4's cruise wobble and dead time leave errors above the "
+                                        "nominal 0.2 m / 0.1 m/s band (tests/test_bridge_settle.py)")
 def test_the_formation_converges_on_calibrated_px4(tmp_path):
     # issue 12's bar: converged, settled by the 0.2 m / 0.1 m/s rule within 30 s, and the logged errors
-    # within 25 % RMS of the reference simulator's
+    # within 25 % RMS of the reference simulator's. On the mock's PX4 (wobble and dead time calibrated to
+    # PX4 SIH) no law settles by that band: see the settle rule for real telemetry (bridge.settle_floor_k)
     _, summary = _fly("px4", tmp_path)
     assert summary.outcome == "converged", summary.events
     rel, E = rms_vs_reference(mock_scenario(), tmp_path / "ticks.csv")
