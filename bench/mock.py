@@ -173,7 +173,7 @@ def bench_closed_loop(sim_s: float) -> dict:
         best = w if best is None else min(best, w)
     return {"case": "closed loop: 3 PX4 vehicles in OFFBOARD, velocity set-points in and GLOBAL_POSITION_INT "
                     "out at 20 Hz, all encoded and decoded", "vehicles": 3, "step_s": 0.05,
-            "response": "calibrated defaults: every effect on (PX4 response model, telemetry noise)",
+            "response": "calibrated defaults: every effect on (PX4 response model, dead time, cruise wobble, telemetry noise)",
             "simulated_s": sim_s, "speed_x_real_time": round(sim_s / best, 1)}
 
 

@@ -15,7 +15,7 @@ __all__ = ["MockConfig", "ConfigError", "load_config"]
 #: fields whose default (None) is the personality's calibrated value (or, with ``ideal``, the ideal one)
 RESPONSE_FIELDS = ("velocity_tau_s", "velocity_tau_z_s", "accel_max_m_s2", "accel_max_z_m_s2", "climb_speed_m_s",
                    "xy_fast_gain", "xy_creep_tau_s", "gps_noise_m", "gps_noise_tau_s", "velocity_noise_m_s",
-                   "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s", "velocity_delay_s",
+                   "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s",
                    "velocity_delay_s")
 
 
@@ -201,7 +201,7 @@ class MockConfig:
         non_negative = ("land_slow_alt_m", "rtl_alt_m", "boot_delay_s", "ekf_ready_delay_s", "disarm_delay_s",
                         "land_disarm_delay_s", "gps_noise_m", "gps_noise_tau_s", "gps_glitch_reset_s",
                         "velocity_noise_m_s", "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s",
-                        "wind_tracking_error", "hover_current_a")
+                        "velocity_delay_s", "wind_tracking_error", "hover_current_a")
         if not isinstance(self.ideal, bool):
             raise ConfigError(f"ideal: expected true or false, got {self.ideal!r}")
         for name in positive + non_negative:

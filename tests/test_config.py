@@ -99,6 +99,9 @@ BAD = [
     ("duplicate key", "name: a\nname: b\n", ["invalid YAML", "duplicate key 'name'"]),
     ("initial condition for a stranger", _mutate(["simulation", "initial_conditions", 0, "id"], 9),
      ["simulation.initial_conditions[0].id", "found 9"]),
+    ("negative settle floor", _with_bridge(settle_floor_k=-1), ["bridge.settle_floor_k", "-1"]),
+    ("absurd velocity base", _with_bridge(velocity_base_s=600), ["bridge.velocity_base_s", "600"]),
+    ("velocity base as text", _with_bridge(velocity_base_s="slow"), ["bridge.velocity_base_s", "expected a number"]),
 ]
 
 

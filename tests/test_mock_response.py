@@ -104,7 +104,8 @@ def test_explicit_fields_win_over_the_calibration_and_ideal():
 
 
 @pytest.mark.parametrize("bad", [{"xy_fast_gain": 1.6}, {"xy_fast_gain": 0}, {"xy_creep_tau_s": -1},
-                                 {"velocity_noise_tau_s": -0.1}, {"ideal": "yes"}, {"velocity_tau_z_s": math.nan}])
+                                 {"velocity_noise_tau_s": -0.1}, {"ideal": "yes"}, {"velocity_tau_z_s": math.nan},
+                                 {"velocity_wobble": -0.01}, {"velocity_delay_s": -0.2}])
 def test_bad_response_settings_are_refused(bad):
     with pytest.raises(ConfigError, match=next(iter(bad))):
         MockConfig(**bad)
