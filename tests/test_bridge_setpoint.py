@@ -98,7 +98,7 @@ def test_gain_zero_is_the_plain_rule():
 
 
 # ---------------------------------------------------------------------------- the set-point's base velocity
-def _fly_px4_mock(seed, ideal=False, **bridge):
+def _fly_px4_mock(seed, ideal=False, duration_s=40.0, **bridge):
     """configs/px4-sitl.yaml's bridge on three mock PX4 vehicles in memory (calibrated: with PX4 SIH's cruise
     wobble; or ideal), from crossing take-off spots; the formation's logged errors after its first 20 s."""
     import csv
@@ -124,7 +124,7 @@ def _fly_px4_mock(seed, ideal=False, **bridge):
     with tempfile.TemporaryDirectory() as d:
         bridge = Bridge(sc, vs, clock, log_dir=Path(d))
         bridge.setup()
-        summary = bridge.run(40.0)
+        summary = bridge.run(duration_s)
         rows = [r for r in csv.DictReader(open(Path(d) / "ticks.csv")) if r["phase"] == "formation"]
     t = np.array([float(r["t_s"]) for r in rows])
     cols = [f"follower{i}_{k}" for i in (2, 3) for k in ("dx_m", "dy_m", "zx_m_s", "zy_m_s")]

@@ -74,3 +74,16 @@ def test_a_run_up_too_short_to_measure_keeps_the_nominal_band():
     s, _, _ = _fly_px4_mock(0, runup_s=1.0)
     assert s.settle_tolerance_m == 0.2 and s.settle_tolerance_m_s == 0.1
     assert any("too short a run-up" in e for _, e in s.events)
+
+
+def test_a_run_that_only_reaches_the_band_at_its_end_is_not_converged():
+    """Converged means inside the band for the last 5 s (or a quarter of a shorter formation), not at the
+    last tick: on PX4 SITL six of ten draws touched their band only in the last 8 s of the minute."""
+    s, _, _ = _fly_px4_mock(0, ideal=True)
+    t_settle = s.settling_time_s
+    assert s.outcome == "converged" and 2.0 < t_settle < 20.0
+    just, _, _ = _fly_px4_mock(0, ideal=True, duration_s=t_settle + 0.3)  # the same flight, cut short
+    assert just.outcome == "not converged", (just.settling_time_s, t_settle)
+    assert just.final_spacing_error_m < 0.2 and just.final_velocity_error_m_s < 0.1  # in the band at the end
+    later, _, _ = _fly_px4_mock(0, ideal=True, duration_s=t_settle + 6.0)
+    assert later.outcome == "converged" and later.settling_time_s == pytest.approx(t_settle, abs=0.06)

@@ -39,6 +39,10 @@ __all__ = ["Bridge", "FormationAborted", "phase_of"]
 
 ASSEMBLE_TIMEOUT_S = 120.0
 SPACING_TOL_M = 0.2
+#: a run is converged when its errors stayed inside the band for the last this many seconds (or this
+#: fraction of a shorter formation), not merely at its end
+CONVERGED_HOLD_S = 5.0
+CONVERGED_HOLD_FRACTION = 0.25
 #: the run-up's last seconds over which the leader's wobble is measured (bridge.settle_floor_k)
 FLOOR_WINDOW_S = 10.0
 HOLD_CONFIRM_S = 3.0  # how long hold_all waits for every vehicle's heartbeat to report the hold/land mode
@@ -908,9 +912,16 @@ class Bridge:
                 break
             next_tick += period
             self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
-        self.summary.converged = (
-            self.summary.final_spacing_error_m < self.tol_m
-            and self.summary.final_velocity_error_m_s < self.tol_m_s
+        # converged: inside the band at the end *and* for a while: a run that only touched the band in its
+        # last tick is not settled (PX4 SIH: 59.7 s of 60)
+        s = self.summary
+        held = s.formation_duration_s - max(last_bad - self.t_engage_s, 0.0)
+        need = min(CONVERGED_HOLD_S, CONVERGED_HOLD_FRACTION * s.formation_duration_s,
+                   math.inf if self._settle_hold_s is None else self._settle_hold_s)
+        s.converged = (
+            s.final_spacing_error_m < self.tol_m
+            and s.final_velocity_error_m_s < self.tol_m_s
+            and held >= need - 1e-6
         )
         self.summary.settling_time_s = max(last_bad - self.t_engage_s, 0.0) if self.summary.converged else math.nan
         self.summary.outcome = "converged" if self.summary.converged else "not converged"
