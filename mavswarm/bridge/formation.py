@@ -43,8 +43,10 @@ SPACING_TOL_M = 0.2
 #: fraction of a shorter formation), not merely at its end
 CONVERGED_HOLD_S = 5.0
 CONVERGED_HOLD_FRACTION = 0.25
-#: the run-up's last seconds over which the leader's wobble is measured (bridge.settle_floor_k)
+#: the run-up's last seconds over which the leader's wobble is measured (bridge.settle_floor_k), never
+#: its first FLOOR_SETTLE_S (the leader's own acceleration to its target, and PX4's creep, are no wobble)
 FLOOR_WINDOW_S = 10.0
+FLOOR_SETTLE_S = 10.0
 HOLD_CONFIRM_S = 3.0  # how long hold_all waits for every vehicle's heartbeat to report the hold/land mode
 VELOCITY_TOL_M_S = 0.1
 
@@ -796,7 +798,7 @@ class Bridge:
                 if self._floor_samples is not None:  # the noise floor of the settle rule (settle_floor_k)
                     if phase == "formation":
                         self._set_settle_tolerances()
-                    elif now >= self.t_engage_s - FLOOR_WINDOW_S:
+                    elif now >= self.t_engage_s - min(FLOOR_WINDOW_S, cfg.runup_s - FLOOR_SETTLE_S):
                         self._floor_samples.append((now, float(vel[0, 0]), float(vel[0, 1])))
             # leader: hover while assembling, then its target velocity (the current leg's after t = 0)
             if phase == "assemble":
