@@ -42,6 +42,7 @@ sys.path.insert(0, str(REPO))
 
 from mavswarm.config import load_scenario  # noqa: E402
 from mavswarm.control import simulate_formation  # noqa: E402
+from mavswarm.bridge.formation import SPACING_TOL_M, VELOCITY_TOL_M_S  # noqa: E402
 
 SQUARE_M = 16.0
 MIN_APART_M = 2.5
@@ -215,7 +216,8 @@ def reference_rms(sc, rows, response: dict | None = None) -> float:
     return float(np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / max(np.linalg.norm(E[0]), 1e-9))
 
 
-def reference_settling_s(sc, rows, response: dict | None = None, tol_m: float = 0.2, tol_m_s: float = 0.1) -> float:
+def reference_settling_s(sc, rows, response: dict | None = None, tol_m: float = SPACING_TOL_M,
+                         tol_m_s: float = VELOCITY_TOL_M_S) -> float:
     """Settling time of the reference simulator from the logged engagement state, by the flight's own
     tolerances (0.2 m / 0.1 m/s, or the ones the flight raised to its noise floor: settle_floor_k)."""
     names = [f"follower{f.id}" for f in sc.formation.followers]
@@ -288,7 +290,7 @@ def fly_draw(autopilot: str, binary: Path, spots, run_dir: Path, args) -> dict:
         row.update(outcome=s["outcome"], min_separation_m=s["min_separation_m"], run_dir=str(runs[-1].parent))
         return row
     ticks = read_ticks(runs[-1].parent / "ticks.csv")
-    tol = dict(tol_m=s.get("settle_tolerance_m") or 0.2, tol_m_s=s.get("settle_tolerance_m_s") or 0.1)
+    tol = dict(tol_m=s.get("settle_tolerance_m") or SPACING_TOL_M, tol_m_s=s.get("settle_tolerance_m_s") or VELOCITY_TOL_M_S)
     row.update(outcome=s["outcome"], settling_time_s=s["settling_time_s"],
                settle_tolerance_m=tol["tol_m"], settle_tolerance_m_s=tol["tol_m_s"],
                noise_floor_m_s=s.get("noise_floor_m_s"),

@@ -26,7 +26,7 @@ from __future__ import annotations
 import array
 import time
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Any, Protocol, Sequence
 
 __all__ = ["TickRecord", "Tap", "Taps"]
 
@@ -83,32 +83,24 @@ class Taps:
         return bool(self.taps)
 
     def tick(self, record: TickRecord) -> None:
-        t0 = time.perf_counter()
-        for tap in tuple(self.taps):  # (a dropped tap leaves the list)
-            try:
-                tap.on_tick(record)
-            except Exception as exc:  # noqa: BLE001 - a watcher never ends a flight
-                self._drop(tap, exc)
-        self.cost_s.append(self._pending_s + time.perf_counter() - t0)
+        self.cost_s.append(self._pending_s + self._each("on_tick", record))
         self._pending_s = 0.0
 
     def event(self, t_s: float, text: str) -> None:
-        t0 = time.perf_counter()
-        for tap in tuple(self.taps):  # (a dropped tap leaves the list)
-            try:
-                tap.on_event(t_s, text)
-            except Exception as exc:  # noqa: BLE001
-                self._drop(tap, exc)
-        self._pending_s += time.perf_counter() - t0
+        self._pending_s += self._each("on_event", t_s, text)
 
     def packet(self, k: int, raw: bytes) -> None:
+        self._pending_s += self._each("on_packet", k, raw)
+
+    def _each(self, method: str, *args: Any) -> float:
+        """Call ``method(*args)`` on every tap; a tap that raises is dropped. Returns the time it took."""
         t0 = time.perf_counter()
         for tap in tuple(self.taps):  # (a dropped tap leaves the list)
             try:
-                tap.on_packet(k, raw)
-            except Exception as exc:  # noqa: BLE001
+                getattr(tap, method)(*args)
+            except Exception as exc:  # noqa: BLE001 - a watcher never ends a flight
                 self._drop(tap, exc)
-        self._pending_s += time.perf_counter() - t0
+        return time.perf_counter() - t0
 
     def listener(self, k: int):
         """A :attr:`mavswarm.vehicle.Vehicle.listeners` callback feeding vehicle ``k``'s frames to the taps."""

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import queue
 import socket
 import subprocess
+import threading
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -259,3 +262,29 @@ class UdpPeer:
 
     def close(self) -> None:
         self.sock.close()
+
+
+class OutputLines:
+    """A subprocess's output lines, collected in a thread (:attr:`all`); :meth:`new_lines` yields the ones
+    that arrive within a timeout. ``MOCK_DEBUG=1`` echoes them with a timestamp."""
+
+    def __init__(self, stream: Any) -> None:
+        self.q: queue.Queue = queue.Queue()
+        self.all: list[str] = []
+        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
+
+    def _pump(self, stream: Any) -> None:
+        for line in stream:
+            self.q.put(line)
+
+    def new_lines(self, timeout_s: float) -> Iterator[str]:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            try:
+                line = self.q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self.all.append(line)
+            if os.environ.get("MOCK_DEBUG"):
+                print(f"{time.monotonic():.2f} {line.rstrip()}")
+            yield line

@@ -33,9 +33,10 @@ def mock_scenario(**bridge):
     return dataclasses.replace(sc, bridge=dataclasses.replace(sc.bridge, **bridge)) if bridge else sc
 
 
-def in_memory(personality, sc, tmp_path, ideal=False):
-    """Three mock vehicles (calibrated, or ``ideal``: sitl_mock's ideal vehicle), a bridge, one virtual clock."""
-    fleet = Fleet(count=3, personality=personality, clock=MockClock(), config=MockConfig(ideal=ideal))
+def in_memory(personality, sc, tmp_path, ideal=False, **fleet):
+    """Three mock vehicles (calibrated, or ``ideal``: sitl_mock's ideal vehicle), a bridge, one virtual clock;
+    ``fleet``: more :class:`sitl_mock.Fleet` arguments (``seed``, ``homes_ned_m``)."""
+    fleet = Fleet(count=3, personality=personality, clock=MockClock(), config=MockConfig(ideal=ideal), **fleet)
     clock = VirtualClock()
     clock.on_advance(fleet.step)
     tlog = TlogWriter(str(tmp_path / "flight.tlog"))

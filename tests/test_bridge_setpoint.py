@@ -100,36 +100,25 @@ def test_gain_zero_is_the_plain_rule():
 # ---------------------------------------------------------------------------- the set-point's base velocity
 def _fly_px4_mock(seed, ideal=False, duration_s=40.0, **bridge):
     """configs/px4-sitl.yaml's bridge on three mock PX4 vehicles in memory (calibrated: with PX4 SIH's cruise
-    wobble; or ideal), from crossing take-off spots; the formation's logged errors after its first 20 s."""
-    import csv
+    wobble; or ideal), from crossing take-off spots: the summary, and the formation's logged errors (columns
+    follower 2 dx, dy, zx, zy, then follower 3's)."""
     import dataclasses
     import tempfile
     from pathlib import Path
 
-    from mavswarm.bridge import Bridge
-    from mavswarm.clock import VirtualClock
     from mavswarm.config import load_scenario
-    from mavswarm.vehicle import MemoryTransport, Vehicle
-    from sitl_mock import Fleet, MockConfig
-    from sitl_mock import VirtualClock as MockClock
+    from test_bridge import in_memory, read_formation
 
     sc = load_scenario(Path(__file__).resolve().parents[1] / "configs" / "px4-sitl.yaml")
     sc = dataclasses.replace(sc, bridge=dataclasses.replace(sc.bridge, **bridge))
-    fleet = Fleet(count=3, personality="px4", clock=MockClock(), config=MockConfig(ideal=ideal), seed=seed,
-                  homes_ned_m=[(0, 0, 0), (-6, -2, 0), (-2, -7, 0)])
-    clock = VirtualClock()
-    clock.on_advance(fleet.step)
-    names = ("leader", "follower2", "follower3")
-    vs = [Vehicle(n, MemoryTransport(fleet.memory_link(i), f"mem{i}"), clock, i + 1) for i, n in enumerate(names)]
     with tempfile.TemporaryDirectory() as d:
-        bridge = Bridge(sc, vs, clock, log_dir=Path(d))
+        _, _, bridge, tlog = in_memory("px4", sc, Path(d), ideal=ideal, seed=seed,
+                                       homes_ned_m=[(0, 0, 0), (-6, -2, 0), (-2, -7, 0)])
         bridge.setup()
         summary = bridge.run(duration_s)
-        rows = [r for r in csv.DictReader(open(Path(d) / "ticks.csv")) if r["phase"] == "formation"]
-    t = np.array([float(r["t_s"]) for r in rows])
-    cols = [f"follower{i}_{k}" for i in (2, 3) for k in ("dx_m", "dy_m", "zx_m_s", "zy_m_s")]
-    E = np.array([[float(r[c]) for c in cols] for r in rows])
-    return summary, t - t[0], E
+        tlog.close()
+        t, _, _, E = read_formation(Path(d) / "ticks.csv")
+    return summary, t, E.reshape(len(E), -1)
 
 
 def test_a_reference_base_lets_the_autopilot_reject_its_own_wobble():

@@ -14,23 +14,18 @@ import statistics
 import numpy as np
 import pytest
 
+from mavswarm.bridge.formation import noise_floor_m_s
 from test_bridge_setpoint import _fly_px4_mock
 from test_mock_response import REPO, _recorded_cruise
 
 
 def _floor_of_recorded_leader():
-    """The floor as the bridge measures it (detrended 1-s means, the larger axis), on the recorded PX4 leader."""
+    """The floor as the bridge measures it (1-s means at 20 Hz), on each recorded PX4 leader."""
     with open(REPO / "tests" / "data" / "px4-cruise-leader.csv") as fh:
         rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
-    out = []
-    for d in sorted({r["draw"] for r in rows}):
-        a = np.array([(float(r["t_s"]), float(r["vn_m_s"]), float(r["ve_m_s"])) for r in rows if r["draw"] == d])
-        t = a[:, 0]
-        slope, icpt = np.polyfit(t, a[:, 1:], 1)
-        resid = a[:, 1:] - (slope[None, :] * t[:, None] + icpt[None, :])
-        c = np.vstack([np.zeros((1, 2)), np.cumsum(resid, axis=0)])
-        out.append(float(((c[20:] - c[:-20]) / 20).std(axis=0).max()))
-    return out
+    return [noise_floor_m_s([(float(r["t_s"]), float(r["vn_m_s"]), float(r["ve_m_s"])) for r in rows if r["draw"] == d],
+                            1.0, 20.0)
+            for d in sorted({r["draw"] for r in rows})]
 
 
 def test_on_px4_the_floor_is_measured_and_raises_the_band():

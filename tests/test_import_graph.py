@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import ast
-import importlib
-import inspect
 import subprocess
 import sys
 from pathlib import Path
@@ -86,14 +84,3 @@ def test_the_shim_builds_the_same_delay_lines_from_the_parsed_section():
     a = formation_delay_lines(sc.shim, sc, VirtualClock())
     b = formation_delay_lines(direct, sc, VirtualClock())
     assert [a[k].push(None, 0.0, 2.0) for k in sorted(a)] == [b[k].push(None, 0.0, 2.0) for k in sorted(b)]
-
-
-@pytest.mark.parametrize("modname", ["mavswarm.dryrun", "mavswarm.montecarlo", "mavswarm.mcstats",
-                                     "mavswarm.executors", "mavswarm.checkpoint", "mavswarm.sweep"])
-def test_the_plan_modules_document_their_public_names(modname):
-    mod = importlib.import_module(modname)
-    assert mod.__doc__ and len(mod.__doc__) > 40
-    for name in getattr(mod, "__all__", []):
-        obj = getattr(mod, name)
-        if inspect.isfunction(obj) or inspect.isclass(obj):
-            assert obj.__doc__, f"{modname}.{name} has no docstring"

@@ -4,33 +4,21 @@ These are hard requirements, not optional checks: if MAVProxy or mavsdk is
 missing the tests fail (install the ``test`` extra).
 """
 
-import os
-import queue
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
 
-from mockutil import free_udp_port, stop_process, wait_for
+from mockutil import OutputLines, free_udp_port, stop_process, wait_for
 
 from sitl_mock import Fleet, MockConfig, UdpFleetServer, WallClock
 
 pytestmark = [pytest.mark.interop, pytest.mark.slow]
 
 
-class _Lines:
-    """Collect a subprocess's output lines in a thread; wait for a pattern with a timeout."""
-
-    def __init__(self, stream):
-        self.q = queue.Queue()
-        self.all = []
-        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
-
-    def _pump(self, stream):
-        for line in stream:
-            self.q.put(line)
+class _Lines(OutputLines):
+    """MAVProxy's output lines; wait for one containing a text, with a timeout."""
 
     def seen(self, pattern, timeout_s):
         """Whether a line containing ``pattern`` came (so far, or within ``timeout_s``)."""
@@ -44,15 +32,7 @@ class _Lines:
         """Wait for a line containing ``pattern`` after the previous match (or anywhere so far)."""
         if anywhere and any(pattern in line for line in self.all):
             return next(line for line in self.all if pattern in line)
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
-            try:
-                line = self.q.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            self.all.append(line)
-            if os.environ.get("MOCK_DEBUG"):
-                print(f"{time.monotonic():.2f} {line.rstrip()}")
+        for line in self.new_lines(timeout_s):
             if pattern in line:
                 return line
         raise AssertionError(f"MAVProxy never printed {pattern!r}; output:\n{''.join(self.all[-40:])}")

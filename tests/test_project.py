@@ -35,7 +35,10 @@ def test_readme_quick_start_installs_and_runs_the_main_job():
 PURE_MODULES = ["mavswarm.control", "mavswarm.stability", "mavswarm.reliability", "mavswarm.config",
                 "mavswarm.analysis", "mavswarm.clock", "mavswarm.vehicle", "mavswarm.bridge", "mavswarm.plan",
                 "mavswarm.demo", "mavswarm.figures", "mavwire", "mavswarm.vehicle_model", "mavswarm.identify",
-                "mavswarm.tune"]
+                "mavswarm.tune",
+                # the plan at scale
+                "mavswarm.dryrun", "mavswarm.montecarlo", "mavswarm.mcstats", "mavswarm.executors",
+                "mavswarm.checkpoint", "mavswarm.sweep"]
 
 
 @pytest.mark.parametrize("modname", PURE_MODULES)

@@ -3,33 +3,21 @@ subprocess (with ``--gcs`` / ``--view``), its output read line by line with time
 
 from __future__ import annotations
 
-import os
-import queue
 import re
 import signal
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
+from mockutil import OutputLines
 from sitl_mock import Fleet, MockConfig, UdpFleetServer, WallClock
 
 REPO = Path(__file__).resolve().parents[1]
 SPEEDUP = 4.0
 
 
-class Lines:
-    """Collect a subprocess's output lines in a thread; wait for a pattern with a timeout."""
-
-    def __init__(self, stream):
-        self.q: queue.Queue = queue.Queue()
-        self.all: list[str] = []
-        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
-
-    def _pump(self, stream):
-        for line in stream:
-            self.q.put(line)
+class Lines(OutputLines):
+    """A subprocess's output lines; wait for a regular expression with a timeout."""
 
     def seen(self, pattern: str, timeout_s: float = 1.0) -> re.Match | None:
         """The first matching line so far or within ``timeout_s``, else None."""
@@ -44,15 +32,7 @@ class Lines:
         for line in self.all:
             if (m := rx.search(line)):
                 return m
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
-            try:
-                line = self.q.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            self.all.append(line)
-            if os.environ.get("MOCK_DEBUG"):
-                print(f"{time.monotonic():.2f} {line.rstrip()}")
+        for line in self.new_lines(timeout_s):
             if (m := rx.search(line)):
                 return m
         raise AssertionError(f"never printed {pattern!r}; output:\n{''.join(self.all[-40:])}")

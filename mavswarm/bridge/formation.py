@@ -35,7 +35,7 @@ from .links import NeighbourLinks, PassThroughLinks
 from .records import RunSummary, TickRecorder
 from .setpoint import FastLoopGain, ShortfallCompensator
 
-__all__ = ["Bridge", "FormationAborted", "phase_of"]
+__all__ = ["Bridge", "FormationAborted", "noise_floor_m_s", "phase_of"]
 
 ASSEMBLE_TIMEOUT_S = 120.0
 SPACING_TOL_M = 0.2
@@ -49,6 +49,19 @@ FLOOR_WINDOW_S = 10.0
 FLOOR_SETTLE_S = 10.0
 HOLD_CONFIRM_S = 3.0  # how long hold_all waits for every vehicle's heartbeat to report the hold/land mode
 VELOCITY_TOL_M_S = 0.1
+
+
+def noise_floor_m_s(samples: Sequence[tuple[float, float, float]], window_s: float, rate_hz: float) -> float:
+    """One vehicle's wobble σ from (t, vn, ve) samples at ``rate_hz`` flown on a constant set-point: the sd
+    of the velocity's ``window_s`` moving means about a straight-line fit (slow creep is no wobble), the
+    larger of the two axes. The settle rule's noise floor (``bridge.settle_floor_k``)."""
+    a = np.asarray(samples, float)
+    t = a[:, 0] - a[0, 0]
+    slope, icpt = np.polyfit(t, a[:, 1:], 1)
+    resid = a[:, 1:] - (slope[None, :] * t[:, None] + icpt[None, :])
+    c = np.vstack([np.zeros((1, 2)), np.cumsum(resid, axis=0)])
+    k = max(1, int(round(window_s * rate_hz)))
+    return float(((c[k:] - c[:-k]) / k).std(axis=0).max())
 
 
 class Bridge:
@@ -466,14 +479,7 @@ class Bridge:
         if not samples or samples[-1][0] - samples[0][0] < 3.0 * w:
             self._event("settle rule: too short a run-up to measure the noise floor; nominal tolerances")
             return
-        a = np.array(samples)
-        t = a[:, 0] - a[0, 0]
-        slope, icpt = np.polyfit(t, a[:, 1:], 1)  # the leader's slow creep is not wobble
-        resid = a[:, 1:] - (slope[None, :] * t[:, None] + icpt[None, :])
-        c = np.vstack([np.zeros((1, 2)), np.cumsum(resid, axis=0)])
-        k = max(1, int(round(w * self.cfg.rate_hz)))
-        means = (c[k:] - c[:-k]) / k
-        sigma = float(means.std(axis=0).max())
+        sigma = noise_floor_m_s(samples, w, self.cfg.rate_hz)
         tau_s = max(max(g.b / g.a for g in (f.gains_x, f.gains_y)) for f in self.sc.formation.followers)
         floor_v = math.sqrt(2.0) * sigma
         kf = self.cfg.settle_floor_k
