@@ -16,7 +16,7 @@ __all__ = ["MockConfig", "ConfigError", "load_config"]
 RESPONSE_FIELDS = ("velocity_tau_s", "velocity_tau_z_s", "accel_max_m_s2", "accel_max_z_m_s2", "climb_speed_m_s",
                    "xy_fast_gain", "xy_creep_tau_s", "gps_noise_m", "gps_noise_tau_s", "velocity_noise_m_s",
                    "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s",
-                   "velocity_delay_s")
+                   "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s")
 
 
 class ConfigError(ValueError):
@@ -65,6 +65,12 @@ class MockConfig:
         horizontal; tau 0: white).
     velocity_noise_m_s, velocity_noise_tau_s : float or None
         The same for the reported velocity.
+    velocity_bias_m_s, velocity_bias_tau_s : float or None
+        The velocity *estimate*'s slow error: a Gauss-Markov offset on the
+        reported horizontal velocity only, not on the position (the EKF's
+        velocity drifting from its own position track).  PX4 SIH: 0.1-0.3 m/s
+        sd over 5-s windows, about 3 s correlated, in hover and cruise, while its
+        positions agree with the GPS fixes; ArduCopter SITL: 0.01 m/s.
     velocity_wobble, velocity_wobble_tau_s : float or None
         True motion, not telemetry: a Gauss-Markov disturbance on the velocity the
         vehicle's loop tracks, per horizontal axis, with a standard deviation of
@@ -161,6 +167,8 @@ class MockConfig:
     velocity_wobble: float | None = None
     velocity_wobble_tau_s: float | None = None
     velocity_delay_s: float | None = None
+    velocity_bias_m_s: float | None = None
+    velocity_bias_tau_s: float | None = None
     ideal: bool = False
     speed_max_m_s: float = 10.0
     descent_speed_m_s: float = 1.5
@@ -201,7 +209,8 @@ class MockConfig:
         non_negative = ("land_slow_alt_m", "rtl_alt_m", "boot_delay_s", "ekf_ready_delay_s", "disarm_delay_s",
                         "land_disarm_delay_s", "gps_noise_m", "gps_noise_tau_s", "gps_glitch_reset_s",
                         "velocity_noise_m_s", "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s",
-                        "velocity_delay_s", "wind_tracking_error", "hover_current_a")
+                        "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s", "wind_tracking_error",
+                        "hover_current_a")
         if not isinstance(self.ideal, bool):
             raise ConfigError(f"ideal: expected true or false, got {self.ideal!r}")
         for name in positive + non_negative:

@@ -31,6 +31,7 @@ IDEAL = {
     "climb_speed_m_s": 2.5, "xy_fast_gain": 1.0, "xy_creep_tau_s": 5.0,
     "gps_noise_m": 0.0, "gps_noise_tau_s": 0.0, "velocity_noise_m_s": 0.0, "velocity_noise_tau_s": 0.0,
     "velocity_wobble": 0.0, "velocity_wobble_tau_s": 0.0, "velocity_delay_s": 0.0,
+    "velocity_bias_m_s": 0.0, "velocity_bias_tau_s": 0.0,
 }
 
 

@@ -43,8 +43,9 @@ CALIBRATED = {
     "velocity_tau_s": 0.3, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 5.0, "accel_max_z_m_s2": 2.5,
     "climb_speed_m_s": 1.5, "xy_fast_gain": 0.68, "xy_creep_tau_s": 7.0,
     "gps_noise_m": 0.035, "gps_noise_tau_s": 0.7, "velocity_noise_m_s": 0.055, "velocity_noise_tau_s": 0.4,
-    "velocity_wobble": 0.042, "velocity_wobble_tau_s": 0.45,
+    "velocity_wobble": 0.035, "velocity_wobble_tau_s": 0.45,
     "velocity_delay_s": 0.22,
+    "velocity_bias_m_s": 0.18, "velocity_bias_tau_s": 3.0,
 }
 
 

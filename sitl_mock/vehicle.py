@@ -68,6 +68,8 @@ _AP_STREAMS = {
 
 _FORCE_MAGIC = 21196
 _EPS_S = 1e-6
+#: the smoothing of the velocity estimate's error (velocity_bias_m_s), s
+BIAS_SMOOTH_S = 1.0
 
 # SET_POSITION_TARGET type_mask bits
 _POS_IGNORE = 0x007
@@ -529,6 +531,11 @@ class MockVehicle:
                 wn, we, _ = self.wobble.sample(self.t_s)
                 cn += wn * s
                 ce += we * s
+            if not self.landed and self.velocity_bias.sd > 0.0:
+                # the velocity loop flies its estimate to the set-point: truly off by the estimate's error
+                bn, be = self._velocity_bias_now()
+                cn -= bn
+                ce -= be
             if cfg.velocity_delay_s > 0.0:
                 # the dead time of the inner loops: the velocity loop acts on the set-point of delay ago
                 line = self._cmd_line
@@ -682,6 +689,26 @@ class MockVehicle:
         # its own generator: the telemetry noise draws the same numbers with or without it
         self.wobble = GaussMarkov3(random.Random(self.seed * 1000003 + self.index + 0x5EED5), cfg.velocity_wobble,
                                    cfg.velocity_wobble_tau_s)
+        # a Gauss-Markov process smoothed once more over BIAS_SMOOTH_S (an estimator's error is no rougher than
+        # what it filters), its input scaled so that the sd is velocity_bias_m_s
+        tau, sm = cfg.velocity_bias_tau_s, BIAS_SMOOTH_S
+        gain = math.sqrt((tau + sm) / tau) if tau > 0.0 else 1.0
+        self.velocity_bias = GaussMarkov3(random.Random(self.seed * 1000003 + self.index + 0xB1A5),
+                                          cfg.velocity_bias_m_s * gain, tau, sd_d_factor=0.0)
+        self._bias_gain = gain
+        self._bias_lp: tuple[float, float, float] | None = None  # (t, n, e) of the smoothed bias
+
+    def _velocity_bias_now(self) -> tuple[float, float]:
+        """The velocity estimate's error (n, e) now (velocity_bias_m_s): the same at one instant for the
+        telemetry and for the loop that flies the estimate."""
+        xn, xe, _ = self.velocity_bias.sample(self.t_s)
+        lp = self._bias_lp
+        if lp is None:  # from the stationary distribution
+            self._bias_lp = (self.t_s, xn / self._bias_gain, xe / self._bias_gain)
+        elif self.t_s > lp[0]:
+            f = 1.0 - math.exp(-(self.t_s - lp[0]) / BIAS_SMOOTH_S)
+            self._bias_lp = (self.t_s, lp[1] + f * (xn - lp[1]), lp[2] + f * (xe - lp[2]))
+        return self._bias_lp[1], self._bias_lp[2]
 
     # ------------------------------------------------------------ messages
     def _noisy_position(self, offset: tuple[float, float, float] | None = None) -> tuple[float, float, float]:
@@ -742,10 +769,14 @@ class MockVehicle:
             self.statustext(M.MAV_SEVERITY_CRITICAL, "Glitch cleared")
 
     def _noisy_velocity(self) -> tuple[float, float, float]:
+        vn, ve, vd = self.vn, self.ve, self.vd
         if self.velocity_noise.sd > 0.0:
             xn, xe, xd = self.velocity_noise.sample(self.t_s)
-            return (self.vn + xn, self.ve + xe, self.vd + xd)
-        return (self.vn, self.ve, self.vd)
+            vn, ve, vd = vn + xn, ve + xe, vd + xd
+        if self.velocity_bias.sd > 0.0 and not self.landed:  # the estimate's drift from its position track
+            bn, be = self._velocity_bias_now()
+            vn, ve = vn + bn, ve + be
+        return (vn, ve, vd)
 
     def system_status(self) -> int:
         """MAV_STATE of the vehicle."""
@@ -817,7 +848,7 @@ class MockVehicle:
         since_boot_s = self.t_s - self.t_boot_s
         if since_boot_s < cfg.ekf_ready_delay_s - _EPS_S:
             return self.global_position_not_ready(hdg)
-        if cfg.gps_noise_m > 0.0 or cfg.velocity_noise_m_s > 0.0:
+        if cfg.gps_noise_m > 0.0 or cfg.velocity_noise_m_s > 0.0 or cfg.velocity_bias_m_s > 0.0:
             n, e, d = self._noisy_position()
             vn, ve, vd = self._noisy_velocity()
         else:

@@ -160,7 +160,10 @@ def test_mavsdk_px4_arm_takeoff_offboard_velocity():
         wait_for(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 5, "OFFBOARD")
         # PX4's calibrated response: 40 % at once, then a slow creep towards the set-point
         wait_for(lambda: tel.velocity_ned().north_m_s > 1.5, 10, "north velocity towards 2 m/s")
-        assert v.mode == "OFFBOARD" and 1.5 <= v.vn <= 2.05
+        # ... reported: PX4's velocity estimate drifts from the truth (the personality's velocity_bias_m_s),
+        # and its loop flies the estimate, so the truth is within a few drifts of what MAVSDK saw
+        drift = 3.0 * v.cfg.velocity_bias_m_s
+        assert v.mode == "OFFBOARD" and 1.5 - drift <= v.vn <= 2.05 + drift
         off.stop()  # back to Hold
         wait_for(lambda: v.mode == "AUTO.LOITER", 5, "hold after offboard stop")
         wait_for(lambda: abs(tel.velocity_ned().north_m_s) < 0.3, 10, "stopped")

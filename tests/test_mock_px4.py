@@ -85,7 +85,8 @@ def test_takeoff_to_mis_takeoff_alt_then_hold():
 
 
 def test_offboard_requires_setpoint_stream():
-    fleet, c, v = _px4_hover()
+    # without the velocity estimate's drift (its loop flies it: a hovering vehicle moves by it)
+    fleet, c, v = _px4_hover(velocity_bias_m_s=0.0)
     assert px4_set_mode(c, "OFFBOARD") == M.MAV_RESULT_TEMPORARILY_REJECTED
     assert any("Offboard" in m.text for m in c.of_type("STATUSTEXT"))
     # one second of 20 Hz set-points, then the switch is accepted

@@ -231,12 +231,76 @@ def test_the_wobble_is_true_motion_and_absent_on_ardupilot():
     ok = k < len(p)
     v = (p[k[ok], 1:] - p[ok, 1:]) / (p[k[ok], 0] - p[ok, 0])[:, None]
     assert v.std(axis=0).min() > 0.08
-    # ... and without the wobble it does not
+    # ... and without the wobble (and the estimate's drift, which its loop flies: see below) it does not
     _, truth = _mock_cruise("px4", "px4-sitl.yaml", 1, MockConfig(velocity_noise_m_s=0.0, gps_noise_m=0.0,
-                                                                   velocity_wobble=0.0))
+                                                                   velocity_wobble=0.0, velocity_bias_m_s=0.0))
     p = np.array(truth)
     v = (p[k[ok], 1:] - p[ok, 1:]) / (p[k[ok], 0] - p[ok, 0])[:, None]
     assert v.std(axis=0).max() < 0.03
     # ArduCopter SITL holds 5.02 ± 0.016 m/s: its personality does not wobble
     vel, _ = _mock_cruise("ardupilot", "ardupilot-sitl.yaml", 1)
     assert _cruise_wobble(vel)[0] < 0.03
+
+
+# ---------------------------------------------------------------------------- the velocity estimate's drift
+def _track_drift(t, pos, vel, window_s=5.0):
+    """How far a velocity estimate drifts from its own position track: the sd (RMS over the two axes) of the
+    difference between the velocity's mean over ``window_s`` and the position's change over it, divided by it."""
+    import numpy as np
+
+    t, pos, vel = (np.asarray(x, float) for x in (t, pos, vel))
+    w = int(round(window_s / np.median(np.diff(t))))
+    moved = np.concatenate([np.zeros((1, 2)), np.cumsum((vel[1:] + vel[:-1]) / 2 * np.diff(t)[:, None], axis=0)])
+    d = ((moved[w:] - moved[:-w]) - (pos[w:] - pos[:-w])) / (t[w:] - t[:-w])[:, None]
+    return float(np.sqrt((d.std(axis=0) ** 2).mean()))
+
+
+def _recorded_drift():
+    import csv
+
+    with open(REPO / "tests" / "data" / "px4-velocity-track.csv") as fh:
+        rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
+    out = []
+    for key in sorted({(r["draw"], r["vehicle"]) for r in rows}):
+        tr = [r for r in rows if (r["draw"], r["vehicle"]) == key]
+        out.append(_track_drift([float(r["t_s"]) for r in tr], [(float(r["n_m"]), float(r["e_m"])) for r in tr],
+                                [(float(r["vn_m_s"]), float(r["ve_m_s"])) for r in tr]))
+    return out
+
+
+def _mock_drift(personality, config, seed):
+    """The drift of the leader's and follower 2's reported velocity from their reported positions over the last
+    40 s of 60 s of `mavswarm fly config`'s formation on the mock (in memory), as the recording was made."""
+    import dataclasses
+    import tempfile
+
+    from mavswarm.config import load_scenario
+    from test_bridge import in_memory
+
+    sc = load_scenario(REPO / "configs" / config)
+    sc = dataclasses.replace(sc, bridge=dataclasses.replace(sc.bridge, velocity_fusion_s=0.0))
+    with tempfile.TemporaryDirectory() as d:
+        _, _, bridge, tlog = in_memory(personality, sc, Path(d), seed=seed)
+        bridge.setup()
+        bridge.run(60.0)
+        tlog.close()
+        import csv
+
+        rows = [r for r in csv.DictReader(open(Path(d) / "ticks.csv")) if r["phase"] == "formation"]
+    t_end = float(rows[-1]["t_s"])
+    rows = [r for r in rows if float(r["t_s"]) >= t_end - 40.0]
+    t = [float(r["t_s"]) for r in rows]
+    return [_track_drift(t, [(float(r[f"{n}_n_m"]), float(r[f"{n}_e_m"])) for r in rows],
+                         [(float(r[f"{n}_vn_m_s"]), float(r[f"{n}_ve_m_s"])) for r in rows])
+            for n in ("leader", "follower2")]
+
+
+def test_px4_velocity_estimate_drifts_from_its_position_track_like_the_recording():
+    """PX4 SIH's EKF2 velocity drifts from its own position track (0.1-0.3 m/s over 5-s windows; its positions
+    agree with the GPS fixes): the recorded formation flights against the mock's, flown by the same bridge
+    and config; ArduCopter's estimates agree with their positions (its personality: no drift)."""
+    rec = statistics.median(_recorded_drift())
+    assert 0.12 < rec < 0.3  # the recording is what this test says it is
+    got = statistics.median(x for seed in (0, 1) for x in _mock_drift("px4", "px4-sitl.yaml", seed))
+    assert got == pytest.approx(rec, rel=0.3), (got, rec)
+    assert max(_mock_drift("ardupilot", "ardupilot-sitl.yaml", 0)) < 0.03
