@@ -34,6 +34,18 @@ bridge:
   # answer 0.22 s late: the set-point's base velocity follows the measured one over 2 s only, so PX4's own
   # loop rejects the wobble instead of being handed it back (docs/bridge.md)
   velocity_base_s: 2.0
-  # the settle rule's band is at least 3 x the floor that wobble sets, measured on the flight (docs/bridge.md)
+  # PX4 SIH's EKF2 velocity drifts from its own position track (0.1-0.3 m/s over 5-s windows, ~3 s
+  # correlated; its positions agree with the GPS fixes) and its loop flies that estimate: the law uses a
+  # velocity that follows the position track slower than 0.5 s (bridge/estimate.py), and the bridge holds
+  # the leader at v̄ on it in the formation (docs/bridge.md, "The velocity the law uses")
+  velocity_fusion_s: 0.5
+  leader_velocity_gain: 1.0
+  # the settle rule's band is at least 3 x the floor that wobble sets (docs/bridge.md): sigma of the leader's
+  # 2-s mean velocity on a constant (5, 5) m/s set-point, the median of the four recorded boots
+  # (tests/data/px4-cruise-leader.csv: 0.042-0.135 m/s); 2-s means, because the wobble swings at 0.5-0.7 Hz
+  # (a 2-s mean cancels 0.5 Hz); identified, because 15 s of one run-up measured 0.06-0.3 m/s from boot to
+  # boot while the formation's late errors did not follow it
   settle_floor_k: 3.0
+  settle_floor_m_s: 0.096
+  settle_window_s: 2.0
   on_exit: hold                     # AUTO.LOITER

@@ -417,7 +417,10 @@ class BridgeConfig:
     altitude_hold: str = "bridge"  # bridge (climb-rate set-points) | autopilot (PX4: a z position set-point)
     formation_layer_m: float = 0.0  # follower i (0-based) flies the formation this much higher per index
     velocity_base_s: float = 0.0  # the set-point's base velocity follows the measured one over ... s (0: is it)
+    leader_velocity_gain: float = 0.0  # the leader's set-point adds ... x (v̄ - its velocity) (0: v̄ alone)
+    velocity_fusion_s: float = 0.0  # velocities follow each vehicle's position track slower than ... s (0: as reported)
     settle_floor_k: float = 0.0  # each settle tolerance >= k x the noise floor of the leader's wobble (0: nominal)
+    settle_floor_m_s: float = 0.0  # ... that floor identified for the airframe, m/s (0: measured in the run-up)
     settle_window_s: float = 1.0  # the settle rule judges each error's mean over this window (0: the raw errors)
     origin: tuple[float, float, float] | None = None  # None: the leader's first fix
     gcs: str | None = None  # ground-station connection string the swarm's traffic is forwarded to (mavswarm.gcs)
@@ -912,7 +915,10 @@ def _bridge(node: Node) -> BridgeConfig:
         altitude_hold=node.get_str("altitude_hold", d.altitude_hold, choices=("bridge", "autopilot")),
         formation_layer_m=node.get_float("formation_layer_m", d.formation_layer_m, ge=0.0, le=50.0),
         velocity_base_s=node.get_float("velocity_base_s", d.velocity_base_s, ge=0.0, le=60.0),
+        leader_velocity_gain=node.get_float("leader_velocity_gain", d.leader_velocity_gain, ge=0.0, le=3.0),
+        velocity_fusion_s=node.get_float("velocity_fusion_s", d.velocity_fusion_s, ge=0.0, le=60.0),
         settle_floor_k=node.get_float("settle_floor_k", d.settle_floor_k, ge=0.0, le=10.0),
+        settle_floor_m_s=node.get_float("settle_floor_m_s", d.settle_floor_m_s, ge=0.0, le=5.0),
         settle_window_s=node.get_float("settle_window_s", d.settle_window_s, ge=0.0, le=30.0),
         origin=origin,
         gcs=None if node.child("gcs", None).value is None else node.get_str("gcs"),

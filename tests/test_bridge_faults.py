@@ -70,6 +70,19 @@ def test_a_gps_jump_accepted_after_the_window_converges_again(tmp_path):
     assert np.abs(E[-1]).max() < 0.1
 
 
+def test_a_gps_jump_is_no_velocity_to_the_fused_estimate(tmp_path):
+    """With velocities fused with the position track (bridge.velocity_fusion_s) a 3-m jump in 50 ms would read
+    as tens of m/s: the jumped vehicle's filter restarts on it, and its velocity stays what it reports."""
+    bridge, summary, true_sep = fly_with_gps_jump(tmp_path, 0.0, on_position_jump="accept",
+                                                  position_jump_confirm_s=2.0, velocity_fusion_s=0.5)
+    assert summary.outcome == "converged", summary.events
+    [t_jump] = event_times(summary, "follower2: position jumped 3.00 m")
+    t, P, V, E = read_formation(tmp_path / "ticks.csv")
+    near = np.abs(t + bridge.t_engage_s - t_jump) < 3.0
+    assert np.abs(np.diff(V[near, 1, :], axis=0)).max() < 0.3  # the formation still closing: < 6 m/s²
+    assert true_sep["min_m"] > bridge.cfg.min_separation_m
+
+
 def test_a_gps_jump_aborts_after_the_window_by_default(tmp_path):
     bridge, summary, true_sep = fly_with_gps_jump(tmp_path, 0.0, duration_s=30.0)
     assert summary.outcome == ("aborted: follower2: position jumped 3.00 m and stayed "
@@ -87,7 +100,9 @@ def test_an_ardupilot_gps_glitch_is_reported_then_the_ekf_reset_is_caught(tmp_pa
     assert summary.outcome == "converged", summary.events
     [t_glitch] = event_times(summary, "follower2: EKF reports a GPS glitch")
     [t_cleared] = event_times(summary, "follower2: EKF GPS glitch cleared")
-    [t_jump] = event_times(summary, "follower2: position jumped 3.00 m")
+    # the step is measured against the reported velocity while the EKF's reset lands mid-tick: 3.00 +- 0.02 m
+    [(t_jump, text)] = [(t, e) for t, e in summary.events if e.startswith("follower2: position jumped")]
+    assert float(text.split("jumped ")[1].split(" m")[0]) == pytest.approx(3.0, abs=0.02), text
     t_inject = bridge.t_engage_s + 5.0
     late = 1.0 / bridge.cfg.monitor_rate_hz + 0.1  # EKF_STATUS_REPORT comes at the in-flight monitoring rate
     assert t_inject < t_glitch < t_inject + late and t_inject + 3.0 < t_jump < t_inject + 3.2

@@ -102,6 +102,12 @@ def _fly_px4_mock(seed, ideal=False, duration_s=40.0, **bridge):
     """configs/px4-sitl.yaml's bridge on three mock PX4 vehicles in memory (calibrated: with PX4 SIH's cruise
     wobble; or ideal), from crossing take-off spots: the summary, and the formation's logged errors (columns
     follower 2 dx, dy, zx, zy, then follower 3's)."""
+    summary, t, _, E = _fly_px4_mock_track(seed, ideal, duration_s, **bridge)
+    return summary, t, E
+
+
+def _fly_px4_mock_track(seed, ideal=False, duration_s=40.0, **bridge):
+    """:func:`_fly_px4_mock`, with the logged positions (time, vehicle, n/e) before the errors."""
     import dataclasses
     import tempfile
     from pathlib import Path
@@ -117,8 +123,8 @@ def _fly_px4_mock(seed, ideal=False, duration_s=40.0, **bridge):
         bridge.setup()
         summary = bridge.run(duration_s)
         tlog.close()
-        t, _, _, E = read_formation(Path(d) / "ticks.csv")
-    return summary, t, E.reshape(len(E), -1)
+        t, P, _, E = read_formation(Path(d) / "ticks.csv")
+    return summary, t, P, E.reshape(len(E), -1)
 
 
 def test_a_reference_base_lets_the_autopilot_reject_its_own_wobble():

@@ -102,6 +102,9 @@ BAD = [
     ("negative settle floor", _with_bridge(settle_floor_k=-1), ["bridge.settle_floor_k", "-1"]),
     ("absurd velocity base", _with_bridge(velocity_base_s=600), ["bridge.velocity_base_s", "600"]),
     ("velocity base as text", _with_bridge(velocity_base_s="slow"), ["bridge.velocity_base_s", "expected a number"]),
+    ("negative fusion time", _with_bridge(velocity_fusion_s=-0.5), ["bridge.velocity_fusion_s", "-0.5"]),
+    ("absurd leader gain", _with_bridge(leader_velocity_gain=50), ["bridge.leader_velocity_gain", "50"]),
+    ("settle floor as text", _with_bridge(settle_floor_m_s="loud"), ["bridge.settle_floor_m_s", "expected a number"]),
 ]
 
 

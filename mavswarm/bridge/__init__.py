@@ -16,7 +16,9 @@ from any take-off spots, the run-up's moving slots), :mod:`.formation` (the
 stale information), :mod:`.setpoint` (from wanted velocity to the
 set-point sent, with the shortfall compensation), :mod:`.links` (what a
 follower knows of the others, through the delay shim or not),
-:mod:`.records` (``ticks.csv``, ``summary.json``).
+:mod:`.records` (``ticks.csv``, ``summary.json``), :mod:`.estimate` (each
+vehicle's velocity made consistent with its own position track, for an
+estimator whose velocity drifts: PX4 SIH's EKF2).
 
 **From acceleration to a velocity set-point.** Autopilots take velocity
 set-points and track them with a lag. Modelling that lag as first order with
@@ -41,6 +43,7 @@ while the others hold). See docs/bridge.md, "Guards".
 """
 
 from .assembly import AssemblyPlan, AssemblyUnsafe, ic_lead_s, slot_shift
+from .estimate import VelocityFusion
 from .formation import Bridge
 from .guards import FormationAborted, ModeGuard, PositionJumpGuard, SeparationGuard, StaleMonitor, phase_of
 from .links import DelayedLinks, NeighbourLinks, PassThroughLinks, link_lines, make_links
@@ -61,6 +64,7 @@ __all__ = [
     "TickRecorder",
     "ShortfallCompensator",
     "FastLoopGain",
+    "VelocityFusion",
     "SeparationGuard",
     "ModeGuard",
     "PositionJumpGuard",

@@ -29,6 +29,7 @@ from ..taps import Tap, Taps, TickRecord  # taps (issue 16)
 from ..vehicle import NotReady, Vehicle, VehicleError
 from .assembly import (IC_LEAD_MIN_S, IC_LEAD_S, JOIN_RADIUS_M, STAGGER_M, AssemblyPlan, AssemblyUnsafe,  # noqa: F401
                        ic_lead_s, slot_shift)
+from .estimate import VelocityFusion
 from .guards import (MAX_EXTRAPOLATION_S, FormationAborted, ModeGuard, PositionJumpGuard, SeparationGuard,
                      StaleMonitor, phase_of)
 from .links import NeighbourLinks, PassThroughLinks
@@ -45,8 +46,10 @@ CONVERGED_HOLD_S = 5.0
 CONVERGED_HOLD_FRACTION = 0.25
 #: the run-up's last seconds over which the leader's wobble is measured (bridge.settle_floor_k), never
 #: its first FLOOR_SETTLE_S (the leader's own acceleration to its target, and PX4's creep, are no wobble)
-FLOOR_WINDOW_S = 10.0
+FLOOR_WINDOW_S = 15.0
 FLOOR_SETTLE_S = 10.0
+#: the fastest a vehicle is moved back to a spot it holds (take-off climb, the leader in the assembly), m/s
+HOLD_SPEED_M_S = 1.0
 HOLD_CONFIRM_S = 3.0  # how long hold_all waits for every vehicle's heartbeat to report the hold/land mode
 VELOCITY_TOL_M_S = 0.1
 
@@ -153,6 +156,12 @@ class Bridge:
         self.summary.settle_tolerance_m, self.summary.settle_tolerance_m_s = self.tol_m, self.tol_m_s
         self._floor_samples: list | None = [] if self.cfg.settle_floor_k > 0 else None
         self._vbase: tuple = (None, -math.inf, None)  # the set-points' base velocities (_velocity_base)
+        #: velocities consistent with each vehicle's position track (bridge.velocity_fusion_s; estimate.py)
+        self.fusion = (VelocityFusion(len(self.vehicles), self.cfg.velocity_fusion_s)
+                       if self.cfg.velocity_fusion_s > 0 else None)
+        #: (tick time, velocities as the law uses them, leader first): for the set-points of that tick only
+        self._vel_used: tuple[float, np.ndarray] | None = None
+        self._leader_spot: tuple[float, float] | None = None  # where the leader holds during the assembly
         self.gain_filters = [FastLoopGain(self.cfg.velocity_gain, self.cfg.velocity_gain_tau_s) for _ in self.vehicles]
         # the settle rule's moving averages of the largest spacing and velocity errors (see _loop)
         self._settle_window: deque = deque()
@@ -233,6 +242,7 @@ class Bridge:
         reached: set[int] = set()
         period = 1.0 / self.cfg.rate_hz
         self.modes.arm()  # a failsafe during the climb (PX4 SIH: "No valid data from Baro") ends it at once
+        spots: dict[int, tuple[float, float]] = {}  # where each vehicle took off: held while it climbs
         while True:
             self._poll_all()
             self.modes.check(self.clock.now())
@@ -244,9 +254,15 @@ class Bridge:
             if self.clock.now() > deadline:
                 low = [f"{v.name} at {v.state.relative_alt_m:.1f} m" for v in self.vehicles]
                 raise NotReady(f"takeoff to {alt:g} m did not complete: {', '.join(low)}")
-            for v in self.vehicles:
+            for k, v in enumerate(self.vehicles):
+                p = v.state.pos_ned_m
+                if k not in spots and math.isfinite(p[0]) and math.isfinite(p[1]):
+                    spots[k] = (float(p[0]), float(p[1]))
                 if v.dialect == "px4" or v.state.relative_alt_m > alt - 0.5:
-                    v.send_velocity_ned(0.0, 0.0, self._vd(v, alt))
+                    # hold the spot, not zero velocity: a loop that flies a drifting velocity estimate to zero
+                    # drifts with it (PX4 SIH: 1.3 m in a 10-m climb, two vehicles 0.9 m apart at the top)
+                    hn, he = self._hold(v, spots.get(k))
+                    v.send_velocity_ned(hn, he, self._vd(v, alt))
             if self.stop_requested():
                 raise FormationAborted("interrupted during takeoff")
             self.clock.sleep(period)
@@ -303,6 +319,20 @@ class Bridge:
     def _poll_all(self) -> None:
         for v in self.vehicles:
             v.poll()
+
+    def _hold(self, v: Vehicle, spot: tuple[float, float] | None) -> tuple[float, float]:
+        """Horizontal velocity that holds ``spot`` (NE; None: zero), at the run-up gain, at most HOLD_SPEED_M_S."""
+        if spot is None:
+            return 0.0, 0.0
+        p = v.state.pos_ned_m
+        k = self.cfg.runup_gain_1_s
+        hn, he = k * (spot[0] - float(p[0])), k * (spot[1] - float(p[1]))
+        if not (math.isfinite(hn) and math.isfinite(he)):
+            return 0.0, 0.0
+        s = math.hypot(hn, he)
+        if s > HOLD_SPEED_M_S:
+            hn, he = hn * (HOLD_SPEED_M_S / s), he * (HOLD_SPEED_M_S / s)
+        return hn, he
 
     def _vd(self, v: Vehicle, altitude_m: float | None = None) -> float:
         """Down velocity that holds ``altitude_m`` (default: the vehicle's formation altitude)."""
@@ -434,9 +464,12 @@ class Bridge:
             v.takeoff(join_alt)
         self._event(f"{v.name}: ready and armed on its new boot; climbing to {join_alt:g} m")
 
+        p0 = v.state.pos_ned_m
+        spot = (float(p0[0]), float(p0[1])) if math.isfinite(p0[0]) and math.isfinite(p0[1]) else None
+
         def climb() -> None:
             if v.dialect == "px4" or v.state.relative_alt_m > join_alt - 0.5:
-                v.send_velocity_ned(0.0, 0.0, self._vd(v, join_alt))
+                v.send_velocity_ned(*self._hold(v, spot), self._vd(v, join_alt))  # over its spot (setup)
 
         until(lambda: abs(v.state.relative_alt_m - join_alt) < 0.5, lambda: "climbing", climb)
 
@@ -473,13 +506,19 @@ class Bridge:
         means is one vehicle's wobble σ. A follower's velocity error is the difference of two such
         vehicles (√2·σ), and the law turns a velocity error into spacing over b/a seconds (its slowest
         follower). With k = 3 the band holds the floor's excursions over a minute; below the floor
-        no settling time exists. See docs/bridge.md, "Settling on real telemetry"."""
+        no settling time exists. ``settle_floor_m_s`` > 0 gives σ as identified for the airframe
+        instead (PX4 SIH: from the recorded leader; a 15-s run-up measures it to ±20 % at best, and
+        boots differed more). See docs/bridge.md, "Settling on real telemetry"."""
         samples, self._floor_samples = self._floor_samples, None
         w = max(self.cfg.settle_window_s, 1.0 / self.cfg.rate_hz)
-        if not samples or samples[-1][0] - samples[0][0] < 3.0 * w:
+        if self.cfg.settle_floor_m_s > 0.0:
+            sigma, how = self.cfg.settle_floor_m_s, "identified for this airframe (bridge.settle_floor_m_s)"
+        elif not samples or samples[-1][0] - samples[0][0] < 3.0 * w:
             self._event("settle rule: too short a run-up to measure the noise floor; nominal tolerances")
             return
-        sigma = noise_floor_m_s(samples, w, self.cfg.rate_hz)
+        else:
+            sigma = noise_floor_m_s(samples, w, self.cfg.rate_hz)
+            how = "measured in the run-up"
         tau_s = max(max(g.b / g.a for g in (f.gains_x, f.gains_y)) for f in self.sc.formation.followers)
         floor_v = math.sqrt(2.0) * sigma
         kf = self.cfg.settle_floor_k
@@ -488,7 +527,7 @@ class Bridge:
         s = self.summary
         s.noise_floor_m_s, s.settle_tolerance_m, s.settle_tolerance_m_s = sigma, self.tol_m, self.tol_m_s
         self._event(f"settle rule: within {self.tol_m:.2f} m / {self.tol_m_s:.2f} m/s ({kf:g} x the floor of the "
-                    f"leader's wobble, {sigma:.3f} m/s sd of {w:g}-s means in the run-up; nominal "
+                    f"leader's wobble, {sigma:.3f} m/s sd of {w:g}-s means, {how}; nominal "
                     f"{SPACING_TOL_M:g} m / {VELOCITY_TOL_M_S:g} m/s)")
 
     def _settle_errors(self, now: float, e_spacing: np.ndarray, e_vel: np.ndarray) -> tuple[float, float]:
@@ -514,6 +553,7 @@ class Bridge:
         """Plan the assembly on its first tick, then advance its stages (see :class:`AssemblyPlan`)."""
         plan = self.assembly
         if not plan.spots_m:
+            self._leader_spot = (float(P[0][0]), float(P[0][1]))
             try:
                 planned = plan.start(P, [(P[0][0] - o[0], P[0][1] - o[1]) for o in self._offsets])
             except AssemblyUnsafe as exc:
@@ -573,7 +613,9 @@ class Bridge:
         now = self.clock.now()
         comp = self.compensators[k]
         if comp.gain_1_s > 0.0:
-            vel = v.state.vel_ned_m_s
+            used = self._vel_used
+            fresh = used is not None and 0.0 <= now - used[0] < 0.5 / self.cfg.rate_hz
+            vel = used[1][k] if fresh else v.state.vel_ned_m_s  # outside the tick (a rejoin): as reported
             vn, ve = comp.command(now, vn, ve, float(vel[0]), float(vel[1]), clamped=sp > top)
         if self.cfg.velocity_gain != 1.0:
             vn, ve = self.gain_filters[k].command(now, vn, ve)
@@ -779,6 +821,11 @@ class Bridge:
             age = np.array([min(max(now - st.t_rx_s, 0.0), MAX_EXTRAPOLATION_S) for st in states])
             vel = v3[:, :2]
             pos = p3[:, :2] + age[:, None] * vel  # (n+1, 2)
+            if self.fusion is not None:  # the velocity that the position track confirms (estimate.py)
+                if self.jumps.jumping:  # a jumped position is no track: restart on the new one
+                    self.fusion.reset(self.jumps.jumping)
+                vel = self.fusion.update(now, pos, vel)
+            self._vel_used = (now, vel)
             # ---- separation (3-D) and geofence guards
             dmin = self._separation_guard(p3_list, now)
             far = np.hypot(pos[:, 0], pos[:, 1]).max()
@@ -805,13 +852,22 @@ class Bridge:
                     if phase == "formation":
                         self._set_settle_tolerances()
                     elif now >= self.t_engage_s - min(FLOOR_WINDOW_S, cfg.runup_s - FLOOR_SETTLE_S):
-                        self._floor_samples.append((now, float(vel[0, 0]), float(vel[0, 1])))
+                        # as reported: the wobble the formation cannot beat, not the slow drift it rejects
+                        self._floor_samples.append((now, float(v3[0, 0]), float(v3[0, 1])))
             # leader: hover while assembling, then its target velocity (the current leg's after t = 0)
             if phase == "assemble":
                 self.vbar = np.zeros(2)
             else:
                 self.vbar = np.array(self.sc.formation.leader_velocity_at(now - self.t_engage_s), float)
-            self._send(self.vehicles[0], self.vbar.copy())
+            lead = self.vbar.copy()
+            if phase == "assemble" and self.assembly.spots_m:
+                # the plan's geometry is the leader where it was when the plan was made: it holds that spot
+                lead += self._hold(self.vehicles[0], self._leader_spot)
+            if phase == "formation" and cfg.leader_velocity_gain > 0.0:
+                # hold the leader at v̄ against what its own loop lets through (its estimate's drift, wobble);
+                # not in the run-up, where the settle rule measures what a constant set-point leaves
+                lead += cfg.leader_velocity_gain * (self.vbar - vel[0])
+            self._send(self.vehicles[0], lead)
             cmds = np.zeros((n, 2))
             us = np.zeros((n, 2))
             delays = np.full((n, 2), np.nan)

@@ -183,6 +183,11 @@ class PositionJumpGuard:
         self.held = {i + 1 for k in self._jump for i in np.flatnonzero(self.uses[:, k])}
         return self.held
 
+    @property
+    def jumping(self) -> list[int]:
+        """The vehicle indices whose position jump is under confirmation."""
+        return list(self._jump)
+
 
 class StaleMonitor:
     """Events when a follower starts and stops holding on stale information.

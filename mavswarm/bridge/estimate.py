@@ -1,0 +1,87 @@
+"""Each vehicle's velocity, made consistent with its own position track.
+
+The law sums spacing terms (from positions) and velocity terms (from velocities). When a
+vehicle's velocity estimate drifts from its position track, the two disagree and the law
+balances them: the velocity terms ask for a standing spacing error of (b/a)·bias. PX4 SIH's
+EKF2 does this: over 5-s windows its reported velocity differs from its position's rate of
+change by 0.1 (north) to 0.3 m/s (east) sd, slowly (about 3 s), in cruise and in hover, while
+its position agrees with the raw GPS fixes (GPS_RAW_INT) to the GPS's own noise (0.06-0.09 m/s
+over the same windows; docs/bridge.md, "The velocity the law uses"). ArduCopter SITL's
+estimates agree to 0.01 m/s.
+
+:class:`VelocityFusion` is a second-order complementary filter per vehicle and axis, on the
+reported position p and velocity v at every tick:
+
+.. math:: \\dot{\\hat p} = v + \\beta + 2\\omega (p - \\hat p), \\qquad
+          \\dot\\beta = \\omega^2 (p - \\hat p), \\qquad \\hat v = v + \\beta
+
+with ω = 1/``bridge.velocity_fusion_s``. Below ω the fused velocity is the position's rate of
+change, above it the reported velocity (critically damped: no overshoot of a bias step). A
+track whose velocity is consistent with its positions comes out unchanged (β → 0). A gap in the
+ticks longer than ``GAP_S``, or a non-finite sample, restarts the vehicle's filter at its
+reported state. Numpy, vectorised over the vehicles.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["VelocityFusion"]
+
+
+class VelocityFusion:
+    """Position-consistent horizontal velocities for ``count`` vehicles.
+
+    Parameters
+    ----------
+    count : int
+        Vehicles (rows of the arrays given to :meth:`update`).
+    time_constant_s : float
+        1/ω: slower than this, the velocity follows the position track (> 0).
+    """
+
+    #: A tick gap longer than this restarts every vehicle's filter (a hold, a reboot, a lost link).
+    GAP_S = 0.5
+
+    def __init__(self, count: int, time_constant_s: float):
+        if not time_constant_s > 0.0:
+            raise ValueError(f"time_constant_s: expected > 0, got {time_constant_s!r}")
+        self.omega = 1.0 / float(time_constant_s)
+        self.pos_hat = np.full((count, 2), np.nan)
+        self.bias = np.zeros((count, 2))
+        self.vel_prev = np.zeros((count, 2))
+        self.t_s = -math.inf
+
+    def reset(self, rows=None) -> None:
+        """Restart the filter of these vehicles (all: None) at their next sample."""
+        sel = slice(None) if rows is None else list(rows)
+        self.pos_hat[sel] = np.nan
+        self.bias[sel] = 0.0
+
+    def update(self, now_s: float, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
+        """The fused velocities (count, 2) at ``now_s`` from the reported positions and velocities."""
+        pos = np.asarray(pos_m, float)
+        vel = np.asarray(vel_m_s, float)
+        dt, self.t_s = now_s - self.t_s, now_s
+        if not 0.0 <= dt <= self.GAP_S:
+            self.reset()
+            dt = 0.0
+        bad = ~(np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1))
+        if bad.any():
+            self.reset(np.flatnonzero(bad))
+        new = np.isnan(self.pos_hat).any(axis=1) & ~bad
+        self.pos_hat[new] = pos[new]
+        self.bias[new] = 0.0
+        self.vel_prev[new] = vel[new]
+        w = self.omega
+        # predict with the reported velocity (trapezoidal: exact for a constant acceleration) and the bias,
+        # then correct towards the position
+        ph = self.pos_hat + (0.5 * (vel + self.vel_prev) + self.bias) * dt
+        self.vel_prev = np.where(bad[:, None], self.vel_prev, vel)
+        e = pos - ph
+        ph = ph + 2.0 * w * dt * e
+        self.bias = np.where(bad[:, None], 0.0, self.bias + w * w * dt * e)
+        self.pos_hat = np.where(bad[:, None], np.nan, ph)
+        return np.where(bad[:, None], vel, vel + self.bias)
