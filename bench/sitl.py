@@ -196,9 +196,19 @@ def _reference(sc, P0, V0, duration_s: float, response: dict | None):
                               leader_pos0_m=P0[0], accel_max_m_s2=accel, **extra)
 
 
-def reference_rms(sc, rows, response: dict | None = None) -> float:
+def _moving_mean(t: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:
+    """Each row's mean over the rows of the last ``window_s`` (causal, as the bridge's settle rule)."""
+    c = np.concatenate([np.zeros((1, *x.shape[1:])), np.cumsum(x, axis=0)])
+    i = np.arange(len(t))
+    j = np.searchsorted(t, t - window_s, side="right")
+    return (c[i + 1] - c[j]) / (i + 1 - j).reshape(-1, *([1] * (x.ndim - 1)))
+
+
+def reference_rms(sc, rows, response: dict | None = None, window_s: float = 0.0) -> float:
     """RMS distance of the logged formation errors from the reference simulator's (:func:`_reference`,
-    started from the logged state at engagement), relative to the initial error norm."""
+    started from the logged state at engagement), relative to the initial error norm. ``window_s`` > 0:
+    both trajectories as the settle rule sees them, each error's moving mean over that window (the
+    airframe's wobble and the telemetry noise, which no simulator run reproduces sample by sample, out)."""
     names = [f"follower{f.id}" for f in sc.formation.followers]
     f_rows = [r for r in rows if r["phase"] == "formation"]
     if len(f_rows) < 2:
@@ -213,7 +223,10 @@ def reference_rms(sc, rows, response: dict | None = None) -> float:
     ft = _reference(sc, P[0], V[0], t[-1], response)
     idx = np.clip(np.round(t / 1e-3).astype(int), 0, len(ft.t_s) - 1)
     ref = np.concatenate([ft.spacing_error_m[idx], ft.velocity_error_m_s[idx]], axis=2)
-    return float(np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / max(np.linalg.norm(E[0]), 1e-9))
+    norm = max(np.linalg.norm(E[0]), 1e-9)
+    if window_s > 0.0:
+        E, ref = _moving_mean(t, E, window_s), _moving_mean(t, ref, window_s)
+    return float(np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / norm)
 
 
 def reference_settling_s(sc, rows, response: dict | None = None, tol_m: float = SPACING_TOL_M,
@@ -285,11 +298,20 @@ def fly_draw(autopilot: str, binary: Path, spots, run_dir: Path, args) -> dict:
     if not runs:
         row["outcome"] = f"no summary (fly exit {code}; see {run_dir / 'fly.log'})"
         return row
-    s = json.loads(runs[-1].read_text())
-    if not (runs[-1].parent / "ticks.csv").exists():  # ended before the loop (setup failed)
-        row.update(outcome=s["outcome"], min_separation_m=s["min_separation_m"], run_dir=str(runs[-1].parent))
+    return analyse_run(autopilot, sc, runs[-1].parent, row)
+
+
+def analyse_run(autopilot: str, sc, run: Path, row: dict) -> dict:
+    """``row`` with one flight's figures: its summary, and its ticks against the reference simulator."""
+    s = json.loads((run / "summary.json").read_text())
+    if not (run / "ticks.csv").exists():  # ended before the loop (setup failed)
+        row.update(outcome=s["outcome"], min_separation_m=s["min_separation_m"], run_dir=str(run))
         return row
-    ticks = read_ticks(runs[-1].parent / "ticks.csv")
+    ticks = read_ticks(run / "ticks.csv")
+    if not any(r["phase"] == "formation" for r in ticks):  # aborted before the formation
+        row.update(outcome=s["outcome"], min_separation_m=s["min_separation_m"], run_dir=str(run),
+                   assembly_min_separation_m=assembly_min_separation(ticks))
+        return row
     tol = dict(tol_m=s.get("settle_tolerance_m") or SPACING_TOL_M, tol_m_s=s.get("settle_tolerance_m_s") or VELOCITY_TOL_M_S)
     row.update(outcome=s["outcome"], settling_time_s=s["settling_time_s"],
                settle_tolerance_m=tol["tol_m"], settle_tolerance_m_s=tol["tol_m_s"],
@@ -297,9 +319,10 @@ def fly_draw(autopilot: str, binary: Path, spots, run_dir: Path, args) -> dict:
                worst_spacing_error_m=s["worst_spacing_error_m"], min_separation_m=s["min_separation_m"],
                assembly_min_separation_m=assembly_min_separation(ticks),
                reference_rms=reference_rms(sc, ticks, RESPONSE[autopilot]),
+               reference_rms_smoothed=reference_rms(sc, ticks, RESPONSE[autopilot], sc.bridge.settle_window_s),
                reference_settling_s=reference_settling_s(sc, ticks, RESPONSE[autopilot], **tol),
                ideal_settling_s=reference_settling_s(sc, ticks, **tol),
-               run_dir=str(runs[-1].parent))
+               run_dir=str(run))
     return row
 
 
@@ -333,9 +356,14 @@ def figure(ticks_csv: Path, path: Path, title: str) -> Path:
             ax2.plot(t, [float(r[f"{nm}_{k}"]) for r in f_rows], ls, lw=1, label=f"{nm} {k[:2]} (m)")
         for k, ls in (("zx_m_s", "-"), ("zy_m_s", "--")):
             ax2.plot(t, [float(r[f"{nm}_{k}"]) for r in f_rows], ls, lw=0.7, alpha=0.6, label=f"{nm} {k[:2]} (m/s)")
-    ax2.axhline(0.2, color="k", lw=0.5, ls=":")
-    ax2.axhline(-0.2, color="k", lw=0.5, ls=":")
-    ax2.set(xlabel="formation time (s)", ylabel="error", title="spacing (δ) and velocity (z) errors; ±0.2 dotted")
+    try:  # the flight's settle band (raised to its noise floor on PX4), else the nominal spacing one
+        band = float(json.loads((ticks_csv.parent / "summary.json").read_text())["settle_tolerance_m"])
+    except (OSError, ValueError, KeyError, TypeError):
+        band = SPACING_TOL_M
+    ax2.axhline(band, color="k", lw=0.5, ls=":")
+    ax2.axhline(-band, color="k", lw=0.5, ls=":")
+    ax2.set(xlabel="formation time (s)", ylabel="error",
+            title=f"spacing (δ) and velocity (z) errors; the settle band ±{band:.2g} dotted")
     ax2.legend(fontsize=7, ncol=2)
     fig.suptitle(title)
     fig.tight_layout()
@@ -355,9 +383,14 @@ def campaign(autopilot: str, binary: Path, args) -> dict:
         row = fly_draw(autopilot, binary, spots, run_dir, args)
         rows.append(row)
         print(json.dumps({"autopilot": autopilot, "draw": k, **row}), file=sys.stderr, flush=True)
+    return summarise(rows, str(binary), guard)
+
+
+def summarise(rows: list[dict], binary: str, guard: float) -> dict:
+    """One autopilot's campaign figures from its rows."""
     seps = [r["min_separation_m"] for r in rows if isinstance(r.get("min_separation_m"), (int, float))]
     return {
-        "binary": str(binary),
+        "binary": binary,
         "draws": len(rows),
         "crossing_draws": sum(bool(r.get("joins_cross")) for r in rows),
         "converged": sum(r.get("outcome") == "converged" for r in rows),
@@ -371,10 +404,53 @@ def campaign(autopilot: str, binary: Path, args) -> dict:
             and r["settling_time_s"] <= 1.5 * max(r["reference_settling_s"], 1.0 / 20) for r in rows),
         "rms_within_25_percent": sum(isinstance(r.get("reference_rms"), float) and r["reference_rms"] <= 0.25
                                      for r in rows),
+        # ... and as the settle rule sees them (settle_window_s means of both)
+        "rms_within_25_percent_smoothed": sum(isinstance(r.get("reference_rms_smoothed"), float)
+                                              and r["reference_rms_smoothed"] <= 0.25 for r in rows),
         "min_separation_m": min(seps) if seps else None,
         "guard_m": guard,
         "rows": rows,
     }
+
+
+def draw_figure(autopilot: str, rows: list[dict], png: str) -> Path | None:
+    """The first crossing draw that flew to the end (else the first such draw) into ``png``."""
+    flown = [r for r in rows if r.get("run_dir") and r.get("worst_spacing_error_m") is not None]
+    pick = next((r for r in flown if r.get("joins_cross")), flown[0] if flown else None)
+    if pick is None:
+        return None
+    return figure(Path(pick["run_dir"]) / "ticks.csv", Path(png), f"{autopilot}: {pick['outcome']}, take-off spots "
+                  f"{pick['spots_ne_m']}" + (" (joins cross)" if pick.get("joins_cross") else ""))
+
+
+def reanalyse(path: Path) -> int:
+    """Print a campaign's JSON again with every flown draw's figures recomputed from its run directory
+    (the draw's config.yaml where it had one, else the autopilot's config as it is now)."""
+    try:
+        out = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        print(f"bench/sitl.py: --reanalyse {path}: {exc}", file=sys.stderr)
+        return 2
+    for a in ("ardupilot", "px4"):
+        if a not in out:
+            continue
+        rows = []
+        for r in out[a]["rows"]:
+            run = Path(r["run_dir"]) if r.get("run_dir") else None
+            if run is None or not (run / "summary.json").exists():
+                rows.append(r)
+                continue
+            draw_cfg = run.parent.parent / "config.yaml"
+            sc = load_scenario(draw_cfg if draw_cfg.exists() else CONFIGS[a])
+            keep = {k: r[k] for k in ("spots_ne_m", "joins_cross", "exit", "wall_s") if k in r}
+            rows.append(analyse_run(a, sc, run, keep))
+        figure_png = out[a].get("figure")
+        out[a] = summarise(rows, out[a].get("binary", ""), load_scenario(CONFIGS[a]).bridge.min_separation_m)
+        if figure_png:
+            out[a]["figure"] = str(draw_figure(a, rows, figure_png))
+    out["reanalysed_from"] = str(path)
+    print(json.dumps(out, indent=2))
+    return 0
 
 
 def main() -> int:
@@ -394,7 +470,11 @@ def main() -> int:
     ap.add_argument("--figure", default=None, metavar="PNG",
                     help="also draw the first crossing draw that flew to the end (else the first draw) into PNG")
     ap.add_argument("--netns", default=None, help="make this loopback-only network namespace and run inside it")
+    ap.add_argument("--reanalyse", default=None, metavar="JSON",
+                    help="fly nothing: recompute a campaign's figures from its JSON's run directories")
     args = ap.parse_args()
+    if args.reanalyse:
+        return reanalyse(Path(args.reanalyse))
     if not 1 <= args.draws <= 1000 or not args.duration > 0 or not 0 < args.speedup <= 20:
         print("bench/sitl.py: --draws 1..1000, --duration > 0, --speedup in (0, 20]", file=sys.stderr)
         return 2
@@ -418,12 +498,8 @@ def main() -> int:
     for a in args.autopilot:
         out[a] = campaign(a, Path(binaries[a]), args)
         if args.figure:
-            flown = [r for r in out[a]["rows"] if r.get("run_dir") and r.get("worst_spacing_error_m") is not None]
-            pick = next((r for r in flown if r["joins_cross"]), flown[0] if flown else None)
-            if pick is not None:
-                png = Path(args.figure.replace("{autopilot}", a))
-                figure(Path(pick["run_dir"]) / "ticks.csv", png, f"{a}: {pick['outcome']}, take-off spots "
-                       f"{pick['spots_ne_m']}" + (" (joins cross)" if pick["joins_cross"] else ""))
+            png = draw_figure(a, out[a]["rows"], args.figure.replace("{autopilot}", a))
+            if png is not None:
                 out[a]["figure"] = str(png)
     print(json.dumps(out, indent=2))
     return 0
