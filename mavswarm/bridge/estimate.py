@@ -72,8 +72,7 @@ class VelocityFusion:
         if bad.any():
             self.reset(np.flatnonzero(bad))
         new = np.isnan(self.pos_hat).any(axis=1) & ~bad
-        self.pos_hat[new] = pos[new]
-        self.bias[new] = 0.0
+        self.pos_hat[new] = pos[new]  # (a reset left their bias at 0)
         self.vel_prev[new] = vel[new]
         w = self.omega
         # predict with the reported velocity (trapezoidal: exact for a constant acceleration) and the bias,

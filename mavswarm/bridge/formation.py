@@ -159,8 +159,6 @@ class Bridge:
         #: velocities consistent with each vehicle's position track (bridge.velocity_fusion_s; estimate.py)
         self.fusion = (VelocityFusion(len(self.vehicles), self.cfg.velocity_fusion_s)
                        if self.cfg.velocity_fusion_s > 0 else None)
-        #: (tick time, velocities as the law uses them, leader first): for the set-points of that tick only
-        self._vel_used: tuple[float, np.ndarray] | None = None
         self._leader_spot: tuple[float, float] | None = None  # where the leader holds during the assembly
         self.gain_filters = [FastLoopGain(self.cfg.velocity_gain, self.cfg.velocity_gain_tau_s) for _ in self.vehicles]
         # the settle rule's moving averages of the largest spacing and velocity errors (see _loop)
@@ -242,7 +240,7 @@ class Bridge:
         reached: set[int] = set()
         period = 1.0 / self.cfg.rate_hz
         self.modes.arm()  # a failsafe during the climb (PX4 SIH: "No valid data from Baro") ends it at once
-        spots: dict[int, tuple[float, float]] = {}  # where each vehicle took off: held while it climbs
+        spots: dict[int, tuple[float, float] | None] = {}  # where each vehicle took off: held while it climbs
         while True:
             self._poll_all()
             self.modes.check(self.clock.now())
@@ -255,9 +253,8 @@ class Bridge:
                 low = [f"{v.name} at {v.state.relative_alt_m:.1f} m" for v in self.vehicles]
                 raise NotReady(f"takeoff to {alt:g} m did not complete: {', '.join(low)}")
             for k, v in enumerate(self.vehicles):
-                p = v.state.pos_ned_m
-                if k not in spots and math.isfinite(p[0]) and math.isfinite(p[1]):
-                    spots[k] = (float(p[0]), float(p[1]))
+                if spots.get(k) is None:
+                    spots[k] = self._spot(v)
                 if v.dialect == "px4" or v.state.relative_alt_m > alt - 0.5:
                     # hold the spot, not zero velocity: a loop that flies a drifting velocity estimate to zero
                     # drifts with it (PX4 SIH: 1.3 m in a 10-m climb, two vehicles 0.9 m apart at the top)
@@ -319,6 +316,12 @@ class Bridge:
     def _poll_all(self) -> None:
         for v in self.vehicles:
             v.poll()
+
+    @staticmethod
+    def _spot(v: Vehicle) -> tuple[float, float] | None:
+        """Where ``v`` is now (NE), to hold; None while it has no position."""
+        p = v.state.pos_ned_m
+        return (float(p[0]), float(p[1])) if math.isfinite(p[0]) and math.isfinite(p[1]) else None
 
     def _hold(self, v: Vehicle, spot: tuple[float, float] | None) -> tuple[float, float]:
         """Horizontal velocity that holds ``spot`` (NE; None: zero), at the run-up gain, at most HOLD_SPEED_M_S."""
@@ -464,8 +467,7 @@ class Bridge:
             v.takeoff(join_alt)
         self._event(f"{v.name}: ready and armed on its new boot; climbing to {join_alt:g} m")
 
-        p0 = v.state.pos_ned_m
-        spot = (float(p0[0]), float(p0[1])) if math.isfinite(p0[0]) and math.isfinite(p0[1]) else None
+        spot = self._spot(v)
 
         def climb() -> None:
             if v.dialect == "px4" or v.state.relative_alt_m > join_alt - 0.5:
@@ -597,7 +599,10 @@ class Bridge:
         self._vbase = (base, now, np.array(accel, dtype=float))
         return base
 
-    def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None) -> None:
+    def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None,
+              measured: Sequence[float] | None = None) -> None:
+        """Send ``vel_xy`` as the set-point that makes ``v`` fly it; ``measured``: its velocity as this tick's
+        law uses it (position-consistent with ``velocity_fusion_s``), else as reported (outside the tick)."""
         k = self._k(v)
         if self.jumps.held and k in self.jumps.held:
             # acting on a jumped position: keep the velocity (it is not affected), no climb or descent
@@ -613,9 +618,7 @@ class Bridge:
         now = self.clock.now()
         comp = self.compensators[k]
         if comp.gain_1_s > 0.0:
-            used = self._vel_used
-            fresh = used is not None and 0.0 <= now - used[0] < 0.5 / self.cfg.rate_hz
-            vel = used[1][k] if fresh else v.state.vel_ned_m_s  # outside the tick (a rejoin): as reported
+            vel = v.state.vel_ned_m_s if measured is None else measured
             vn, ve = comp.command(now, vn, ve, float(vel[0]), float(vel[1]), clamped=sp > top)
         if self.cfg.velocity_gain != 1.0:
             vn, ve = self.gain_filters[k].command(now, vn, ve)
@@ -825,7 +828,6 @@ class Bridge:
                 if self.jumps.jumping:  # a jumped position is no track: restart on the new one
                     self.fusion.reset(self.jumps.jumping)
                 vel = self.fusion.update(now, pos, vel)
-            self._vel_used = (now, vel)
             # ---- separation (3-D) and geofence guards
             dmin = self._separation_guard(p3_list, now)
             far = np.hypot(pos[:, 0], pos[:, 1]).max()
@@ -867,7 +869,7 @@ class Bridge:
                 # hold the leader at v̄ against what its own loop lets through (its estimate's drift, wobble);
                 # not in the run-up, where the settle rule measures what a constant set-point leaves
                 lead += cfg.leader_velocity_gain * (self.vbar - vel[0])
-            self._send(self.vehicles[0], lead)
+            self._send(self.vehicles[0], lead, measured=vel[0])
             cmds = np.zeros((n, 2))
             us = np.zeros((n, 2))
             delays = np.full((n, 2), np.nan)
@@ -904,7 +906,7 @@ class Bridge:
                 else:
                     cmds = self._velocity_base(now, fvel, us) + us * period
                 for i in range(n):
-                    self._send(self.vehicles[i + 1], cmds[i])
+                    self._send(self.vehicles[i + 1], cmds[i], measured=vel[i + 1])
             else:
                 t_rel = -math.inf if phase == "assemble" else now - self.t_engage_s
                 d0, z0 = self._ics
@@ -929,10 +931,10 @@ class Bridge:
                             sp = min(cfg.speed_max_m_s, k * slot_err, math.sqrt(cfg.accel_max_m_s2 * slot_err))
                             f = sp / max(slot_err, 1e-9)
                             cmds[i] = (V[0][0] + ex * f, V[0][1] + ey * f)
-                        self._send(self.vehicles[me], cmds[i], plan.altitude_for(i))
+                        self._send(self.vehicles[me], cmds[i], plan.altitude_for(i), measured=vel[me])
                     else:
                         cmds[i] = (V[0][0] + wx + k * ex, V[0][1] + wy + k * ey)
-                        self._send(self.vehicles[me], cmds[i])
+                        self._send(self.vehicles[me], cmds[i], measured=vel[me])
             self.tick_latency_s.append(time.perf_counter() - t_read)
             self.summary.ticks += 1
             if phase == "formation":
