@@ -28,6 +28,11 @@ Scheduling: one thread, a ``select`` with a timeout up to ``spin_s`` before
 the next due time, then a busy wait on ``time.perf_counter`` to the due time
 (asyncio timers miss by about a millisecond; this does not). The proxy
 records, per packet, how late it actually sent against the due time.
+
+Stopping (:meth:`ShimProxy.stop`, a signal): :func:`main_loop` then
+:meth:`ShimProxy.drain`\ s the lines — messages already taken are delivered
+at their due times if that is within ``DRAIN_GRACE_S``; later ones are counted
+``in_flight`` in the summary.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ __all__ = ["split_frames", "FrameInfo", "ProxyError", "ShimProxy", "parse_hostpo
            "main_loop", "set_realtime"]
 
 MSG_GLOBAL_POSITION_INT = 33
+DRAIN_GRACE_S = 1.0  # on stop: messages already taken are delivered if due within this
 _V1, _V2 = 0xFE, 0xFD
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("@qq")
@@ -463,6 +469,29 @@ class ShimProxy:
                 next_tick += tick_s
                 on_tick()
 
+    def drain(self, grace_s: float = DRAIN_GRACE_S) -> int:
+        """Deliver what is still in flight at its due time, for at most ``grace_s``; read nothing new.
+
+        A stopped proxy is a link that stops taking messages, not one that loses
+        those it had already taken. Whatever is due later than ``grace_s`` from
+        now stays ``in_flight`` in the summary. Returns the number delivered.
+        """
+        clock = self.clock
+        t_end = clock.now() + max(grace_s, 0.0)
+        wall_end = time.monotonic() + max(grace_s, 0.0) + 0.1  # an injected clock that stands still ends it too
+        n0 = sum(line.stats.delivered for line in self.lines.values())
+        while True:
+            due = self._next_due()
+            if due is None or due > t_end or time.monotonic() > wall_end:
+                break
+            now = clock.now()
+            if due - now > self.spin_s:
+                time.sleep(min(due - now - self.spin_s, 0.05))
+                continue
+            if now >= due:
+                self._deliver(now)
+        return sum(line.stats.delivered for line in self.lines.values()) - n0
+
     # -- statistics ------------------------------------------------------------
     def lateness_s(self) -> np.ndarray:
         """Recent (up to 65536) send-start time minus due time, seconds, measured in the proxy."""
@@ -576,5 +605,9 @@ def main_loop(proxy: ShimProxy, stats_interval_s: float, out: TextIO = sys.stder
     try:
         proxy.run(until=until, on_tick=tick, tick_s=stats_interval_s if stats_interval_s > 0 else 1.0)
     except KeyboardInterrupt:
+        pass
+    try:
+        proxy.drain()
+    except KeyboardInterrupt:  # a second Ctrl-C: leave the rest in flight
         pass
     return proxy.summary()

@@ -340,6 +340,40 @@ def test_signal_prints_the_summary_and_exits_cleanly(tmp_path, sig):
     assert summary["counters"]["datagrams_in"] == 0 and summary["config"]["mode"] == "constant"
 
 
+@pytest.mark.parametrize("delay_s, delivered", [(0.6, True), (3.0, False)])
+def test_a_stopped_proxy_delivers_what_it_already_took(tmp_path, delay_s, delivered):
+    """SIGTERM while a message is in its delay: it arrives when due (within the 1-s grace), not early, not lost;
+    one due later stays ``in_flight`` in the summary and the proxy still exits promptly."""
+    px = Proxy(tmp_path, f"shim:\n  mode: constant\n  constant_delay_s: {delay_s}\n", "--stats-interval-s", "0.02")
+    veh = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        veh.bind(("127.0.0.1", px.forward_port))
+        veh.settimeout(5.0)
+        gcs.bind(("127.0.0.1", 0))
+        m = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+        frame = m.heartbeat_encode(6, 8, 0, 0, 4).pack(m)
+        t_sent = time.perf_counter()
+        gcs.sendto(frame, ("127.0.0.1", px.listen_port))
+        wait_for(lambda: any("up/255: n 1" in x for x in px.err_lines), 5, "the proxy to take the message")
+        t_stop = time.perf_counter()
+        summary = px.stop(signal.SIGTERM)
+        t_exit = time.perf_counter()
+        link = summary["links"]["up/255"]
+        if delivered:
+            data, _ = veh.recvfrom(2048)
+            t_rx = time.perf_counter()
+            assert data == frame and t_rx - t_sent >= delay_s - 1e-3
+            assert link["delivered"] == 1 and link["in_flight"] == 0
+        else:
+            assert link["delivered"] == 0 and link["in_flight"] == 1
+            assert t_exit - t_stop < 3.0  # the grace (1 s) and the interpreter's exit, not the 3-s delay
+    finally:
+        px.kill()
+        veh.close()
+        gcs.close()
+
+
 # --------------------------------------------------------------------------- #
 # Framing
 # --------------------------------------------------------------------------- #
