@@ -478,15 +478,14 @@ class ShimProxy:
         """
         clock = self.clock
         t_end = clock.now() + max(grace_s, 0.0)
-        wall_end = time.monotonic() + max(grace_s, 0.0) + 0.1  # an injected clock that stands still ends it too
         n0 = sum(line.stats.delivered for line in self.lines.values())
         while True:
             due = self._next_due()
-            if due is None or due > t_end or time.monotonic() > wall_end:
+            if due is None or due > t_end:
                 break
             now = clock.now()
             if due - now > self.spin_s:
-                time.sleep(min(due - now - self.spin_s, 0.05))
+                clock.sleep(due - now - self.spin_s)
                 continue
             if now >= due:
                 self._deliver(now)
