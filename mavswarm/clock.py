@@ -2,7 +2,9 @@
 
 Every piece of logic reads time from a clock object and waits through it:
 
-* :class:`WallClock` — monotonic wall time; ``sleep`` really waits.
+* :class:`WallClock` — monotonic wall time; ``sleep`` really waits, and
+  ``wait_readable`` waits for a socket as well (so telemetry can be read, and
+  time-stamped, as it arrives rather than at the next tick).
 * :class:`VirtualClock` — time moves only when ``sleep``/``advance`` is called;
   hooks registered with :meth:`VirtualClock.on_advance` run on each advance
   (e.g. stepping an in-process sitl_mock fleet), so the same bridge code flies
@@ -11,8 +13,9 @@ Every piece of logic reads time from a clock object and waits through it:
 
 from __future__ import annotations
 
+import select
 import time
-from typing import Callable, Protocol
+from typing import Callable, Protocol, Sequence
 
 __all__ = ["Clock", "WallClock", "VirtualClock"]
 
@@ -55,6 +58,17 @@ class WallClock:
         if dt_s > 0:
             time.sleep(dt_s / self.speedup)
 
+    def wait_readable(self, fds: Sequence[int], dt_s: float) -> list[int]:
+        """Block until one of ``fds`` is readable or ``dt_s`` simulated seconds passed; the readable ones.
+
+        A descriptor that cannot be waited on (closed meanwhile) ends the wait at once and is
+        returned, so the caller's read finds out what happened to it.
+        """
+        try:
+            return list(select.select(list(fds), [], [], max(dt_s, 0.0) / self.speedup)[0])
+        except (OSError, ValueError):
+            return list(fds)
+
 
 class VirtualClock:
     """A clock that moves only when told to.
@@ -90,3 +104,8 @@ class VirtualClock:
         """Same as :meth:`advance` (ignores non-positive durations)."""
         if dt_s > 0:
             self.advance(dt_s)
+
+    def wait_readable(self, fds: Sequence[int], dt_s: float) -> list[int]:
+        """Virtual time has no sockets to wait for: :meth:`sleep` for ``dt_s``, nothing readable."""
+        self.sleep(dt_s)
+        return []

@@ -23,7 +23,7 @@ import math
 import struct
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, BinaryIO
+from typing import Any, BinaryIO, Callable, Sequence
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -44,6 +44,7 @@ __all__ = [
     "MavutilTransport",
     "MemoryTransport",
     "open_transport",
+    "wait_reading",
     "TlogWriter",
     "VehicleState",
     "Vehicle",
@@ -251,6 +252,41 @@ def open_transport(connection: str, source_system: int = 255) -> Transport:
     except Exception as exc:  # pymavlink raises plain Exceptions for bad strings
         raise EndpointError(f"{connection}: cannot open: {exc}") from None
     return MavutilTransport(conn, connection)
+
+
+def wait_reading(clock, vehicles: Sequence["Vehicle"], until_s: float) -> None:
+    """Wait on ``clock`` until ``until_s``, reading each vehicle's telemetry as it arrives.
+
+    A message's receive time is when :meth:`Vehicle.poll` read it. Polled once per tick, every
+    message that arrived since the last tick gets the tick's time: a 40 Hz GLOBAL_POSITION_INT
+    (ArduCopter and PX4 SITL stream it at 40-42 Hz when asked for 20) is then up to a stream
+    period older than its stamp says, which at 7 m/s is up to 0.17 m of position, changing from
+    tick to tick as the stream's phase slides against the ticks'. Waiting on the sockets instead
+    stamps each message within the select's wake-up (well under a millisecond). Vehicles whose
+    transport has no descriptor (in memory) and clocks without ``wait_readable`` (virtual time)
+    are read at the next tick as before.
+    """
+    wait = getattr(clock, "wait_readable", None)
+    by_fd = {}
+    for v in vehicles:
+        fd = v.transport.fileno()
+        if fd is not None:
+            by_fd[fd] = v
+    if wait is None or not by_fd:
+        clock.sleep(until_s - clock.now())
+        return
+    while True:
+        remaining = until_s - clock.now()
+        if remaining <= 0.0:
+            return
+        ready = wait(list(by_fd), remaining)
+        read = 0
+        for fd in ready:
+            v = by_fd.get(fd)
+            if v is not None:
+                read += v.poll()
+        if ready and not read:  # readable but nothing for us (another system, an error): do not spin
+            clock.sleep(min(remaining, 0.002))
 
 
 class TlogWriter:

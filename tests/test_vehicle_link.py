@@ -206,3 +206,91 @@ def test_sitl_mock_knows_loopback_from_other_addresses():
 
     assert _is_loopback("127.0.0.1") and _is_loopback("::1") and _is_loopback("localhost")
     assert not _is_loopback("0.0.0.0") and not _is_loopback("192.168.1.20")
+
+
+def _fly_north_over_udp(port: int, stop, rate_hz: float, speed_m_s: float, t0: float) -> None:
+    """An autopilot on UDP: GLOBAL_POSITION_INT at ``rate_hz`` of a vehicle flying north at ``speed_m_s``,
+    each position true at the instant it is sent (perf_counter, the bridge's wall clock)."""
+    import socket
+    import time as _time
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    enc = encoder()
+    lat0, lon0 = -35.363261, 149.165230
+    k = 0
+    try:
+        while not stop.is_set():
+            t = _time.perf_counter()
+            lat = lat0 + speed_m_s * (t - t0) / 110_946.0  # metres per degree of latitude there (the fit takes the rest)
+            msg = enc.global_position_int_encode(int((t - t0) * 1000), int(round(lat * 1e7)), int(round(lon0 * 1e7)),
+                                                 594000, 10000, int(round(speed_m_s * 100)), 0, 0, 0)
+            sock.sendto(msg.pack(enc), ("127.0.0.1", port))
+            k += 1
+            stop.wait(max(t0 + k / rate_hz - _time.perf_counter(), 0.0))
+    finally:
+        sock.close()
+
+
+def test_telemetry_read_as_it_arrives_keeps_the_tick_position_true():
+    """ArduCopter and PX4 SITL stream GLOBAL_POSITION_INT at 40-42 Hz against the bridge's 20 Hz tick. The
+    tick extrapolates each vehicle's latest position by its age since it was received; read at the tick, a
+    message that came 0-24 ms earlier is stamped with the tick's time, and at 5 m/s the position at the tick is
+    wrong by up to 0.12 m, a different amount every tick as the stream's phase slides (recorded tlogs:
+    positions against velocities 0.12 m sd per message). Waiting on the socket between ticks
+    (``wait_reading``) stamps each message as it arrives: the tick positions lie on the true track."""
+    import threading
+
+    import numpy as np
+
+    from mavswarm.clock import WallClock
+    from mavswarm.vehicle import wait_reading
+    from mockutil import free_udp_port
+
+    port = free_udp_port()
+    clock = WallClock()
+    v = Vehicle("v", open_transport(f"udpin:127.0.0.1:{port}"), clock, target_system=1)
+    v.origin = (-35.363261, 149.165230, 584.0)
+    stop = threading.Event()
+    t0 = clock.now()
+    sender = threading.Thread(target=_fly_north_over_udp, args=(port, stop, 43.0, 5.0, t0), daemon=True)
+    sender.start()
+    try:
+        def ticks(wait, seconds=3.0, period=0.05):
+            out, next_tick = [], clock.now()
+            while len(out) < seconds / period:
+                v.poll()
+                now = clock.now()
+                s = v.state
+                if s.have_position:
+                    out.append((now, s.pos_ned_m[0] + (now - s.t_rx_s) * s.vel_ned_m_s[0]))
+                next_tick += period
+                wait(next_tick)
+            t, north = np.array(out).T
+            fit = np.polyfit(t, north, 1)
+            return float(np.std(north - np.polyval(fit, t))), float(fit[0])
+
+        wait_reading(clock, [v], clock.now() + 0.5)  # the stream has started
+        assert v.state.have_position
+        at_tick_sd, _ = ticks(lambda until: clock.sleep(until - clock.now()))
+        arrived_sd, speed = ticks(lambda until: wait_reading(clock, [v], until))
+    finally:
+        stop.set()
+        sender.join(5)
+        v.transport.close()
+    assert abs(speed - 5.0) < 0.05
+    # what is left: lat quantised to 1e-7 deg (1.1 cm, 0.32 cm sd) and how late the process wakes for a
+    # datagram (1-2 ms on this 2-core machine with three PX4 SITLs flying: 0.8-1.1 cm sd)
+    assert arrived_sd < 0.02, arrived_sd
+    # the same stream read at the tick: 5 m/s x 23 ms / sqrt(12) = 3.4 cm sd (the reason for the above)
+    assert at_tick_sd > 0.028 and arrived_sd < 0.6 * at_tick_sd, (at_tick_sd, arrived_sd)
+
+
+def test_virtual_time_has_nothing_to_wait_for():
+    """In memory (virtual clock, no descriptors) wait_reading is the sleep it replaces."""
+    from mavswarm.vehicle import wait_reading
+
+    clock, _, v = make()
+    wait_reading(clock, [v], 1.25)
+    assert clock.now() == 1.25
+    wait_reading(clock, [v], 1.0)  # in the past: returns at once
+    assert clock.now() == 1.25

@@ -26,7 +26,7 @@ from ..clock import Clock
 from ..config import BridgeConfig, Scenario
 from ..control import FormationLaw
 from ..taps import Tap, Taps, TickRecord  # taps (issue 16)
-from ..vehicle import NotReady, Vehicle, VehicleError
+from ..vehicle import NotReady, Vehicle, VehicleError, wait_reading
 from .assembly import (IC_LEAD_MIN_S, IC_LEAD_S, JOIN_RADIUS_M, STAGGER_M, AssemblyPlan, AssemblyUnsafe,  # noqa: F401
                        ic_lead_s, slot_shift)
 from .estimate import VelocityFusion
@@ -497,7 +497,9 @@ class Bridge:
     # Positions are extrapolated to the tick time with the reported velocity: telemetry from
     # different vehicles arrives at different instants, and at 7 m/s a 25 ms difference is
     # 0.18 m of apparent spacing error. Bounded by MAX_EXTRAPOLATION_S (older data is a
-    # lost link anyway).
+    # lost link anyway). The age is from the message's receive time, which is only true if the
+    # message is read when it arrives: between ticks the loop waits on the sockets
+    # (vehicle.wait_reading), not in a sleep.
 
     def _set_settle_tolerances(self) -> None:
         """At engagement: raise the settle tolerances to ``settle_floor_k`` times the noise floor.
@@ -813,7 +815,7 @@ class Bridge:
                     if i not in stale:
                         v.send_velocity_ned(0.0, 0.0, self._vd(v))
                 next_tick += period
-                self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
+                wait_reading(self.clock, self.vehicles, next_tick)  # telemetry stamped as it arrives
                 continue
             self.jumps.update(now)
             # states, each position extrapolated to now with its velocity (see _extrapolation)
@@ -977,7 +979,7 @@ class Bridge:
                 self._event(f"within tolerance for {self._settle_hold_s:g} s: stopping early")
                 break
             next_tick += period
-            self.clock.sleep(max(next_tick - self.clock.now(), 0.0))
+            wait_reading(self.clock, self.vehicles, next_tick)  # telemetry stamped as it arrives
         # converged: inside the band at the end *and* for a while: a run that only touched the band in its
         # last tick is not settled (PX4 SIH: 59.7 s of 60)
         s = self.summary
