@@ -80,7 +80,11 @@ class VelocityFusion:
         ph = self.pos_hat + (0.5 * (vel + self.vel_prev) + self.bias) * dt
         self.vel_prev = np.where(bad[:, None], self.vel_prev, vel)
         e = pos - ph
-        ph = ph + 2.0 * w * dt * e
-        self.bias = np.where(bad[:, None], 0.0, self.bias + w * w * dt * e)
+        # the correction's gains place both poles of the discrete error dynamics at exp(-ω·dt) (an
+        # alpha-beta filter): 2ω·dt and ω²·dt for small steps, stable for any step (those are not, past ω·dt = 1)
+        r = math.exp(-w * dt)
+        alpha, beta_dt = 1.0 - r * r, ((1.0 - r) ** 2 / dt if dt > 0.0 else 0.0)
+        ph = ph + alpha * e
+        self.bias = np.where(bad[:, None], 0.0, self.bias + beta_dt * e)
         self.pos_hat = np.where(bad[:, None], np.nan, ph)
         return np.where(bad[:, None], vel, vel + self.bias)
