@@ -36,9 +36,11 @@ bridge:
   velocity_base_s: 2.0
   # PX4 SIH's EKF2 velocity drifts from its own position track (0.1-0.3 m/s over 5-s windows, ~3 s
   # correlated; its positions agree with the GPS fixes) and its loop flies that estimate: the law uses a
-  # velocity that follows the position track slower than 0.5 s (bridge/estimate.py), and the bridge holds
-  # the leader at v̄ on it in the formation (docs/bridge.md, "The velocity the law uses")
-  velocity_fusion_s: 0.5
+  # velocity that follows the position track slower than 0.25 s (bridge/estimate.py), and the bridge holds
+  # the leader at v̄ on it in the formation (docs/bridge.md, "The velocity the law uses"). 0.25 s: on the
+  # recorded tracks it leaves 0.02/0.04 m/s of the drift (0.5 s: 0.03/0.07) for 13 % more tick-to-tick
+  # noise (0.2 s: 30 %, 0.1 s: 4.6x, the positions' own noise)
+  velocity_fusion_s: 0.25
   leader_velocity_gain: 1.0
   # the settle rule's band is at least 3 x the floor that wobble sets (docs/bridge.md): sigma of the leader's
   # 2-s mean velocity on a constant (5, 5) m/s set-point, the median of the four recorded boots

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,6 +84,64 @@ def test_a_gap_restarts_the_filter_and_a_lost_sample_passes_through():
     f.update(40 * DT + 2.0 + DT, p, v)
     out = f.update(40 * DT + 2.0 + 2 * DT, bad, v)
     assert np.array_equal(out[1], v[1]) and f.bias[0, 0] < 0.0
+
+
+@pytest.mark.parametrize("tau_s, every", [(0.1, 2), (0.05, 2), (0.1, 5), (0.02, 1)])
+def test_the_filter_is_stable_for_any_time_constant_and_tick(tau_s, every):
+    """A time constant at or below the tick (0.1 s at 10 Hz, 0.05 s at 10 Hz, 0.1 s at 4 Hz, 0.02 s at 20 Hz):
+    the filter then follows the positions' rate, noisy but bounded, and still removes the drift (the
+    small-step gains 2ω·dt, ω²·dt made it diverge past ω·dt = 1: 1e79 m/s on the recorded track at 10 Hz)."""
+    t, p, v, v_true = _track(pos_noise_m=0.01)
+    t, p, v, v_true = t[::every], p[::every], v[::every], v_true[::every]
+    fused = _fuse(t, p, v, tau_s)
+    late = t > 10.0
+    assert np.isfinite(fused).all()
+    dt = DT * every
+    # differencing white position noise: about sqrt(2)·0.01/dt m/s at the tick, far less averaged
+    assert (fused - v_true)[late].std() < 0.3, (fused - v_true)[late].std()
+    w = int(round(5.0 / dt))
+
+    def means_5s(x):
+        c = np.cumsum(np.vstack([np.zeros((1, 2)), x[late]]), axis=0)
+        return (c[w:] - c[:-w]) / w
+
+    assert means_5s(fused - v_true).std() < 0.2 * means_5s(v - v_true).std()
+
+
+def _recorded_tracks():
+    import csv
+
+    path = Path(__file__).parent / "data" / "px4-velocity-track.csv"
+    with open(path) as fh:
+        rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
+    for key in sorted({(r["draw"], r["vehicle"]) for r in rows}):
+        tr = [r for r in rows if (r["draw"], r["vehicle"]) == key]
+        yield (np.array([float(r["t_s"]) for r in tr]), np.array([(float(r["n_m"]), float(r["e_m"])) for r in tr]),
+               np.array([(float(r["vn_m_s"]), float(r["ve_m_s"])) for r in tr]))
+
+
+def test_the_px4_profiles_fusion_time_is_the_recorded_trade():
+    """configs/px4-sitl.yaml's ``velocity_fusion_s`` against the recorded PX4 SIH tracks (10 Hz, as the bridge
+    logged them): it takes out more than 80 % of EKF2's drift from the position track for less than 20 % more
+    tick-to-tick noise; twice the time (the previous profile's 0.5 s) leaves more than a fifth of the drift."""
+    from mavswarm.config import load_scenario
+    from test_mock_response import _track_drift
+
+    tau = load_scenario(Path(__file__).parents[1] / "configs" / "px4-sitl.yaml").bridge.velocity_fusion_s
+
+    def figures(tau_s):
+        drift, noise = [], []
+        for t, p, v in _recorded_tracks():
+            f = _fuse(t, p, v, tau_s) if tau_s > 0 else v
+            drift.append(_track_drift(t, p, f))
+            noise.append(np.sqrt((np.diff(f, axis=0).std(axis=0) ** 2).mean() / 2))
+        return np.mean(drift), np.mean(noise)
+
+    raw_drift, raw_noise = figures(0.0)
+    drift, noise = figures(tau)
+    assert raw_drift > 0.12  # the drift this is about (0.15 m/s)
+    assert drift < 0.2 * raw_drift and noise < 1.2 * raw_noise, (drift, noise, raw_drift, raw_noise)
+    assert figures(2 * tau)[0] > 0.2 * raw_drift
 
 
 def test_time_constant_must_be_positive():
