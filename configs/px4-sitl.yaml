@@ -41,6 +41,9 @@ bridge:
   # recorded tracks it leaves 0.02/0.04 m/s of the drift (0.5 s: 0.03/0.07) for 13 % more tick-to-tick
   # noise (0.2 s: 30 %, 0.1 s: 4.6x, the positions' own noise)
   velocity_fusion_s: 0.25
+  # ... and since PX4 holds the *estimate* on the set-point, it truly flies set-point + (fused - reported):
+  # every set-point of the tick subtracts that (docs/bridge.md, "The velocity the law uses")
+  drift_feedforward: 1.0
   leader_velocity_gain: 1.0
   # the settle rule's band is at least 3 x the floor that wobble sets (docs/bridge.md): sigma of the leader's
   # 2-s mean velocity on a constant (5, 5) m/s set-point, the median of the four recorded boots

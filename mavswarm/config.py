@@ -419,6 +419,7 @@ class BridgeConfig:
     velocity_base_s: float = 0.0  # the set-point's base velocity follows the measured one over ... s (0: is it)
     leader_velocity_gain: float = 0.0  # the leader's set-point adds ... x (v̄ - its velocity) (0: v̄ alone)
     velocity_fusion_s: float = 0.0  # velocities follow each vehicle's position track slower than ... s (0: as reported)
+    drift_feedforward: float = 0.0  # set-points subtract ... x (fused - reported velocity): the drift it flies
     settle_floor_k: float = 0.0  # each settle tolerance >= k x the noise floor of the leader's wobble (0: nominal)
     settle_floor_m_s: float = 0.0  # ... that floor identified for the airframe, m/s (0: measured in the run-up)
     settle_window_s: float = 1.0  # the settle rule judges each error's mean over this window (0: the raw errors)
@@ -917,6 +918,7 @@ def _bridge(node: Node) -> BridgeConfig:
         velocity_base_s=node.get_float("velocity_base_s", d.velocity_base_s, ge=0.0, le=60.0),
         leader_velocity_gain=node.get_float("leader_velocity_gain", d.leader_velocity_gain, ge=0.0, le=3.0),
         velocity_fusion_s=node.get_float("velocity_fusion_s", d.velocity_fusion_s, ge=0.0, le=60.0),
+        drift_feedforward=node.get_float("drift_feedforward", d.drift_feedforward, ge=0.0, le=1.0),
         settle_floor_k=node.get_float("settle_floor_k", d.settle_floor_k, ge=0.0, le=10.0),
         settle_floor_m_s=node.get_float("settle_floor_m_s", d.settle_floor_m_s, ge=0.0, le=5.0),
         settle_window_s=node.get_float("settle_window_s", d.settle_window_s, ge=0.0, le=30.0),

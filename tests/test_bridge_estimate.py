@@ -196,14 +196,35 @@ def test_the_leader_held_at_its_target_velocity_in_the_formation_only():
     assert bands[(0.0, 0)] == bands[(1.0, 0)] and bands[(0.0, 1)] == bands[(1.0, 1)]
 
 
+def test_set_points_less_the_drift_let_the_vehicles_fly_what_the_bridge_asks():
+    """``drift_feedforward``: PX4 holds its velocity *estimate* on the set-point, so it truly flies the set-point
+    plus the estimate's error, which the fused velocity measures (fused − reported). Set-points less that
+    error: the followers' slow spacing errors (5-s means) and the leader's true 5-s velocity deviation from
+    v̄ both fall by more than a quarter on the mock's drifting PX4 (by 45 % and 43 % as flown here)."""
+    from test_bridge_setpoint import _fly_px4_mock_track
+
+    slow, lead = {}, {}
+    for ff in (0.0, 1.0):
+        sl, ld = [], []
+        for seed in (0, 1):
+            s, t, P, E = _fly_px4_mock_track(seed, duration_s=60.0, drift_feedforward=ff)
+            assert s.outcome == "converged", (ff, seed, s.outcome)
+            sl.append(_slow_sd(t, E, [0, 1, 4, 5]))
+            p, tt = P[t >= 10.0, 0], t[t >= 10.0]
+            ld.append(float(((p[100:] - p[:-100]) / (tt[100:] - tt[:-100])[:, None] - 5.0).std()))
+        slow[ff], lead[ff] = np.mean(sl), np.mean(ld)
+    assert slow[1.0] < 0.75 * slow[0.0], slow
+    assert lead[1.0] < 0.75 * lead[0.0], lead
+
+
 def test_on_consistent_estimates_the_fusion_changes_nothing_that_matters():
-    """The ideal vehicle's velocity agrees with its positions: fused or not, the formation flies the same
-    (the logged errors within 2 % of the initial error of each other)."""
+    """The ideal vehicle's velocity agrees with its positions: fused (and its drift subtracted from the set-points)
+    or not, the formation flies the same (the logged errors within 2 % of the initial error of each other)."""
     from test_bridge_setpoint import _fly_px4_mock
 
     nominal = dict(velocity_time_constant_s=0.6, velocity_gain=1.0, shortfall_gain_1_s=0.0, leader_velocity_gain=0.0)
     _, t0, E0 = _fly_px4_mock(0, ideal=True, velocity_fusion_s=0.0, **nominal)
-    _, t1, E1 = _fly_px4_mock(0, ideal=True, velocity_fusion_s=0.5, **nominal)
+    _, t1, E1 = _fly_px4_mock(0, ideal=True, velocity_fusion_s=0.5, drift_feedforward=1.0, **nominal)
     n = min(len(E0), len(E1))
     rel = np.sqrt(((E1[:n] - E0[:n]) ** 2).sum(axis=1).mean()) / np.linalg.norm(E0[0])
     assert rel < 0.02, rel

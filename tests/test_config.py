@@ -104,6 +104,7 @@ BAD = [
     ("velocity base as text", _with_bridge(velocity_base_s="slow"), ["bridge.velocity_base_s", "expected a number"]),
     ("negative fusion time", _with_bridge(velocity_fusion_s=-0.5), ["bridge.velocity_fusion_s", "-0.5"]),
     ("absurd leader gain", _with_bridge(leader_velocity_gain=50), ["bridge.leader_velocity_gain", "50"]),
+    ("drift feed-forward above 1", _with_bridge(drift_feedforward=1.5), ["bridge.drift_feedforward", "1.5"]),
     ("settle floor as text", _with_bridge(settle_floor_m_s="loud"), ["bridge.settle_floor_m_s", "expected a number"]),
 ]
 

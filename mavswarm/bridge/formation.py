@@ -602,9 +602,10 @@ class Bridge:
         return base
 
     def _send(self, v: Vehicle, vel_xy: np.ndarray, altitude_m: float | None = None,
-              measured: Sequence[float] | None = None) -> None:
+              measured: Sequence[float] | None = None, drift: bool = True) -> None:
         """Send ``vel_xy`` as the set-point that makes ``v`` fly it; ``measured``: its velocity as this tick's
-        law uses it (position-consistent with ``velocity_fusion_s``), else as reported (outside the tick)."""
+        law uses it (position-consistent with ``velocity_fusion_s``), else as reported (outside the tick);
+        ``drift``: subtract the estimate's drift that ``measured`` reveals (``drift_feedforward``)."""
         k = self._k(v)
         if self.jumps.held and k in self.jumps.held:
             # acting on a jumped position: keep the velocity (it is not affected), no climb or descent
@@ -622,6 +623,13 @@ class Bridge:
         if comp.gain_1_s > 0.0:
             vel = v.state.vel_ned_m_s if measured is None else measured
             vn, ve = comp.command(now, vn, ve, float(vel[0]), float(vel[1]), clamped=sp > top)
+        g = self.cfg.drift_feedforward
+        if g > 0.0 and drift and measured is not None:
+            # the autopilot holds its *estimate* on the set-point; what the position track says it truly
+            # flies differs by the estimate's drift (fused - reported): ask for that much less
+            rep = v.state.vel_ned_m_s
+            vn -= g * (float(measured[0]) - float(rep[0]))
+            ve -= g * (float(measured[1]) - float(rep[1]))
         if self.cfg.velocity_gain != 1.0:
             vn, ve = self.gain_filters[k].command(now, vn, ve)
         target = self.altitudes_m[k] if altitude_m is None else altitude_m
@@ -871,7 +879,8 @@ class Bridge:
                 # hold the leader at v̄ against what its own loop lets through (its estimate's drift, wobble);
                 # not in the run-up, where the settle rule measures what a constant set-point leaves
                 lead += cfg.leader_velocity_gain * (self.vbar - vel[0])
-            self._send(self.vehicles[0], lead, measured=vel[0])
+            # (nor the drift feed-forward there: the run-up's leader flies a constant set-point)
+            self._send(self.vehicles[0], lead, measured=vel[0], drift=phase != "runup")
             cmds = np.zeros((n, 2))
             us = np.zeros((n, 2))
             delays = np.full((n, 2), np.nan)
