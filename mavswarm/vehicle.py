@@ -259,7 +259,7 @@ def wait_reading(clock, vehicles: Sequence["Vehicle"], until_s: float) -> None:
 
     A message's receive time is when :meth:`Vehicle.poll` read it. Polled once per tick, every
     message that arrived since the last tick gets the tick's time: a 40 Hz GLOBAL_POSITION_INT
-    (ArduCopter and PX4 SITL stream it at 40-42 Hz when asked for 20) is then up to a stream
+    (ArduCopter and PX4 SITL stream it at 40-42 Hz, twice the tick rate, as asked) is then up to a stream
     period older than its stamp says, which at 7 m/s is up to 0.17 m of position, changing from
     tick to tick as the stream's phase slides against the ticks'. Waiting on the sockets instead
     stamps each message within the select's wake-up (well under a millisecond). Vehicles whose

@@ -232,7 +232,7 @@ def _fly_north_over_udp(port: int, stop, rate_hz: float, speed_m_s: float, t0: f
 
 
 def test_telemetry_read_as_it_arrives_keeps_the_tick_position_true():
-    """ArduCopter and PX4 SITL stream GLOBAL_POSITION_INT at 40-42 Hz against the bridge's 20 Hz tick. The
+    """ArduCopter and PX4 SITL stream GLOBAL_POSITION_INT at 40-42 Hz (as asked) against the 20 Hz tick. The
     tick extrapolates each vehicle's latest position by its age since it was received; read at the tick, a
     message that came 0-24 ms earlier is stamped with the tick's time, and at 5 m/s the position at the tick is
     wrong by up to 0.12 m, a different amount every tick as the stream's phase slides (recorded tlogs:
