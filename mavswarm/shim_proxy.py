@@ -30,7 +30,7 @@ the next due time, then a busy wait on ``time.perf_counter`` to the due time
 records, per packet, how late it actually sent against the due time.
 
 Stopping (:meth:`ShimProxy.stop`, a signal): :func:`main_loop` then
-:meth:`ShimProxy.drain`\ s the lines — messages already taken are delivered
+:meth:`ShimProxy.drain` empties the lines — messages already taken are delivered
 at their due times if that is within ``DRAIN_GRACE_S``; later ones are counted
 ``in_flight`` in the summary.
 """

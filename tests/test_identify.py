@@ -135,11 +135,13 @@ def test_cli_identifies_a_sitl_mock_over_udp(tmp_path):
     cfg = tmp_path / "mock.json"
     cfg.write_text(json.dumps({"velocity_tau_s": 0.5, "accel_max_m_s2": 1.8, "ideal": True}))  # known response only
     mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--count", "1", "--base-port", str(base),
-                             "--speedup", "8", "--config", str(cfg), "--quiet"],
+                             "--speedup", "4", "--config", str(cfg), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for(lambda: mock.stdout.readline(), 20, "sitl-mock ready line")
-        r = run_cli("identify", f"udpout:127.0.0.1:{base}", "--speedup", "8", "--out", str(tmp_path / "id"),
+        # 4x: at 8x a 10-ms stall of either process on a loaded 2-core machine is 80 ms of simulated time, and
+        # the fit once took it for the vehicle's (lag 0.26 s instead of 0.5)
+        r = run_cli("identify", f"udpout:127.0.0.1:{base}", "--speedup", "4", "--out", str(tmp_path / "id"),
                     "--no-figures", "--json", timeout=240)
     finally:
         stop_process(mock)

@@ -56,6 +56,11 @@ def test_crossing_take_off_spots_assemble_and_fly_without_tripping_a_guard(autop
     guard = mod.load_scenario(mod.CONFIGS[autopilot]).bridge.min_separation_m
     assert row["assembly_min_separation_m"] >= guard, row
     assert row["min_separation_m"] >= guard, row
+    # both converge (the campaign, docs/bridge.md "Real autopilots": ArduCopter 10 of 10, PX4 10 of 10), near
+    # the reference: ArduCopter's raw errors within 6-7 % RMS of it; PX4's raw ones carry its cruise wobble,
+    # which no simulator run reproduces sample by sample, so as the settle rule sees both (2-s means: 7-11 %)
+    assert row["outcome"] == "converged", row
     if autopilot == "ardupilot":
-        assert row["outcome"] == "converged", row
         assert row["reference_rms"] < 0.25, row
+    else:
+        assert row["reference_rms_smoothed"] < 0.25, row
