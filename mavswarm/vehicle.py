@@ -262,7 +262,8 @@ def wait_reading(clock, vehicles: Sequence["Vehicle"], until_s: float) -> None:
     (ArduCopter and PX4 SITL stream it at 40-42 Hz, twice the tick rate, as asked) is then up to a stream
     period older than its stamp says, which at 7 m/s is up to 0.17 m of position, changing from
     tick to tick as the stream's phase slides against the ticks'. Waiting on the sockets instead
-    stamps each message within the select's wake-up (well under a millisecond). Vehicles whose
+    stamps each message within the process's wake-up (1-2 ms on this 2-core machine with three PX4
+    SITLs flying: the per-message error against the velocities fell from 0.12 to 0.02 m). Vehicles whose
     transport has no descriptor (in memory) and clocks without ``wait_readable`` (virtual time)
     are read at the next tick as before.
     """
