@@ -13,6 +13,7 @@ import numpy as np
 
 from . import reliability as rel
 from .config import Scenario
+from .jsonable import json_ready
 from .stability import (
     StabilityReport,
     VehicleLoopReport,
@@ -76,7 +77,7 @@ class WithVehicle:
 
         lp = self.loop
         r, r0 = lp.rightmost_root_at_requirement, lp.rightmost_root_no_link_delay
-        return {
+        return json_ready({
             "vehicle_models": [{k: num(v) if isinstance(v, float) else v for k, v in m.items()} for m in self.models],
             "velocity_time_constant_s": self.velocity_time_constant_s,
             "constant_delay_margin_s": num(lp.constant_delay_margin_s),
@@ -94,7 +95,7 @@ class WithVehicle:
                 "time_varying_bound": lp.requirement_s < lp.time_varying_bound_s,
                 "constant_delay": lp.requirement_s < lp.constant_delay_margin_s,
             },
-        }
+        })  # plain Python: the margins come from numpy (np.float64, and an np.bool_ compared with one)
 
 
 def with_vehicle(scenario: Scenario, limits: bool = True) -> WithVehicle | None:
@@ -230,7 +231,7 @@ class AnalysisReport:
         }
         if self.vehicle is not None:
             out["with_vehicle"] = self.vehicle.to_dict()
-        return out
+        return json_ready(out)
 
 
 def analyze_scenario(

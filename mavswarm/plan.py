@@ -57,6 +57,8 @@ from . import reliability as rel
 from .analysis import AnalysisReport, analyze_scenario
 from .config import Node, Scenario, load_scenario
 from .dryrun import DryRunResult, dry_run
+from .jsonable import json_default as _json_default  # report.json's default= (sweep.py uses it too)
+from .jsonable import json_ready
 from .mcstats import MonteCarloStats
 from .mcstats import outcome_class as _outcome_class  # noqa: F401  (the name earlier versions had here)
 from .montecarlo import MonteCarloSpec, monte_carlo_base
@@ -230,7 +232,7 @@ class PlanReport:
             d["dry_run"] = {"summary": self.dry.summary, "wall_s": self.dry.wall_s, "sim_s": self.dry.sim_s,
                             "density_per_m2": self.dry.density_per_m2}
         d["monte_carlo"] = self.mc_stats()
-        return d
+        return json_ready(d)  # plain Python throughout (numpy scalars come up from the analysis and the runs)
 
 
 def vehicle_margin_check(scenario: Scenario, bound: str, analysis: AnalysisReport | None = None,
@@ -551,18 +553,6 @@ def write_report(rep: PlanReport, out_dir: str | Path, figures: bool = True) -> 
     (out / "report.json").write_text(json.dumps(d, indent=2, default=_json_default))
     (out / "report.md").write_text(_markdown(rep, written, skipped))
     return {"dir": str(out), "figures": written, "skipped": skipped}
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    if isinstance(o, float) and (math.isnan(o) or math.isinf(o)):
-        return None
-    raise TypeError(type(o).__name__)
 
 
 if __name__ == "__main__":  # pragma: no cover
