@@ -182,8 +182,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             return EXIT_FAILED if not stop["signal"] else 128 + stop["signal"]
         summary = bridge.run(args.duration)
         d = summary.to_dict()
-        print(f"mavswarm fly: {summary.outcome}; settling {d['settling_time_s']} s, worst spacing error "
-              f"{d['worst_spacing_error_m']} m, min separation {d['min_separation_m']} m", flush=True)
+        print(f"mavswarm fly: {summary.headline()}", flush=True)
         for line in link_lines(d["links"]):
             print(line, flush=True)
         final_report("mavswarm fly", log_dir, lambda m: print(m, flush=True))

@@ -176,9 +176,7 @@ def run_demo(args: argparse.Namespace) -> int:
             return EXIT_FAILED if not stop["signal"] else 128 + stop["signal"]
         summary = bridge.run(args.duration)
         d = summary.to_dict()
-        print(f"mavswarm demo: {summary.outcome}; settling {_n(d['settling_time_s'])} s, worst spacing error "
-              f"{_n(d['worst_spacing_error_m'])} m, final {_n(d['final_spacing_error_m'])} m / "
-              f"{_n(d['final_velocity_error_m_s'])} m/s, min separation {_n(d['min_separation_m'])} m")
+        print(f"mavswarm demo: {summary.headline()}")
         for line in link_lines(d["links"]):
             print(line)
         if not args.no_figures and ticks["t"]:
@@ -221,7 +219,3 @@ def _figures(sc, ticks, out: Path, links: dict | None = None) -> None:
     figures.trajectories(np.array(ticks["pos"]), ["leader"] + [f"follower{i}" for i in ids],
                          out / "trajectories.png")
     print(f"mavswarm demo: figures fig2_errors.png, fig3_reliability.png, trajectories.png in {out}")
-
-
-def _n(x) -> str:
-    return "n/a" if x is None else f"{x:.2f}"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -205,7 +206,15 @@ def test_udp_closed_loop_with_the_cli(personality, tmp_path):
         rel, E = rms_vs_reference(sc, run / "ticks.csv")
         assert rel < 0.10, rel
         assert_converged_within_30_s(E)
-        assert json.loads((run / "summary.json").read_text())["converged"] is True
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["converged"] is True
+        # the verdict a person reads has its figures rounded to two decimals; summary.json keeps them whole
+        verdict = re.search(r"^mavswarm fly: converged; (.*)$", r.stdout, re.M)
+        assert verdict, r.stdout[-2000:]
+        assert re.fullmatch(r"settling \d+\.\d\d s, worst spacing error \d+\.\d\d m, final \d+\.\d\d m / "
+                            r"\d+\.\d\d m/s, min separation \d+\.\d\d m", verdict.group(1)), verdict.group(1)
+        assert f"settling {summary['settling_time_s']:.2f} s" in verdict.group(1)
+        assert f"min separation {summary['min_separation_m']:.2f} m" in verdict.group(1)
         # the tlog carries Unix time stamps (what mavlogdump shows), starting when the run started
         m = mavutil.mavlink_connection(str(run / "flight.tlog"))
         first = m.recv_match()

@@ -60,6 +60,16 @@ class RunSummary:
             "counters": self.counters,
         }
 
+    def headline(self) -> str:
+        """The verdict as a person reads it, figures rounded (summary.json keeps full precision):
+        ``converged; settling 12.25 s, worst spacing error 2.28 m, final 0.01 m / 0.00 m/s, min separation 1.81 m``."""
+        def r(x: float) -> str:
+            return "n/a" if x is None or not math.isfinite(x) else f"{x:.2f}"
+
+        return (f"{self.outcome}; settling {r(self.settling_time_s)} s, worst spacing error "
+                f"{r(self.worst_spacing_error_m)} m, final {r(self.final_spacing_error_m)} m / "
+                f"{r(self.final_velocity_error_m_s)} m/s, min separation {r(self.min_separation_m)} m")
+
 
 class TickRecorder:
     """``ticks.csv`` and ``summary.json`` in ``log_dir`` (nothing when it is None)."""
