@@ -6,7 +6,10 @@ and ``summary.json`` of a ``fly``/``demo`` run, ``report.json`` of a ``plan``
 the target slots and the tracks, spacing and velocity errors per follower,
 per-link delay statistics and observed reliability beside Lemma 1, the
 phase), interactive (plotly.js, inlined: the file works offline and can be
-mailed), plus the summary and the events.
+mailed), plus the summary and the events. The header's minimum separation is
+the run's true minimum (the summary's, 3-D over every tick); the separation
+at the last tick stands beside it, labelled as such. A run without the delay
+shim (no link statistics) gets one line saying so instead of an empty chart.
 
 The target slots are recovered from the records themselves: a follower's
 spacing error is leader − follower − offset, so offset = leader − follower −
@@ -85,10 +88,15 @@ def run_data(run_dir: str | Path) -> dict:
         p, e = pos_of(r), err_of(r)
         offsets = [[p[0][a] - p[i + 1][a] - e[i][a] for a in (0, 1)] for i in range(len(followers))]
     pos = [pos_of(r) for r in kept]
-    minsep = []
-    for p in pos:
-        ds = [math.dist(p[a], p[b]) for a in range(len(p)) for b in range(a + 1, len(p))]
-        minsep.append(min(ds) if ds else math.nan)  # horizontal; the summary's minimum is 3-D
+    if "min_separation_m" in idx:  # the bridge's own per-tick figure (3-D, what its guard saw)
+        minsep = [_f(r[idx["min_separation_m"]]) for r in kept]
+        tick_kind = "3-D"
+    else:  # an older or a plan's dry-run ticks.csv: horizontal, from the positions
+        minsep = []
+        for p in pos:
+            ds = [math.dist(p[a], p[b]) for a in range(len(p)) for b in range(a + 1, len(p))]
+            minsep.append(min(ds) if ds else math.nan)
+        tick_kind = "horizontal"
     links = {name: headline(s) for name, s in (summary.get("links") or {}).items()
              if isinstance(s, dict) and s.get("count")}
     tau = next((h["tau_max_s"] for h in links.values() if h.get("tau_max_s") is not None), None)
@@ -101,7 +109,24 @@ def run_data(run_dir: str | Path) -> dict:
         "events": [[e.get("t_s"), e.get("event")] for e in summary.get("events", [])],
         "links": links,
         "summary": {k: v for k, v in summary.items() if k not in ("events", "links", "counters")} or None,
+        "separation": _separation(summary, body, idx, minsep, tick_kind),
     }
+
+
+def _separation(summary: dict, body: list, idx: dict, minsep_kept: list, tick_kind: str) -> dict:
+    """The header's separation: the run's true minimum — the summary's ``min_separation_m`` (3-D, every tick) when
+    there is one, else the lowest of ticks.csv's column over every row (not only the kept ones), else of the kept
+    rows' horizontal figures — with what it is the minimum of; ``tick_kind``: what the per-tick figures are."""
+    v = summary.get("min_separation_m")
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+        return {"min_m": float(v), "of": "whole run, 3-D, from summary.json", "tick_kind": tick_kind}
+    if "min_separation_m" in idx:
+        col = [x for x in (_f(r[idx["min_separation_m"]]) for r in body) if math.isfinite(x)]
+        if col:
+            return {"min_m": min(col), "of": "whole run, 3-D, lowest in ticks.csv", "tick_kind": tick_kind}
+    col = [x for x in minsep_kept if math.isfinite(x)]
+    return {"min_m": min(col) if col else None, "of": f"lowest of the ticks shown, {tick_kind}",
+            "tick_kind": tick_kind}
 
 
 def plan_data(plan_dir: str | Path) -> dict:
@@ -115,7 +140,7 @@ def plan_data(plan_dir: str | Path) -> dict:
     data = run_data(d / "dry-run") if (d / "dry-run" / "ticks.csv").is_file() else {
         "live": False, "meta": meta_of(["leader"], [], [], None, ""),
         "ticks": {"t": [], "phase": [], "t_engage_s": None, "pos": [], "err": [], "min_sep": []},
-        "events": [], "links": {}, "summary": {}}
+        "events": [], "links": {}, "summary": {}, "separation": None}
     summ = dict(data.get("summary") or {})
     summ["verdict"] = rep.get("verdict")
     for c in rep.get("checks", []):

@@ -7,7 +7,7 @@
   var eventsDrawn = -1;
   var GUARD = /hold|abort|lost|jump|stale|reboot|separation|geofence|interrupt/i;
   var S = { meta: null, seq: 0, seqCount: 0, t: [], phase: [], pos: [], err: [], minsep: [], events: [], links: {},
-            tEngage: null, summary: null, live: true };
+            tEngage: null, summary: null, live: true, separation: null, minSepSeen: null };
   var view = window.mavswarmView = { updates: 0, errors: 0, lastT: null, state: S, stamps: [] };
 
   function fmt(x, d) { return (x === null || x === undefined || !isFinite(x)) ? "n/a" : x.toFixed(d); }
@@ -23,6 +23,10 @@
     for (var i = 0; i < k.t.length; i++) {
       S.t.push(k.t[i]); S.phase.push(k.phase[i]); S.pos.push(k.pos[i]); S.err.push(k.err[i]);
       S.minsep.push(k.min_sep[i]);
+      var sep = k.min_sep[i];  // live: the lowest separation among the records this page received
+      if (sep !== null && sep !== undefined && isFinite(sep) && (S.minSepSeen === null || sep < S.minSepSeen)) {
+        S.minSepSeen = sep;
+      }
       S.seqCount += 1;  // records received so far (the arrays keep the last MAXPTS)
     }
     if (S.t.length > MAXPTS) {
@@ -34,6 +38,7 @@
     S.events = d.events || S.events;
     S.links = d.links || S.links;
     S.summary = d.summary || S.summary;
+    S.separation = d.separation || S.separation;  // the report: the run's true minimum (the summary's)
     S.live = d.live;
   }
 
@@ -109,6 +114,11 @@
     if (key === linksDrawn) return;  // the links' figures change about once a second
     linksDrawn = key;
     var names = Object.keys(S.links).sort(), body = el("linktable").tBodies[0];
+    // no delayed links: one line instead of an empty chart (live, they may still come: the first after a second)
+    el("linkpanel").classList.toggle("nolinks", !names.length);
+    el("nolinks").textContent = S.live ? "Link delays: none received yet (none come if this run has no delay shim)."
+                                       : "Link delays: no delay shim in this run (no link delays were recorded).";
+    if (!names.length) return;
     var obs = [], se = [], apx = [], ex = [];
     var rows = names.map(function (nm) {
       var h = S.links[nm], l1 = h.lemma1;
@@ -138,15 +148,32 @@
       var eng = S.tEngage !== null && isFinite(S.tEngage);
       el("clock").textContent = eng ? fmt(S.t[n - 1] - S.tEngage, 2) + " s since the formation engaged"
                                     : fmt(S.t[n - 1] - S.t[0], 2) + " s (assembling)";
-      el("minsep").textContent = fmt(S.minsep[n - 1], 2);
+      // the header's minimum is the run's (report: the summary's; live: the lowest of the records received);
+      // the last tick's separation is labelled as such
+      var sep = S.separation;
+      if (sep && sep.min_m !== null && sep.min_m !== undefined) {
+        el("minsep").textContent = fmt(sep.min_m, 3);
+        el("minsepnote").textContent = "(" + sep.of + ")";
+      } else {
+        el("minsep").textContent = fmt(S.minSepSeen, 2);
+        el("minsepnote").textContent = S.live ? "(lowest so far, of the records this page received)"
+                                              : "(lowest of the records shown)";
+      }
+      el("lastseplabel").textContent = (S.live ? "separation at the latest tick" : "separation at the last tick") +
+        (sep && sep.tick_kind ? " (" + sep.tick_kind + ")" : "");
+      el("lastsep").textContent = fmt(S.minsep[n - 1], 2);
     }
     var evKey = S.events.length + ":" + S.tEngage + ":" + (S.events.length ? S.events[S.events.length - 1].join(" ") : "");
-    if (evKey !== eventsDrawn) el("events").innerHTML = S.events.map(function (e) {
-      var txt = String(e[1]).replace(/&/g, "&amp;").replace(/</g, "&lt;");
-      var eng = S.tEngage !== null && isFinite(S.tEngage), t = eng ? e[0] - S.tEngage : e[0];
-      return "<li" + (GUARD.test(txt) ? ' class="guard"' : "") + ">" + (eng && t >= 0 ? "+" : "") + fmt(t, 2) +
-        " s: " + txt + "</li>";
-    }).join("");
+    if (evKey !== eventsDrawn) {
+      // the numbers (outside markers) sit in the list's padding, which its overflow clips: room for every digit
+      el("events").style.paddingLeft = (String(Math.max(1, S.events.length)).length + 1.6) + "ch";
+      el("events").innerHTML = S.events.map(function (e) {
+        var txt = String(e[1]).replace(/&/g, "&amp;").replace(/</g, "&lt;");
+        var eng = S.tEngage !== null && isFinite(S.tEngage), t = eng ? e[0] - S.tEngage : e[0];
+        return "<li" + (GUARD.test(txt) ? ' class="guard"' : "") + ">" + (eng && t >= 0 ? "+" : "") + fmt(t, 2) +
+          " s: " + txt + "</li>";
+      }).join("");
+    }
     eventsDrawn = evKey;
     el("eventsnote").textContent = (S.tEngage !== null && isFinite(S.tEngage)) ? "(s since the formation engaged)"
                                                                                : "(s on the bridge's clock)";
