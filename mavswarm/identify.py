@@ -32,7 +32,7 @@ import numpy as np
 
 from . import vehicle_model as vm
 from .clock import Clock
-from .vehicle import NotReady, Vehicle, VehicleError
+from .vehicle import NotReady, Vehicle, VehicleError, wait_reading
 
 __all__ = [
     "IdentifySettings",
@@ -250,24 +250,38 @@ def fly_excitation(
     p0 = np.array(v.state.pos_ned_m[:2], float)
     on_line(f"at {v.state.relative_alt_m:.1f} m; exciting inside ±{s.box_half_m:g} m of "
             f"N {p0[0]:.1f} E {p0[1]:.1f}")
-    last_rx = v.state.t_rx_s
     plan = excitation(s)
+    segment = {"index": None}
+
+    boot_s: list[float] = []  # each velocity sample's time on the vehicle's clock (time_boot_ms)
+
+    def record(m) -> None:
+        # every velocity as it arrives (read between ticks by wait_reading), with the vehicle's own time of it;
+        # :func:`vehicle_times` puts the samples on our clock when the flight ends
+        idx = segment["index"]
+        if idx is None or m.get_type() != "GLOBAL_POSITION_INT" or v.state.t_rx_s != v.state.t_rx_s:
+            return
+        st = v.state
+        if boot_s and st.time_boot_ms * 1e-3 <= boot_s[-1]:
+            return  # a repeat (or a reboot, which the lost-telemetry guard ends)
+        rec.vel.append((st.t_rx_s, st.vel_ned_m_s[0], st.vel_ned_m_s[1], idx))
+        boot_s.append(st.time_boot_ms * 1e-3)
+
+    def restamp() -> None:
+        t = vehicle_times(np.array([r[0] for r in rec.vel]), np.array(boot_s))
+        rec.vel[:] = [(float(ti), *r[1:]) for ti, r in zip(t, rec.vel)]
 
     def run_segment(seg: Segment, cmd_fn: Callable[[np.ndarray], tuple[float, float]] | None = None,
                     until: Callable[[np.ndarray], bool] | None = None) -> None:
-        nonlocal last_rx
-        idx = len(rec.segments)
+        segment["index"] = len(rec.segments)
+        idx = segment["index"]
         rec.segments.append(seg)
         t_end = clock.now() + seg.duration_s
         next_tick = clock.now()
         while clock.now() < t_end:
             v.poll()
             now = clock.now()
-            stt = v.state
-            if stt.t_rx_s != last_rx and not math.isnan(stt.t_rx_s):
-                last_rx = stt.t_rx_s
-                rec.vel.append((stt.t_rx_s, stt.vel_ned_m_s[0], stt.vel_ned_m_s[1], idx))
-            p = np.array(stt.pos_ned_m[:2], float) - p0
+            p = np.array(v.state.pos_ned_m[:2], float) - p0
             if stop_requested():
                 _hold(v, clock)
                 raise IdentifyAborted("interrupted")
@@ -287,7 +301,7 @@ def fly_excitation(
                 v.send_velocity_ned(cn, ce, _vd(v, s))
                 rec.cmd.append((now, cn, ce, idx))
                 next_tick += period
-            clock.sleep(max(min(next_tick - clock.now(), period), 0.0))
+            wait_reading(clock, [v], min(next_tick, clock.now() + period))
 
     def recentre() -> None:
         # a slow proportional return to the centre: a closed-loop segment, fitted like the others
@@ -299,6 +313,7 @@ def fly_excitation(
         run_segment(Segment("recentre", 30.0, 0.0, 0.0), cmd, until=lambda p: float(np.hypot(*p)) < 1.5)
         run_segment(Segment("stop", 2.0, 0.0, 0.0))
 
+    v.listeners.append(record)
     try:
         for seg in plan:
             if seg.name.endswith("+large") or seg.name.startswith("held-out north"):
@@ -312,8 +327,39 @@ def fly_excitation(
     except IdentifyAborted as exc:
         exc.recording = rec  # what was flown is kept
         raise
+    finally:
+        v.listeners.remove(record)
+        restamp()
     v.send_velocity_ned(0.0, 0.0, 0.0)
     return rec
+
+
+def vehicle_times(rx_s: np.ndarray, boot_s: np.ndarray, window_s: float = 2.0) -> np.ndarray:
+    """Telemetry samples' times on our clock, from the vehicle's own (``time_boot_ms``).
+
+    A sample's receive time is its true time plus the latency of both processes and the link: a
+    millisecond or two, but on a loaded machine a stall of either end delays some samples by tens of
+    milliseconds (up to 0.45 s of simulated time seen with sitl-mock at 4x beside a compile), which a fit
+    takes for pure delay and trades against the lag. The vehicle stamps each sample when it was true;
+    the offset between its clock and ours is the *least* latency seen, taken per ``window_s`` window and
+    interpolated between windows, so a clock that drifts against ours (PX4 SIH: about 0.5 s a minute)
+    is followed and the samples keep our clock's scale, on which the set-points are timed.
+    """
+    rx_s, boot_s = np.asarray(rx_s, float), np.asarray(boot_s, float)
+    if rx_s.size < 2:
+        return rx_s.copy()
+    off = rx_s - boot_s
+    k = np.floor((boot_s - boot_s[0]) / window_s).astype(int)
+    at = np.array([np.flatnonzero(k == j)[np.argmin(off[k == j])] for j in np.unique(k)])  # least latency
+    tb, lows = boot_s[at], off[at]
+    if at.size == 1:
+        return boot_s + lows[0]
+    mid = np.interp(boot_s, tb, lows)
+    # before the first and after the last window's least-latency sample: that first / last segment's drift
+    head, tail = boot_s < tb[0], boot_s > tb[-1]
+    mid[head] = lows[0] + (boot_s[head] - tb[0]) * (lows[1] - lows[0]) / (tb[1] - tb[0])
+    mid[tail] = lows[-1] + (boot_s[tail] - tb[-1]) * (lows[-1] - lows[-2]) / (tb[-1] - tb[-2])
+    return boot_s + mid
 
 
 def _hold(v: Vehicle, clock: Clock) -> None:
@@ -571,6 +617,9 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
     from .config import ConfigError, load_scenario
     from .vehicle import EndpointError, TlogWriter, exposed_address, open_transport
 
+    # ``print_fn`` gets the document; progress goes there too, except with ``as_json``, where stdout carries
+    # the document alone and progress goes to stderr
+    say = (lambda m: print(m, file=sys.stderr, flush=True)) if as_json else print_fn
     settings = IdentifySettings()
     conn = None
     extends = None
@@ -580,7 +629,7 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
         except OSError as exc:
             raise ValueError(f"cannot read {recording}: {exc.strerror or exc}") from None
         res = fit_recording(rec)
-        return _report(rec, res, out, figures, as_json, str(recording), print_fn, None, flown=False)
+        return _report(rec, res, out, figures, as_json, str(recording), print_fn, say, None, flown=False)
     if target is None:
         raise ValueError("give a scenario YAML, a connection string or --recording CSV")
     looks_like_file = target.endswith((".yaml", ".yml")) or Path(target).is_file()
@@ -611,7 +660,7 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
         raise ValueError(f"--speedup must be > 0, got {speedup:g}")
     host = exposed_address(conn)
     if host is not None:
-        print_fn(f"mavswarm identify: listens on {host} ({conn}): reachable from other machines")
+        say(f"mavswarm identify: listens on {host} ({conn}): reachable from other machines")
     try:
         transport = open_transport(conn)
     except EndpointError as exc:
@@ -629,9 +678,9 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
     v = Vehicle(vehicle, transport, clock, system_id, dialect, tlog)
     rec = None
     try:
-        print_fn(f"mavswarm identify: {conn}; logs in {out_dir}")
+        say(f"mavswarm identify: {conn}; logs in {out_dir}")
         try:
-            rec = fly_excitation(v, clock, settings, lambda: stop["signal"] != 0, print_fn,
+            rec = fly_excitation(v, clock, settings, lambda: stop["signal"] != 0, say,
                                  ready_timeout_s=ready_timeout, heartbeat_timeout_s=hb_timeout)
         except (IdentifyAborted, VehicleError) as exc:
             print(f"mavswarm identify: aborted: {exc}", file=sys.stderr)
@@ -647,10 +696,10 @@ def run_command(target: str | None, *, vehicle: str = "leader", recording: str |
         for sig, h in old.items():
             signal.signal(sig, h)
     res = fit_recording(rec)
-    return _report(rec, res, str(out_dir), figures, as_json, f"{conn} ({rec.dialect})", print_fn, extends)
+    return _report(rec, res, str(out_dir), figures, as_json, f"{conn} ({rec.dialect})", print_fn, say, extends)
 
 
-def _report(rec, res, out, figures, as_json, source, print_fn, extends, flown: bool = True) -> int:
+def _report(rec, res, out, figures, as_json, source, print_fn, say, extends, flown: bool = True) -> int:
     import time
 
     out_dir = Path(out) if out else Path("runs") / time.strftime("identify-%Y%m%d-%H%M%S")
@@ -659,5 +708,5 @@ def _report(rec, res, out, figures, as_json, source, print_fn, extends, flown: b
         print_fn(json.dumps(res.to_dict(), indent=2))
     else:
         print_fn(format_result(res))
-        print_fn("wrote " + ", ".join(str(p) for p in paths))
+    say("wrote " + ", ".join(str(p) for p in paths))
     return 0

@@ -143,6 +143,10 @@ class VehicleModel:
 # --------------------------------------------------------------------------- #
 
 
+#: GLOBAL_POSITION_INT's velocity resolution (cm/s): the quantisation floor of any fit's residual
+TELEMETRY_RESOLUTION_M_S = 0.01
+
+
 def _delayed(c: np.ndarray, delay_steps: float) -> np.ndarray:
     """``c`` (K, m) on a uniform grid shifted right by a fractional number of steps (first value held)."""
     if delay_steps <= 0.0:
@@ -419,7 +423,10 @@ def fit_response(
         half = 1.96 * np.sqrt(np.clip(np.diag(cov), 0.0, None))
     except np.linalg.LinAlgError:  # pragma: no cover - degenerate
         half = np.full(p, math.inf)
-    loglik_term = n * math.log(max(ssr / n, 1e-300))
+    # residuals below the telemetry's own resolution (GLOBAL_POSITION_INT carries cm/s) are no information:
+    # on a noise-free mock, a richer structure's fit to the simulator's discretisation would otherwise win
+    # the BIC by orders of magnitude (a 0.5-s lag fitted as 5 % at 0.28 s plus a 95 % "slow part" at 0.5 s)
+    loglik_term = n * math.log(max(ssr / n, TELEMETRY_RESOLUTION_M_S ** 2 / 12.0))
     bic = loglik_term + p * math.log(n)
     aic = loglik_term + 2 * p
     model = _make_model(structure, x, base)
@@ -450,18 +457,35 @@ def select_model(
     for s in sorted(structures, key=lambda k: len(STRUCTURES[k])):
         # each richer structure starts from the best simpler fit it contains
         sub = [f for k, f in fits.items() if set(STRUCTURES[k]) <= set(STRUCTURES[s])]
-        hint = min(sub, key=lambda f: f.bic).params if sub else None
-        fits[s] = fit_response(t_cmd_s, cmd_m_s, t_meas_s, vel_m_s, s, mask, dt_s, noise_m_s, start=hint)
+        hint = min(sub, key=lambda f: f.bic) if sub else None
+        f = fit_response(t_cmd_s, cmd_m_s, t_meas_s, vel_m_s, s, mask, dt_s, noise_m_s,
+                         start=hint.params if hint else None)
+        if hint is not None and f.rms_residual_m_s > 0.99 * hint.rms_residual_m_s:
+            # stuck where the simpler fit left it (e.g. an acceleration limit started above every step): the
+            # richer structure from its own starting points, the better of the two kept
+            g = fit_response(t_cmd_s, cmd_m_s, t_meas_s, vel_m_s, s, mask, dt_s, noise_m_s)
+            f = g if g.rms_residual_m_s < f.rms_residual_m_s else f
+        fits[s] = f
     def degenerate(f: FitResult) -> bool:
         # an extra part that the data did not use: an acceleration limit never reached, a vanishing slow part
         p = f.params
         return (p.get("slow_fraction", 1.0) < 0.01 or p.get("slow_lag_s", 0.0) > 0.99 * _BOUNDS["slow_lag_s"][1]
                 or p.get("accel_max_m_s2", 0.0) > 0.99 * _BOUNDS["accel_max_m_s2"][1])
 
+    # the residuals are coloured (timing jitter, unmodelled dynamics): n samples carry the information of
+    # n_eff, so the likelihood counts n_eff and each parameter costs ln(n_eff). One n_eff for all, that of
+    # the closest fit (the whitest residuals); counted at n, a richer structure won on a 4 % smaller RMS
+    # that was the mock's own stepping over UDP (lag 0.46 s plus a 5 % "slow part" for a true 0.5 s)
+    n_eff = max(min(fits.values(), key=lambda f: f.rms_residual_m_s).effective_samples, 2.0)
+
+    def bic(f: FitResult) -> float:
+        floor = TELEMETRY_RESOLUTION_M_S ** 2 / 12.0
+        return n_eff * math.log(max(f.rms_residual_m_s ** 2, floor)) + len(f.params) * math.log(n_eff)
+
     usable = [f for f in fits.values() if not degenerate(f)] or list(fits.values())
-    best = min(usable, key=lambda f: f.bic)
-    cands = {s: (f.bic, f.rms_residual_m_s) for s, f in fits.items()}
-    return replace(best, candidates=cands)
+    best = min(usable, key=bic)
+    cands = {s: (bic(f), f.rms_residual_m_s) for s, f in fits.items()}
+    return replace(best, bic=bic(best), candidates=cands)
 
 
 def telemetry_noise_m_s(vel_m_s: np.ndarray) -> float:

@@ -30,6 +30,16 @@ def test_analyze_default_table_shows_the_paper_numbers(capsys):
         assert frag in out, frag
 
 
+def test_analyze_json_with_a_vehicle_model_is_json(capsys):
+    """The with-vehicle figures come from numpy (np.float64 margins, an np.bool_ from comparing one): the
+    document is plain JSON all the same (it raised TypeError before)."""
+    assert main(["analyze", str(REPO / "configs" / "vehicle-arducopter.yaml"), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    met = d["with_vehicle"]["requirement_met"]
+    assert met and all(isinstance(v, bool) for v in met.values())
+    assert d["with_vehicle"]["vehicle_models"][0]["lag_s"] == pytest.approx(0.497)
+
+
 def test_analyze_json_and_monte_carlo(capsys):
     assert main(["analyze", "--json", "--monte-carlo", "40000", "--seed", "3",
                  "--reliability-target", "0.95"]) == 0

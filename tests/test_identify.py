@@ -146,7 +146,8 @@ def test_cli_identifies_a_sitl_mock_over_udp(tmp_path):
     finally:
         stop_process(mock)
     assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-2000:])
-    fit = json.loads(r.stdout[r.stdout.index("{"):])
+    fit = json.loads(r.stdout)  # --json: stdout is the document alone; progress went to stderr
+    assert "armed; climbing to" in r.stderr and "held-out north" in r.stderr and "wrote " in r.stderr
     assert fit["model"]["lag_s"] == pytest.approx(0.5, rel=0.05)
     assert fit["model"]["accel_max_m_s2"] == pytest.approx(1.8, rel=0.1)
     assert (tmp_path / "id" / "recording.csv").exists() and (tmp_path / "id" / "flight.tlog").stat().st_size > 0
@@ -206,3 +207,40 @@ def test_cli_identify_sigterm_holds_and_exits_143(tmp_path):
     assert p.returncode == 143, (out[-1000:], err[-1000:])
     assert "interrupted" in err and "Traceback" not in err
     assert (tmp_path / "id" / "flight.tlog").stat().st_size > 0
+
+
+def test_vehicle_times_take_out_stalls_and_follow_a_drifting_clock():
+    """Receive times = true times + latency, with stalls of tens of ms (a loaded machine); the vehicle's clock
+    runs 1 % fast against ours. The samples are put back on our clock within the least latency seen."""
+    from mavswarm.identify import vehicle_times
+
+    rng = np.random.default_rng(4)
+    t_true = np.arange(0.0, 60.0, 0.025)
+    latency = 0.001 + rng.exponential(0.002, t_true.size)
+    stall = rng.random(t_true.size) < 0.05
+    latency[stall] += rng.uniform(0.02, 0.4, stall.sum())
+    boot = 100.0 + 1.01 * t_true  # the vehicle's own clock: another origin, 1 % fast
+    t = vehicle_times(t_true + latency, boot)
+    assert np.abs(t - t_true).max() < 0.01  # the stalls (up to 0.4 s) are gone; drift followed
+    assert np.abs((t_true + latency) - t_true).max() > 0.3
+
+
+def test_identify_on_a_noise_free_mock_keeps_the_structure_that_made_it():
+    """The mock's 20-ms physics step (its default) on a noise-free vehicle: a richer structure fits the stepping
+    a little better, but no better than the telemetry's resolution and the residuals' colour allow; counted at
+    n samples the BIC chose a 5 % "lag" of 0.28 s plus a 95 % slow part for a true 0.5-s lag."""
+    from sitl_mock import Fleet, MockConfig
+    from sitl_mock import VirtualClock as MockClock
+
+    from mavswarm.clock import VirtualClock
+    from mavswarm.vehicle import MemoryTransport, Vehicle
+
+    fleet = Fleet(count=1, personality="ardupilot", clock=MockClock(),
+                  config=MockConfig(physics_dt_s=0.02, ideal=True, velocity_tau_s=0.5, accel_max_m_s2=1.8))
+    clock = VirtualClock()
+    clock.on_advance(fleet.step)
+    v = Vehicle("probe", MemoryTransport(fleet.memory_link(0), "mem0"), clock, 1)
+    res = fit_recording(fly_excitation(v, clock, IdentifySettings()))
+    assert res.fit.structure == "lag+accel", res.fit.candidates
+    assert res.fit.model.lag_s == pytest.approx(0.5, rel=0.05)
+    assert res.fit.model.accel_max_m_s2 == pytest.approx(1.8, rel=0.05)
