@@ -92,18 +92,29 @@ def test_a_jammed_ground_station_drops_frames_never_blocks_the_bridge():
     from mavswarm.taps import TickRecord
 
     port = free_udp_port()
-    fwd = GcsForwarder(f"udpout:127.0.0.1:{port}", [FakeVehicle(1), FakeVehicle(2), FakeVehicle(3)], [2, 3])
+    queue_len = 256
+    fwd = GcsForwarder(f"udpout:127.0.0.1:{port}", [FakeVehicle(1), FakeVehicle(2), FakeVehicle(3)], [2, 3],
+                       queue_len=queue_len)
     rec = TickRecord(1.0, "formation", 0.0, [[0, 0]] * 3, [[0, 0]] * 3, [[0, 0]] * 2, [[0, 0]] * 2, [[0, 0]] * 2, 2.0)
     raw = _frame()
     os.kill(fwd.pid, signal.SIGSTOP)  # the forwarder's process is stuck: its pipe fills
     try:
-        t0 = time.monotonic()
+        offered, slowest = 0, 0.0
         for k in range(20_000):  # the bridge's thread: every call returns at once
+            t0 = time.monotonic()
             fwd.on_packet(0, raw)
+            offered += 1
             if k % 10 == 0:
                 fwd.on_tick(rec)
-        assert time.monotonic() - t0 < 20.0
-        assert fwd.dropped > 10_000
+                offered += 1
+            slowest = max(slowest, time.monotonic() - t0)
+        # no call waited on the stuck process (a blocked write would take until SIGCONT); 0.5 s leaves a loaded
+        # machine's scheduling out of it
+        assert slowest < 0.5, slowest
+        # bounded: what is held is at most the queue, the writer's batch in hand and what the pipe took (each
+        # item at least a frame's bytes); the rest is dropped and counted, whatever the machine's speed
+        held_at_most = 2 * queue_len + 65536 // len(raw)
+        assert offered - fwd.dropped <= held_at_most, (offered, fwd.dropped, held_at_most)
     finally:
         os.kill(fwd.pid, signal.SIGCONT)
         fwd.close()

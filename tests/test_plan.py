@@ -255,13 +255,14 @@ def test_a_signal_while_the_pool_starts_is_handled_once_it_exists(monkeypatch):
         os.kill(os.getpid(), signal.SIGTERM)  # the workers exist; Pool() has not returned yet
 
     monkeypatch.setattr(multiprocessing.pool.Pool, "_repopulate_pool", repopulate_then_signal)
+    before = {p.pid for p in multiprocessing.active_children()}  # a module's fixture may hold some of its own
     old = signal.signal(signal.SIGTERM, stop)
     try:
         with pytest.raises(Stop):
             run_plan(scenario(paper_dict()), dataclasses.replace(QUICK, monte_carlo_runs=50), figures=False)
     finally:
         signal.signal(signal.SIGTERM, old)
-    assert multiprocessing.active_children() == []
+    assert [p for p in multiprocessing.active_children() if p.pid not in before] == []
     assert signal.pthread_sigmask(signal.SIG_BLOCK, set()) == set()  # nothing left held back
 
 
