@@ -194,6 +194,22 @@ WORKER_CONFIG = {"distributed.worker.profile.enabled": False,
                  "distributed.admin.system-monitor.gil.enabled": False}
 
 
+
+def _probe_scheduler(scheduler: str, timeout_s: float) -> None:
+    """Fail at once where nothing listens: Dask's own client retries a refused connection until its timeout
+    (10 s of silence before 'cannot reach'); one TCP connect tells a refused port or an unknown host now."""
+    import socket
+    from urllib.parse import urlsplit
+
+    u = urlsplit(scheduler)
+    if u.scheme != "tcp" or not u.hostname or u.port is None:
+        return  # another transport: Dask's client says what it finds
+    try:
+        socket.create_connection((u.hostname, u.port), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ExecutorError(f"cannot reach the Dask scheduler at {scheduler}: "
+                            f"{exc.strerror or exc.__class__.__name__}") from None
+
 class DaskExecutor(Executor):
     """Tasks as Dask futures on a ``distributed`` cluster.
 
@@ -239,6 +255,7 @@ class DaskExecutor(Executor):
                 self._client = distributed.Client(self._cluster, timeout=connect_timeout_s)
                 self.address = self._cluster.scheduler_address
             else:
+                _probe_scheduler(scheduler, connect_timeout_s)
                 try:
                     self._client = distributed.Client(scheduler, timeout=connect_timeout_s)
                 except (OSError, TimeoutError) as exc:
