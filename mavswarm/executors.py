@@ -135,12 +135,17 @@ class LocalPool(Executor):
         self.workers = workers
         self._poll_s = poll_s
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-        # a signal while the workers start is handled once the pool exists (and can be terminated)
+        # a signal while the workers start is handled once the pool exists (and can be terminated): held back
+        # in this thread (the workers are forked with it blocked until their initializer), and deferred for the
+        # process, since another thread (a live view's, pytest-xdist's) may take a process-directed signal and
+        # the handler would then raise inside Pool() and orphan the workers already forked
         release = hold_signals()
         self._pool = None
         try:
-            self._pool = ctx.Pool(workers, initializer=_pool_worker_init)
-            release()  # a signal held back meanwhile is raised here, where the pool can be terminated
+            with deferred_signals():
+                self._pool = ctx.Pool(workers, initializer=_pool_worker_init)
+                release()
+            # a signal that came meanwhile is raised here, where the pool can be terminated
         except BaseException:
             self.terminate()
             raise
