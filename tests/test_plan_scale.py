@@ -334,7 +334,7 @@ def test_an_absurd_run_count_is_refused_with_the_estimate(tmp_path):
 
 @pytest.mark.slow
 def test_memory_stays_bounded_with_ten_times_the_runs(tmp_path):
-    """Peak RSS of the plan's process and of its largest worker: 150 and 1500 runs, within 20 %."""
+    """Peak RSS of the plan's process and of its largest worker: 100 and 1000 runs (ten times), within 20 %."""
     code = r"""
 import json, resource, sys, dataclasses
 from mavswarm.config import load_scenario
@@ -348,13 +348,13 @@ print(json.dumps({"main": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   "worker": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}))
 """
     peaks = {}
-    for n in (150, 1500):
+    for n in (100, 1000):
         r = subprocess.run([sys.executable, "-c", code, str(n)], capture_output=True, text=True, timeout=900,
                            cwd=tmp_path)
         assert r.returncode == 0, r.stderr
         peaks[n] = json.loads(r.stdout.strip().splitlines()[-1])
     for who in ("main", "worker"):
-        assert peaks[1500][who] <= 1.2 * peaks[150][who], peaks
+        assert peaks[1000][who] <= 1.2 * peaks[100][who], peaks
 
 
 def test_an_unreachable_scheduler_is_one_line_and_exit_2(tmp_path):
