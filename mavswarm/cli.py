@@ -134,6 +134,14 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     if args.rate is not None:
         sc = dataclasses.replace(sc, bridge=dataclasses.replace(sc.bridge, rate_hz=args.rate))
     log_dir = Path(args.log_dir) / time.strftime("fly-%Y%m%d-%H%M%S")
+    sitl_plan = swarm = None
+    if args.sitl is not None:  # --sitl BINARY: start the swarm first, stop it at the end (mavswarm.sitl_launcher)
+        from .sitl_launcher import SitlError, SitlFailed, plan_for_fly, start_swarm, with_instances
+
+        try:
+            sitl_plan = plan_for_fly(sc, args.sitl, args.speedup, log_dir / "sitl")
+        except SitlError as exc:
+            raise UsageError(str(exc)) from None
     log_dir.mkdir(parents=True, exist_ok=True)
     clock = WallClock(args.speedup)
     tlog = TlogWriter(str(log_dir / "flight.tlog"), epoch_s=time.time() - clock.now())  # Unix time in the log
@@ -146,6 +154,18 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     vehicles = []
     taps: list = []
     try:
+        if sitl_plan is not None:
+            try:
+                swarm = start_swarm(sitl_plan, lambda m: print(f"mavswarm fly: {m}", file=sys.stderr, flush=True),
+                                    lambda: stop["signal"] != 0)
+            except SitlError as exc:
+                raise UsageError(str(exc)) from None
+            except SitlFailed as exc:
+                print(f"mavswarm fly: {exc}", file=sys.stderr)
+                return EXIT_FAILED
+            if swarm is None:
+                return 128 + stop["signal"]
+            sc = with_instances(sc, sitl_plan)
         try:
             key = load_signing_key(None if sc.vehicles.signing_key_file is None else str(sc.vehicles.signing_key_file),
                                    sc.vehicles.signing_key_env)
@@ -188,12 +208,14 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         final_report("mavswarm fly", log_dir, lambda m: print(m, flush=True))
         if stop["signal"]:
             return 128 + stop["signal"]
-        return EXIT_OK if summary.converged else EXIT_FAILED
+        return EXIT_OK if summary.converged and not (swarm and swarm.failure) else EXIT_FAILED
     finally:
         close_taps(taps)
         tlog.close()
         for v in vehicles:
             v.close()
+        if swarm is not None:
+            swarm.stop()
         for sig, h in old.items():
             signal.signal(sig, h)
 
@@ -423,6 +445,26 @@ def _plan_replay(args: argparse.Namespace, sc: Any, settings: Any) -> int:
     return EXIT_OK if s["converged"] else EXIT_FAILED
 
 
+def _lat_lon_alt(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT, got {text!r}") from None
+    return lat, lon, alt
+
+
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    from .sitl_launcher import SitlError, SitlOptions, run_sitl
+
+    opts = SitlOptions(args.config, args.autopilot, args.binary, args.netns, args.speedup, args.workdir,
+                       args.first_instance, args.base_port, args.home, args.spacing, args.defaults,
+                       args.ready_timeout, args.duration, args.any_interface)
+    try:
+        return run_sitl(opts)
+    except SitlError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
@@ -472,6 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--gcs", default=None, metavar="CONNECTION",
                    help="forward every vehicle's MAVLink to and from a ground station, e.g. udpout:127.0.0.1:14550")
     f.add_argument("--view", default=None, metavar="[HOST:]PORT", help="serve a live view of the run (127.0.0.1 by default)")
+    f.add_argument("--sitl", default=None, metavar="BINARY",
+                   help="start real SITL instances of vehicles.dialect's autopilot from this build (arducopter or "
+                   "px4), fly them, stop them; run inside a loopback-only network namespace (docs/bridge.md)")
     f.set_defaults(func=_cmd_fly)
     pl = sub.add_parser(
         "plan",
@@ -520,6 +565,39 @@ def build_parser() -> argparse.ArgumentParser:
                         "(ticks.csv, summary.json; a plan's report.json).")
     rp.add_argument("run_dir", metavar="RUN_DIR", help="a runs/fly-*, runs/demo-* or plan folder")
     rp.set_defaults(func=_cmd_report)
+
+    st = sub.add_parser(
+        "sitl",
+        help="start the real SITL instances a scenario flies (ArduCopter / PX4 SIH), supervise and stop them",
+        description="Starts one SITL instance per vehicle of the scenario's formation, waits until each sends "
+        "heartbeats, prints the vehicles: section that connects to them (stdout), supervises them until "
+        "Ctrl-C / SIGTERM / --duration, and stops every one. Exit status: 0 stopped, 1 an instance exited or "
+        "was not up in time, 2 bad input (nothing left running).",
+    )
+    st.add_argument("config", help="scenario YAML (its formation says how many vehicles)")
+    st.add_argument("--autopilot", required=True, choices=("ardupilot", "px4"))
+    st.add_argument("--binary", default=None, metavar="PATH",
+                    help="the build: arducopter or px4 (default: env MAVSWARM_ARDUCOPTER / MAVSWARM_PX4)")
+    st.add_argument("--netns", default=None, metavar="NAME",
+                    help="make this loopback-only network namespace and run inside it (root)")
+    st.add_argument("--speedup", type=float, default=1.0, metavar="N", help="SITL speed-up (default 1)")
+    st.add_argument("--workdir", default=None, metavar="DIR",
+                    help="instance directories and logs (default runs/sitl-AUTOPILOT-TIME)")
+    st.add_argument("--first-instance", type=int, default=None, metavar="K",
+                    help="the leader's instance number (default: the lowest free block)")
+    st.add_argument("--base-port", type=int, default=None, metavar="PORT",
+                    help="ArduPilot: the leader's TCP port, vehicle k at PORT + 10k (default 5760 + 10K)")
+    st.add_argument("--home", type=_lat_lon_alt, default=None, metavar="LAT,LON,ALT",
+                    help="the leader's take-off spot (default: the autopilot's own home)")
+    st.add_argument("--spacing", type=float, default=3.0, metavar="M", help="take-off grid spacing (default 3 m)")
+    st.add_argument("--defaults", default=None, metavar="PATH",
+                    help="ArduPilot: the defaults file (default: the tree's copter.parm); PX4: its etc directory")
+    st.add_argument("--ready-timeout", type=float, default=60.0, metavar="S",
+                    help="every instance must send a heartbeat within S s (default 60)")
+    st.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s (default: a signal)")
+    st.add_argument("--any-interface", action="store_true",
+                    help="run outside a loopback-only namespace although SITL listens on every interface")
+    st.set_defaults(func=_cmd_sitl)
 
     idf = sub.add_parser(
         "identify",

@@ -129,7 +129,7 @@ def test_the_exit_status_table_names_tests_that_exist():
     text = (REPO / "docs" / "user-guide.md").read_text()
     table = text.split("### Exit status", 1)[1].split("\n\n|", 1)[1].split("\n\n", 1)[0]
     rows = {ln.split("|")[1].strip(" `"): ln for ln in table.splitlines()[2:]}
-    assert set(rows) == {"fly", "plan", "demo", "analyze", "shim", "sitl-mock", "identify", "tune"}
+    assert set(rows) == {"fly", "plan", "demo", "analyze", "shim", "sitl-mock", "identify", "tune", "sitl"}
     sources = "".join(p.read_text() for p in (REPO / "tests").glob("test_*.py"))
     cited = set(re.findall(r"`(test_\w+)`", table))
     assert len(cited) >= 12
