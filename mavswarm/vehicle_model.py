@@ -207,44 +207,58 @@ def simulate_velocity(model: VehicleModel, t_s: np.ndarray, cmd_m_s: np.ndarray,
         out[0] = v0
         out[1:] = x1[:-1]
         return out
-    lim = model.accel_max_m_s2 * dt
-    x1 = ((1.0 - f) * v0).tolist()
-    x2 = (f * v0).tolist()
-    rows = cd.tolist()
-    res = out
-    if m == 2:
-        x1n, x1e = x1
-        x2n, x2e = x2
-        for i in range(k):
-            res[i, 0] = x1n + x2n
-            res[i, 1] = x1e + x2e
-            cn, ce = rows[i]
-            d1n = ((1.0 - f) * cn - x1n) * a1
-            d1e = ((1.0 - f) * ce - x1e) * a1
-            d2n = (f * cn - x2n) * a2
-            d2e = (f * ce - x2e) * a2
-            h = math.hypot(d1n + d2n, d1e + d2e)
-            if h > lim:
-                s = lim / h
-                d1n *= s
-                d1e *= s
-                d2n *= s
-                d2e *= s
-            x1n += d1n
-            x1e += d1e
-            x2n += d2n
-            x2e += d2e
-        return res
-    for i in range(k):
-        res[i] = np.add(x1, x2)
-        cc = rows[i]
-        d1 = [((1.0 - f) * cj - xj) * a1 for cj, xj in zip(cc, x1)]
-        d2 = [(f * cj - xj) * a2 for cj, xj in zip(cc, x2)]
-        h = math.sqrt(sum((p + q) ** 2 for p, q in zip(d1, d2)))
-        s = lim / h if h > lim else 1.0
-        x1 = [xj + s * dj for xj, dj in zip(x1, d1)]
-        x2 = [xj + s * dj for xj, dj in zip(x2, d2)]
-    return res
+    return _limited(cd, f, a1, a2, model.accel_max_m_s2 * dt, (1.0 - f) * v0, f * v0, out)
+
+
+def _limited(cd: np.ndarray, f: float, a1: float, a2: float, lim: float, x1: np.ndarray, x2: np.ndarray,
+             out: np.ndarray) -> np.ndarray:
+    """The acceleration-limited recursion of :func:`simulate_velocity`, in linear stretches.
+
+    Each step moves the fast part by ``a1 ((1 - f) c - x1)`` and the slow part by ``a2 (f c - x2)``,
+    scaled together to ``lim`` when their sum is larger. Where no step is limited the recursion is
+    linear: it runs as a first-order filter (scipy's lfilter, in C) up to the first step that the
+    limit binds; the limited steps go one by one until one is within it again, then linear again.
+    An excitation is mostly linear (the limit binds in the second after a large step), so this is
+    several times faster than stepping throughout, and the same numbers (to rounding).
+    """
+    from scipy.signal import lfilter
+
+    k = cd.shape[0]
+    slow = f > 0.0
+    i = 0
+    while i < k:
+        c = cd[i:]
+        y1 = lfilter([a1], [1.0, a1 - 1.0], (1.0 - f) * c, axis=0, zi=((1.0 - a1) * x1)[None, :])[0]
+        s1 = np.concatenate([x1[None, :], y1[:-1]])  # the state before each step
+        d = a1 * ((1.0 - f) * c - s1)
+        if slow:
+            y2 = lfilter([a2], [1.0, a2 - 1.0], f * c, axis=0, zi=((1.0 - a2) * x2)[None, :])[0]
+            s2 = np.concatenate([x2[None, :], y2[:-1]])
+            d = d + a2 * (f * c - s2)
+        over = np.flatnonzero(np.einsum("ij,ij->i", d, d) > lim * lim)
+        n = over[0] if over.size else c.shape[0]
+        out[i:i + n] = s1[:n] + s2[:n] if slow else s1[:n]
+        if n == c.shape[0]:
+            return out
+        p1 = s1[n].tolist()
+        p2 = s2[n].tolist() if slow else [0.0] * len(p1)
+        i += n
+        rows = []
+        while i < k:  # limited steps, one at a time (Python floats: a small array's numpy call costs more)
+            rows.append([u + v for u, v in zip(p1, p2)])
+            cc = cd[i].tolist()
+            d1 = [a1 * ((1.0 - f) * cj - u) for cj, u in zip(cc, p1)]
+            d2 = [a2 * (f * cj - v) for cj, v in zip(cc, p2)]
+            h = math.sqrt(sum((u + v) * (u + v) for u, v in zip(d1, d2)))
+            i += 1
+            sc = lim / h if h > lim else 1.0
+            p1 = [u + sc * du for u, du in zip(p1, d1)]
+            p2 = [v + sc * dv for v, dv in zip(p2, d2)]
+            if h <= lim:
+                break
+        out[i - len(rows):i] = rows
+        x1, x2 = np.array(p1), np.array(p2)
+    return out
 
 
 # --------------------------------------------------------------------------- #

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+import mavswarm.vehicle_model as vm
 from mavswarm.vehicle_model import (
     STRUCTURES,
     VehicleModel,
@@ -122,3 +123,35 @@ def test_bad_parameters_are_refused(kw, match):
 def test_unknown_structure():
     with pytest.raises(ValueError, match="structure must be one of"):
         fit_response(np.arange(3.0), np.zeros((3, 2)), np.arange(3.0), np.zeros((3, 2)), "cubic")
+
+
+def _stepwise(model, t, c, v0):
+    """The acceleration-limited recursion one step at a time, as simulate_velocity's docstring states it."""
+    import math
+
+    dt = t[1] - t[0]
+    cd = vm._delayed(c, model.delay_s / dt) * model.gain
+    f, lim = model.slow_fraction, model.accel_max_m_s2 * dt
+    a1, a2 = 1 - math.exp(-dt / model.lag_s), 1 - math.exp(-dt / model.slow_lag_s)
+    x1, x2 = (1 - f) * np.asarray(v0, float), f * np.asarray(v0, float)
+    out = np.empty_like(cd)
+    for i in range(len(t)):
+        out[i] = x1 + x2
+        d1, d2 = a1 * ((1 - f) * cd[i] - x1), a2 * (f * cd[i] - x2)
+        h = np.linalg.norm(d1 + d2)
+        s = lim / h if h > lim else 1.0
+        x1, x2 = x1 + s * d1, x2 + s * d2
+    return out
+
+
+@pytest.mark.parametrize("axes", [1, 2])
+def test_the_limited_response_in_linear_stretches_is_the_stepwise_recursion(axes):
+    rng = np.random.default_rng(7)
+    t = np.arange(0.0, 40.0, 0.01)
+    steps = np.repeat(rng.uniform(-6, 6, size=(20, axes)), len(t) // 20 + 1, axis=0)[: len(t)]
+    for model in (vm.VehicleModel(lag_s=0.5, delay_s=0.29, gain=1.02, accel_max_m_s2=2.47),
+                  vm.VehicleModel(lag_s=0.35, delay_s=0.22, gain=0.96, accel_max_m_s2=1.2, slow_fraction=0.3,
+                                  slow_lag_s=5.9)):
+        got = vm.simulate_velocity(model, t, steps, np.zeros(axes))
+        ref = _stepwise(model, t, steps, np.zeros(axes))
+        assert np.abs(got - ref).max() < 1e-9
