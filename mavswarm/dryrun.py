@@ -106,7 +106,8 @@ class _World:
     """
 
     def __init__(self, scenario: Scenario, runup_s: float, personality: str, prefix_seed: int,
-                 record: bool = False, link_model_figures: bool = True) -> None:
+                 record: bool = False, link_model_figures: bool = True,
+                 homes_ned_m: Any = None) -> None:
         from sitl_mock import Fleet, MockConfig
         from sitl_mock import VirtualClock as MockClock
 
@@ -123,7 +124,7 @@ class _World:
         # the mock integrates in two sub-steps per control tick (its velocity lag is integrated exactly)
         mock_cfg = MockConfig(physics_dt_s=min(0.5 / self.sc.bridge.rate_hz, MockConfig().physics_dt_s * 1.25))
         self.fleet = Fleet(count=n + 1, personality=personality, clock=MockClock(), seed=prefix_seed,
-                           config=mock_cfg)
+                           config=mock_cfg, homes_ned_m=homes_ned_m)
         self.clock = VirtualClock()
         self.clock.on_advance(self.fleet.step)
         names = ["leader"] + [f"follower{f.id}" for f in self.sc.formation.followers]
@@ -154,7 +155,8 @@ class _World:
 
         self.job = job
         self.bridge.set_initial_conditions(job.scenario.simulation.initial_conditions)
-        shim = _shim_for(self.sc, job.shim_mode, job.density_per_m2, job.seed)
+        # "none": the neighbours' states as the bridge has them (a flight without the shim, as a campaign flies)
+        shim = None if job.shim_mode == "none" else _shim_for(self.sc, job.shim_mode, job.density_per_m2, job.seed)
         self.bridge.links = make_links(dataclasses.replace(self.sc, shim=shim), self.clock)
         self.fleet.reseed(job.seed)
 
@@ -195,6 +197,7 @@ def dry_run(
     prefix_seed: int | None = None,
     settle_hold_s: float | None = None,
     link_model_figures: bool = True,
+    homes_ned_m: Any = None,
 ) -> DryRunResult:
     """Fly the scenario on three (or more) in-process sitl_mock vehicles on the virtual clock.
 
@@ -215,7 +218,8 @@ def dry_run(
         Formation time and run-up time (simulated seconds).
     personality : {"ardupilot", "px4"}
     shim_mode : str, optional
-        Force a shim mode (e.g. ``"uniform"`` for the paper's Fig. 2).
+        Force a shim mode (e.g. ``"uniform"`` for the paper's Fig. 2); ``"none"``: no shim at all, the
+        neighbours' states as the bridge has them (what a flight without ``mavswarm shim`` flies).
     record : bool
         Keep the trajectory (positions and errors per tick) in the result.
     prefix_seed : int, optional
@@ -227,10 +231,13 @@ def dry_run(
     link_model_figures : bool
         The summary's link statistics include Lemma 1 at each link's mean distance (False: ``None``;
         the Monte Carlo leaves these integrals out, the plan evaluates Lemma 1 once per planned link).
+    homes_ned_m : sequence of (n, e, d), optional
+        Each vehicle's take-off spot relative to the leader's (leader first), as a field has them
+        (default: the mock's instance offsets).
     """
     dens = max(scenario.wireless.interferer_densities_per_m2) if density_per_m2 is None else density_per_m2
     world = _World(scenario, runup_s, personality, seed if prefix_seed is None else prefix_seed, record,
-                   link_model_figures)
+                   link_model_figures, homes_ned_m)
     job = _Job(scenario, int(seed), float(dens), shim_mode)
     if runup_s > 0:
         world.bridge.on_branch = lambda _bridge: world.branch_to(job)
