@@ -2,6 +2,7 @@
 
     python bench/sitl.py [--autopilot ardupilot px4] [--draws 10] [--seed 1] [--duration 60]
                          [--arducopter PATH] [--px4 PATH] [--speedup N] [--out DIR] [--netns NAME]
+                         [--workers N | --scheduler tcp://HOST:PORT | --scheduler local]
 
 Per autopilot, ``--draws`` draws of three take-off spots at random in a 16 m x 16 m square, at
 least 2.5 m apart (crossing joins included, and counted); per draw three SITL instances start at
@@ -13,17 +14,51 @@ reference simulator started from the same state (:func:`reference_rms`). The JSO
 per-draw rows and per-autopilot totals (target: >= 9 of 10 converged, none aborted by a guard,
 minimum separation >= the guard).
 
+Where the draws run. Each draw is one task, :func:`run_draw` ``(autopilot, binary, draw index,
+spots, settings) -> row``, dispatched by the plan's executors (:mod:`mavswarm.executors`): one
+draw at a time in this process (``--workers 1``, the default), ``--workers N`` draws at once in a
+local process pool, or one draw per worker of a Dask cluster (``--scheduler tcp://HOST:PORT``, or
+``local`` for a LocalCluster of ``--workers`` processes started here), as ``mavswarm plan
+--scheduler`` does. The spots are drawn here, in draw order, from ``--seed``; the rows are put
+back in draw order whatever order they finish in, and the totals are computed from them: the JSON
+is the same in content on every executor (but for wall times, run directories, ``machine`` and
+``executor``). A task never raises: an exception is a row whose outcome is ``error: ...``.
+
+Concurrent draws on one machine do not collide: a draw takes the first free *slot* of its
+machine (a lock file ``mavswarm-sitl-AUTOPILOT-slot-S.lock`` in the temporary directory, held
+while it flies, whose instances no other SITL holds) and flies instances 3S, 3S+1, 3S+2 (system
+ids 3S+1..3S+3; ArduCopter on TCP 5760 + 10 i, PX4 on UDP 14540 + i), its config's vehicles
+rewritten to match. ArduCopter has 8 slots per machine, PX4 3 (PX4 ends at instance 9); a draw
+waits for a slot (bounded), and the local executors never run more draws at once than there are
+slots. Slot 0 is today's instances 0..2, the config's own ports.
+
 The builds are not part of this project: give the binaries (``--arducopter`` / env
 ``MAVSWARM_ARDUCOPTER``: ``build/sitl/bin/arducopter`` of an ArduPilot tree, whose
 ``Tools/autotest/default_params/copter.parm`` is used; ``--px4`` / env ``MAVSWARM_PX4``:
-``build/px4_sitl_default/bin/px4``, with its ``etc`` beside it). SITL listens on every
-interface, so this script runs only in a network namespace that has nothing but loopback:
-``--netns NAME`` makes one (root) and re-runs itself inside it.
+``build/px4_sitl_default/bin/px4``, with its ``etc`` beside it). On a Dask cluster the path is
+handed to each task: a worker flies with the binary at that path on its machine, else with the one
+its own ``MAVSWARM_ARDUCOPTER`` / ``MAVSWARM_PX4`` names, else its draw is a "not flown: no SITL
+build" row; the workers need mavswarm installed (the task functions travel with the task).
+
+SITL listens on every interface, so the draws run only in a network namespace that has nothing but
+loopback. ``--netns NAME`` makes one (root) and re-runs this script inside it, before any executor
+starts, so that the pool's processes and a ``--scheduler local`` cluster's workers are in it too.
+With ``--scheduler tcp://...`` this script only talks to the scheduler and is not moved; the check
+is each task's: a worker in a loopback-only namespace flies; a worker outside one flies nothing
+(its row says so) unless ``--netns NAME`` was given, in which case the task runs its SITL
+instances and ``mavswarm fly`` in namespace NAME of the worker's machine through ``ip netns exec``
+(the worker must run as root; NAME is made if missing). Workers started inside a loopback-only
+namespace can only reach a scheduler inside it, so for a cluster of several machines the workers
+run outside and ``--netns`` puts the draws in.
+
+``--stand-in SECONDS`` flies nothing: each draw's row is computed from its spots alone (even draws
+take SECONDS), for testing the dispatch without SITL builds.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
@@ -34,13 +69,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from mavswarm.config import load_scenario  # noqa: E402
+from mavswarm.config import load_scenario, load_scenario_text  # noqa: E402
 from mavswarm.control import simulate_formation  # noqa: E402
 from mavswarm.bridge.formation import SPACING_TOL_M, VELOCITY_TOL_M_S  # noqa: E402
 
@@ -57,6 +93,11 @@ HOMES = {  # the autopilots' own default homes
 RESPONSE = {"ardupilot": {"lag_s": 0.50, "delay_s": 0.29, "accel_m_s2": 2.47},
             "px4": {"lag_s": 0.35, "delay_s": 0.22, "accel_m_s2": 6.8}}
 CONFIGS = {"ardupilot": REPO / "configs" / "ardupilot-sitl.yaml", "px4": REPO / "configs" / "px4-sitl.yaml"}
+BINARY_ENV = {"ardupilot": "MAVSWARM_ARDUCOPTER", "px4": "MAVSWARM_PX4"}
+DRAW_VEHICLES = 3  # SITL instances per draw: the leader and two followers
+#: concurrent draws per machine: slot s flies instances 3s..3s+2. PX4 ends at instance 9 (above it every
+#: instance pushes its API link to 14549); ArduCopter's ports (TCP 5760 + 10 i, UDP 5501 + 10 i) have room
+SLOTS = {"ardupilot": 8, "px4": 3}
 
 
 # ---------------------------------------------------------------------------- isolation
@@ -64,12 +105,73 @@ def only_loopback() -> bool:
     return sorted(os.listdir("/sys/class/net")) == ["lo"]
 
 
+def make_netns(name: str) -> str:
+    """Make network namespace ``name`` (if new) with its loopback up; '' when done, else why not."""
+    subprocess.run(["ip", "netns", "add", name], capture_output=True)
+    r = subprocess.run(["ip", "-n", name, "link", "set", "lo", "up"], capture_output=True, text=True)
+    return "" if r.returncode == 0 else (r.stderr.strip() or f"ip -n {name} link set lo up: exit {r.returncode}")
+
+
 def enter_netns(name: str) -> None:
     """Re-run this script inside network namespace ``name`` (made, with loopback up, if needed)."""
-    subprocess.run(["ip", "netns", "add", name], capture_output=True)
-    subprocess.run(["ip", "-n", name, "link", "set", "lo", "up"], check=True)
+    why = make_netns(name)
+    if why:
+        print(f"bench/sitl.py: --netns {name}: {why}", file=sys.stderr)
+        sys.exit(2)
     argv = [a for i, a in enumerate(sys.argv) if a != "--netns" and (i == 0 or sys.argv[i - 1] != "--netns")]
     os.execvp("ip", ["ip", "netns", "exec", name, sys.executable, *argv])
+
+
+def worker_netns(name: str | None) -> tuple[list[str], str]:
+    """How a task outside a loopback-only namespace runs its processes: ``(["ip", "netns", "exec", name], "")``
+    once namespace ``name`` exists on this machine with nothing but loopback, else ``([], why not)``."""
+    if not name:
+        return [], (f"worker on {platform.node()} is not in a loopback-only network namespace (start the "
+                    "worker inside one, or give --netns NAME: each draw then runs in NAME, as root)")
+    why = make_netns(name)
+    if not why:
+        r = subprocess.run(["ip", "netns", "exec", name, "ls", "/sys/class/net"], capture_output=True, text=True)
+        if r.returncode != 0:
+            why = r.stderr.strip() or f"exit {r.returncode}"
+        elif r.stdout.split() != ["lo"]:
+            why = f"it has interfaces besides lo: {' '.join(r.stdout.split())}"
+    if why:
+        return [], f"worker on {platform.node()} is not in a loopback-only namespace and cannot use {name}: {why}"
+    return ["ip", "netns", "exec", name], ""
+
+
+def _die_with_parent():
+    """A ``preexec_fn`` (Linux): the child gets SIGTERM when the thread that started it ends, so that a
+    worker killed outright (a Dask cluster's teardown) takes its SITL instances and its flight with it."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved here: the child only calls it
+    except (OSError, AttributeError):
+        return None
+    return lambda: prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+
+
+@contextlib.contextmanager
+def _sigterm_unwinds():
+    """In a main thread that SIGTERM would kill outright (a pool worker, this script), SIGTERM raises
+    SystemExit instead for the block, so that a draw's ``finally`` stops its SITL instances first."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
+        yield
+        return
+
+    def on_term(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 # ---------------------------------------------------------------------------- draws
@@ -103,23 +205,32 @@ def offset_home(home, north_m: float, east_m: float) -> tuple[float, float, floa
 
 
 # ---------------------------------------------------------------------------- SITL instances
-def start_ardupilot(binary: Path, homes, run_dir: Path, speedup: float) -> list[subprocess.Popen]:
+def connection(autopilot: str, instance: int) -> str:
+    """Where the bridge reaches SITL instance ``instance``."""
+    return f"tcp:127.0.0.1:{5760 + 10 * instance}" if autopilot == "ardupilot" else f"udpin:127.0.0.1:{14540 + instance}"
+
+
+def start_ardupilot(binary: Path, homes, run_dir: Path, speedup: float, first_instance: int = 0,
+                    prefix: list[str] = ()) -> list[subprocess.Popen]:
     tree = binary.resolve().parents[3]
     copter_parm = tree / "Tools" / "autotest" / "default_params" / "copter.parm"
     procs = []
     for i, (lat, lon, alt) in enumerate(homes):
+        n = first_instance + i
         d = run_dir / f"arducopter-{i}"
         d.mkdir(parents=True, exist_ok=True)
-        (d / "instance.parm").write_text(f"MAV_SYSID {i + 1}\n")
-        args = [str(binary), "-I", str(i), "--model", "+", "--speedup", f"{speedup:g}",
+        (d / "instance.parm").write_text(f"MAV_SYSID {n + 1}\n")
+        args = [*prefix, str(binary), "-I", str(n), "--model", "+", "--speedup", f"{speedup:g}",
                 "--home", f"{lat:.8f},{lon:.8f},{alt:.2f},0", "--defaults", f"{copter_parm},{d / 'instance.parm'}",
-                "--sysid", str(i + 1), "--serial0", "tcp:0", "-w"]  # tcp:0: boot without waiting for a client
+                "--sysid", str(n + 1), "--serial0", "tcp:0", "-w"]  # tcp:0: boot without waiting for a client
         procs.append(subprocess.Popen(args, cwd=d, stdout=open(d / "sitl.log", "w"), stderr=subprocess.STDOUT,
-                                      stdin=subprocess.DEVNULL, start_new_session=True))
+                                      stdin=subprocess.DEVNULL, start_new_session=True,
+                                      preexec_fn=_die_with_parent()))
     return procs
 
 
-def start_px4(binary: Path, homes, run_dir: Path, speedup: float) -> list[subprocess.Popen]:
+def start_px4(binary: Path, homes, run_dir: Path, speedup: float, first_instance: int = 0,
+              prefix: list[str] = ()) -> list[subprocess.Popen]:
     etc = binary.resolve().parents[1] / "etc"
     procs = []
     for i, (lat, lon, alt) in enumerate(homes):
@@ -130,18 +241,21 @@ def start_px4(binary: Path, homes, run_dir: Path, speedup: float) -> list[subpro
                    PX4_PARAM_SDLOG_MODE="-1")
         if speedup != 1.0:
             env["PX4_SIM_SPEED_FACTOR"] = f"{speedup:g}"
-        procs.append(subprocess.Popen([str(binary), "-i", str(i), "-d", "-w", str(d), str(etc)], cwd=d, env=env,
+        # PX4 sets MAV_SYS_ID = instance + 1 and its API port 14540 + instance itself
+        procs.append(subprocess.Popen([*prefix, str(binary), "-i", str(first_instance + i), "-d", "-w", str(d),
+                                       str(etc)], cwd=d, env=env,
                                       stdout=open(d / "px4.log", "w"), stderr=subprocess.STDOUT,
-                                      stdin=subprocess.DEVNULL, start_new_session=True))
+                                      stdin=subprocess.DEVNULL, start_new_session=True,
+                                      preexec_fn=_die_with_parent()))
     return procs
 
 
-def instances_free(autopilot: str, count: int = 3) -> str:
-    """'' when SITL instances 0..count-1 can start here, else what holds them (another SITL run)."""
+def instances_free(autopilot: str, count: int = DRAW_VEHICLES, first: int = 0) -> str:
+    """'' when SITL instances first..first+count-1 can start here, else what holds them (another SITL run)."""
     import fcntl
     import socket
 
-    for i in range(count):
+    for i in range(first, first + count):
         if autopilot == "px4":
             path = f"/tmp/px4_lock-{i}"  # PX4 holds a flock on it while instance i runs (any namespace)
             if os.path.exists(path):
@@ -159,6 +273,47 @@ def instances_free(autopilot: str, count: int = 3) -> str:
                 except OSError:
                     return f"TCP 127.0.0.1:{5760 + 10 * i} (ArduCopter instance {i}) is in use"
     return ""
+
+
+@contextlib.contextmanager
+def draw_slot(autopilot: str, wait_s: float = 0.0, slot_dir: str | None = None, busy=instances_free,
+              poll_s: float = 0.5, name: str = "mavswarm-sitl"):
+    """This machine's first free slot for one draw, held for the block: yields ``s`` (the draw flies
+    instances ``3 s .. 3 s + 2``), or None when none came free within ``wait_s``.
+
+    A slot is free when its lock file (``mavswarm-sitl-AUTOPILOT-slot-S.lock`` in ``slot_dir``, default
+    the temporary directory: one per machine, whatever the network namespace) can be locked and
+    ``busy(autopilot, 3, 3 s)`` finds its instances free (no other SITL run holds them). The lock is the
+    kernel's (flock): it goes with the process that held it, however that ends. ``name``: the lock files'
+    prefix (stand-in draws have their own and never take a real draw's slot)."""
+    import fcntl
+    import tempfile
+
+    d = Path(slot_dir or tempfile.gettempdir())
+    deadline = time.monotonic() + wait_s
+    while True:
+        for s in range(SLOTS[autopilot]):
+            try:
+                fh = open(d / f"{name}-{autopilot}-slot-{s}.lock", "a")
+            except OSError:  # another user's
+                continue
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                fh.close()
+                continue
+            if busy(autopilot, DRAW_VEHICLES, DRAW_VEHICLES * s):
+                fh.close()
+                continue
+            try:
+                yield s
+            finally:
+                fh.close()  # and the lock with it
+            return
+        if time.monotonic() >= deadline:
+            yield None
+            return
+        time.sleep(poll_s)
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:
@@ -251,54 +406,179 @@ def assembly_min_separation(rows) -> float:
 
 
 # ---------------------------------------------------------------------------- one draw
-def draw_config(autopilot: str, run_dir: Path, overrides: list[str], override_file: str | None = None) -> Path:
-    """The autopilot's config, or one that extends it with ``--bridge KEY=VALUE`` overrides and the
-    sections of ``--override FILE`` (e.g. a formation: with other gains)."""
-    if not overrides and not override_file:
-        return CONFIGS[autopilot]
+def draw_config(autopilot: str, run_dir: Path, overrides: list[str], override_file: str | None = None, *,
+                override_doc: dict | None = None, config_text: str | None = None, first_instance: int = 0) -> Path:
+    """The draw's config, ``run_dir/config.yaml``: the autopilot's config extended with the sections of
+    ``--override FILE`` (e.g. a formation: with other gains; ``override_doc``: that file already read),
+    the ``--bridge KEY=VALUE`` overrides, and the vehicles of the draw's SITL instances (from
+    ``first_instance``; system id = instance + 1). ``config_text``: the autopilot's config as the campaign
+    read it, written beside as ``autopilot.yaml`` (a worker needs no copy of configs/); else it is
+    extended from configs/."""
     import yaml
 
-    doc = yaml.safe_load(Path(override_file).read_text()) if override_file else {}
+    if override_doc is None:
+        override_doc = yaml.safe_load(Path(override_file).read_text()) if override_file else {}
+    doc = {k: v for k, v in (override_doc or {}).items() if k != "extends"}
     bridge = dict(doc.pop("bridge", None) or {})
     for kv in overrides:
         k, _, v = kv.partition("=")
         bridge[k.strip()] = yaml.safe_load(v)
-    doc.pop("extends", None)
+    if config_text is not None:
+        (run_dir / "autopilot.yaml").write_text(config_text)
+        base = "autopilot.yaml"
+    else:
+        base = str(CONFIGS[autopilot])
+    out = {"extends": base, **doc, "bridge": bridge}
     path = run_dir / "config.yaml"
-    path.write_text(yaml.safe_dump({"extends": str(CONFIGS[autopilot]), **doc, "bridge": bridge}))
+    ids = [f.id for f in load_scenario_text(yaml.safe_dump(out), str(path), base_dir=run_dir).formation.followers]
+    out["vehicles"] = {**(doc.get("vehicles") or {}),
+                       "leader": {"connection": connection(autopilot, first_instance), "system_id": first_instance + 1},
+                       "followers": [{"id": fid, "connection": connection(autopilot, first_instance + 1 + j),
+                                      "system_id": first_instance + 2 + j} for j, fid in enumerate(ids)]}
+    path.write_text(yaml.safe_dump(out))
     return path
 
 
-def fly_draw(autopilot: str, binary: Path, spots, run_dir: Path, args) -> dict:
-    config = draw_config(autopilot, run_dir, args.bridge, getattr(args, "override", None))
+def _spots_row(spots) -> dict:
+    return {"spots_ne_m": [[round(a, 2), round(b, 2)] for a, b in spots]}
+
+
+def _mavswarm_root() -> Path:
+    """Where this machine's mavswarm package lives (the flight runs with the same one)."""
+    import mavswarm
+
+    return Path(mavswarm.__file__).resolve().parents[1]
+
+
+def fly_draw(autopilot: str, binary: Path, spots, run_dir: Path, args, first_instance: int = 0,
+             prefix: list[str] = ()) -> dict:
+    """Fly one draw: SITL instances ``first_instance..+2`` at the spots, ``mavswarm fly`` on them, the row.
+    ``args``: ``duration``, ``speedup``, ``bridge`` (and optionally ``override``, ``override_doc``,
+    ``config_text``: see :func:`draw_config`); ``prefix`` goes before every command (``ip netns exec NAME``)."""
+    config = draw_config(autopilot, run_dir, getattr(args, "bridge", None) or [], getattr(args, "override", None),
+                         override_doc=getattr(args, "override_doc", None),
+                         config_text=getattr(args, "config_text", None), first_instance=first_instance)
     sc = load_scenario(config)
     homes = [offset_home(HOMES[autopilot], n, e) for n, e in spots]
     starter = start_ardupilot if autopilot == "ardupilot" else start_px4
-    busy = instances_free(autopilot)
+    busy = instances_free(autopilot, len(homes), first_instance)
     if busy:
-        return {"spots_ne_m": [[round(a, 2), round(b, 2)] for a, b in spots], "outcome": f"not flown: {busy}"}
-    procs = starter(binary, homes, run_dir, args.speedup)
+        return {**_spots_row(spots), "outcome": f"not flown: {busy}"}
+    procs = starter(binary, homes, run_dir, args.speedup, first_instance, prefix)
     t0 = time.monotonic()
     try:
-        cmd = [sys.executable, "-m", "mavswarm.cli", "fly", str(config), "--duration",
+        cmd = [*prefix, sys.executable, "-m", "mavswarm.cli", "fly", str(config), "--duration",
                f"{args.duration:g}", "--log-dir", str(run_dir / "runs"), "--speedup", f"{args.speedup:g}"]
         with open(run_dir / "fly.log", "w") as log:
-            r = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
-                               timeout=(600.0 + 3.0 * args.duration) / args.speedup + 120.0)
+            r = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=_mavswarm_root(),
+                               timeout=draw_timeout_s(args.duration, args.speedup),
+                               preexec_fn=_die_with_parent())
         code = r.returncode
     except subprocess.TimeoutExpired:
         code = "timeout"
     finally:
         stop_all(procs)
     wall = time.monotonic() - t0
-    row = {"spots_ne_m": [[round(a, 2), round(b, 2)] for a, b in spots],
-           "joins_cross": joins_cross(spots, [f.offset_m for f in sc.formation.followers]),
+    row = {**_spots_row(spots), "joins_cross": joins_cross(spots, [f.offset_m for f in sc.formation.followers]),
            "exit": code, "wall_s": round(wall, 1)}
     runs = sorted((run_dir / "runs").glob("*/summary.json"))
     if not runs:
         row["outcome"] = f"no summary (fly exit {code}; see {run_dir / 'fly.log'})"
         return row
     return analyse_run(autopilot, sc, runs[-1].parent, row)
+
+
+def draw_timeout_s(duration_s: float, speedup: float) -> float:
+    """How long one flight may take (the boot, the assembly, the run-up and the formation)."""
+    return (600.0 + 3.0 * duration_s) / speedup + 120.0
+
+
+def stand_in_flight(autopilot: str, k: int, spots, run_dir: Path, opts) -> dict:
+    """Fly nothing: a row whose figures are functions of the spots alone (even draws take
+    ``opts.stand_in_s``), through the draw's own config: the dispatch tested without SITL."""
+    t0 = time.monotonic()
+    config = draw_config(autopilot, run_dir, opts.bridge, override_doc=opts.override_doc,
+                         config_text=opts.config_text, first_instance=opts.first_instance)
+    sc = load_scenario(config)
+    if k % 2 == 0:
+        time.sleep(opts.stand_in_s)
+    p = np.array(spots)
+    sep = float(np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1))[np.triu_indices(len(p), 1)].min())
+    spread = float(np.abs(p).sum())
+    return {**_spots_row(spots), "joins_cross": joins_cross(spots, [f.offset_m for f in sc.formation.followers]),
+            "exit": 0, "wall_s": round(time.monotonic() - t0, 1),
+            "outcome": "converged" if sep >= 5.0 else "aborted: minimum separation (stand-in)",
+            "settling_time_s": 5.0 + spread / 10.0, "reference_settling_s": 5.0 + spread / 12.0,
+            "worst_spacing_error_m": sep / 10.0, "min_separation_m": sep / 4.0,
+            "reference_rms": spread / 200.0, "reference_rms_smoothed": spread / 300.0, "run_dir": str(run_dir)}
+
+
+def resolve_binary(autopilot: str, binary: str | None) -> Path | None:
+    """The build this machine flies: ``binary`` where it is a file here, else the one this machine's
+    ``MAVSWARM_ARDUCOPTER`` / ``MAVSWARM_PX4`` names; None when neither is."""
+    for b in (binary, os.environ.get(BINARY_ENV[autopilot])):
+        if b and Path(b).is_file():
+            return Path(b)
+    return None
+
+
+def draw_settings(args) -> dict:
+    """What every draw's task needs besides its spots, as plain data (it travels to the workers)."""
+    import yaml
+
+    return {"out": str(Path(args.out).resolve()), "duration": args.duration, "speedup": args.speedup,
+            "bridge": list(args.bridge), "override": args.override,
+            "override_doc": yaml.safe_load(Path(args.override).read_text()) if args.override else None,
+            "config_text": {a: CONFIGS[a].read_text() for a in ("ardupilot", "px4")},
+            "netns": args.netns if remote_scheduler(args) else None,
+            "stand_in_s": args.stand_in, "slot_wait_s": 2.0 * draw_timeout_s(args.duration, args.speedup)}
+
+
+def run_draw(autopilot: str, binary: str | None, k: int, spots, settings: dict) -> dict:
+    """One draw, wherever it runs (a module-level function: any executor's worker can run it): its row.
+
+    ``binary`` is the path the campaign was given; the worker flies the build at that path on its
+    machine, else the one its own ``MAVSWARM_ARDUCOPTER`` / ``MAVSWARM_PX4`` names. The draw flies only
+    in a loopback-only network namespace: the worker's own, or ``settings["netns"]`` entered for its
+    processes; else its row is "not flown". It takes a free slot of this machine (:func:`draw_slot`)
+    for its instance numbers, and writes into ``settings["out"]/AUTOPILOT/draw-KK`` (on the worker's
+    machine). It never raises: an exception is the row's outcome (``error: ...``)."""
+    try:
+        with _sigterm_unwinds():
+            return _run_draw(autopilot, binary, k, spots, settings)
+    except Exception as exc:  # noqa: BLE001 - the campaign goes on; the row says what happened
+        return {**_spots_row(spots), "outcome": f"error: {exc.__class__.__name__}: {exc} (on {platform.node()})"}
+
+
+def _run_draw(autopilot: str, binary: str | None, k: int, spots, settings: dict) -> dict:
+    opts = SimpleNamespace(**{**settings, "config_text": settings["config_text"][autopilot]})
+    run_dir = Path(opts.out) / autopilot / f"draw-{k:02d}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    stand_in = opts.stand_in_s is not None
+    prefix: list[str] = []
+    if not stand_in:
+        exe = resolve_binary(autopilot, binary)
+        if exe is None:
+            return {**_spots_row(spots), "outcome": f"not flown: no SITL build at {binary} on {platform.node()} "
+                                                    f"(nor ${BINARY_ENV[autopilot]})"}
+        if not only_loopback():
+            prefix, why = worker_netns(opts.netns)
+            if why:
+                return {**_spots_row(spots), "outcome": f"not flown: {why}"}
+    busy = (lambda *_a: "") if stand_in else instances_free
+    with draw_slot(autopilot, 30.0 if stand_in else opts.slot_wait_s, getattr(opts, "slot_dir", None), busy,
+                   name="mavswarm-stand-in" if stand_in else "mavswarm-sitl") as slot:
+        if slot is None:
+            return {**_spots_row(spots), "outcome": f"not flown: every {autopilot} slot on {platform.node()} "
+                                                    "stayed busy (other SITL runs hold their instances)"}
+        first = DRAW_VEHICLES * slot
+        (run_dir / "draw.json").write_text(json.dumps(
+            {"autopilot": autopilot, "draw": k, "slot": slot, "instances": list(range(first, first + DRAW_VEHICLES)),
+             "host": platform.node(), "pid": os.getpid(), "netns_prefix": prefix}))
+        if stand_in:
+            opts.first_instance = first
+            return stand_in_flight(autopilot, k, spots, run_dir, opts)
+        return fly_draw(autopilot, exe, spots, run_dir, opts, first, prefix)
 
 
 def analyse_run(autopilot: str, sc, run: Path, row: dict) -> dict:
@@ -372,18 +652,59 @@ def figure(ticks_csv: Path, path: Path, title: str) -> Path:
     return path
 
 
-def campaign(autopilot: str, binary: Path, args) -> dict:
+def remote_scheduler(args) -> bool:
+    """Are the draws dispatched to a Dask cluster that this script did not start?"""
+    return getattr(args, "scheduler", None) not in (None, "local")
+
+
+def campaign(autopilot: str, binary: Path | str, args, executor=None, settings: dict | None = None,
+             progress=None) -> dict:
+    """One autopilot's draws on ``executor`` (default: this process), their rows in draw order, and the totals."""
+    from mavswarm.executors import InProcess, executor_for
+
     rng = np.random.default_rng(args.seed)
+    draws = [draw_spots(rng) for _ in range(args.draws)]  # here, in draw order: the same spots on any executor
     guard = load_scenario(CONFIGS[autopilot]).bridge.min_separation_m
-    rows = []
-    for k in range(args.draws):
-        spots = draw_spots(rng)
-        run_dir = Path(args.out) / autopilot / f"draw-{k:02d}"
-        run_dir.mkdir(parents=True, exist_ok=True)
-        row = fly_draw(autopilot, binary, spots, run_dir, args)
-        rows.append(row)
-        print(json.dumps({"autopilot": autopilot, "draw": k, **row}), file=sys.stderr, flush=True)
+    settings = settings or draw_settings(args)
+    if progress is None:
+        def progress(k: int, row: dict) -> None:
+            print(json.dumps({"autopilot": autopilot, "draw": k, **row}), file=sys.stderr, flush=True)
+    rows: list[dict | None] = [None] * len(draws)
+    tasks = ((k, run_draw, (autopilot, str(binary), k, spots, settings)) for k, spots in enumerate(draws))
+    with executor_for(executor, InProcess) as ex:
+        # one draw per worker; on this machine, no more at once than it has slots (a cluster's are per machine)
+        window = ex.workers if remote_scheduler(args) else min(ex.workers, SLOTS[autopilot])
+        for k, row in ex.run_unordered(tasks, max(1, window)):
+            if rows[k] is None:  # once, whatever a cluster re-sends
+                rows[k] = row
+                progress(k, row)
     return summarise(rows, str(binary), guard)
+
+
+def run_campaign(args, executor=None, progress=None) -> dict:
+    """The campaign's JSON document: every autopilot's draws on ``executor`` (default: the one the
+    options ask for, made here and closed at the end: this process, a local pool, or Dask)."""
+    from mavswarm.executors import executor_for, make_executor
+
+    binaries = {"ardupilot": args.arducopter, "px4": args.px4}
+    settings = draw_settings(args)
+    out = {"machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                       "python": platform.python_version()},
+           "draws_per_autopilot": args.draws, "seed": args.seed, "duration_s": args.duration,
+           "speedup": args.speedup, "square_m": SQUARE_M, "min_apart_m": MIN_APART_M, "bridge_overrides": args.bridge,
+           "override": args.override}
+    with executor_for(executor, lambda: make_executor(args.workers, args.scheduler, args.draws)) as ex:
+        out["executor"] = ex.describe()
+        print(f"bench/sitl.py: draws on {ex.describe()}", file=sys.stderr, flush=True)
+        for a in args.autopilot:
+            binary = binaries[a] or ("stand-in" if args.stand_in is not None else "")
+            out[a] = campaign(a, binary, args, ex, settings, None if progress is None else
+                              (lambda k, row, a=a: progress(a, k, row)))
+            if args.figure:
+                png = draw_figure(a, out[a]["rows"], args.figure.replace("{autopilot}", a))
+                if png is not None:
+                    out[a]["figure"] = str(png)
+    return out
 
 
 def summarise(rows: list[dict], binary: str, guard: float) -> dict:
@@ -415,7 +736,8 @@ def summarise(rows: list[dict], binary: str, guard: float) -> dict:
 
 def draw_figure(autopilot: str, rows: list[dict], png: str) -> Path | None:
     """The first crossing draw that flew to the end (else the first such draw) into ``png``."""
-    flown = [r for r in rows if r.get("run_dir") and r.get("worst_spacing_error_m") is not None]
+    flown = [r for r in rows if r.get("run_dir") and r.get("worst_spacing_error_m") is not None
+             and (Path(r["run_dir"]) / "ticks.csv").exists()]  # a cluster's run directories may be elsewhere
     pick = next((r for r in flown if r.get("joins_cross")), flown[0] if flown else None)
     if pick is None:
         return None
@@ -453,7 +775,7 @@ def reanalyse(path: Path) -> int:
     return 0
 
 
-def main() -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--autopilot", nargs="+", choices=("ardupilot", "px4"), default=["ardupilot", "px4"])
     ap.add_argument("--draws", type=int, default=10)
@@ -469,38 +791,66 @@ def main() -> int:
                     help="sections that replace the autopilot config's (e.g. formation: with tuned gains)")
     ap.add_argument("--figure", default=None, metavar="PNG",
                     help="also draw the first crossing draw that flew to the end (else the first draw) into PNG")
-    ap.add_argument("--netns", default=None, help="make this loopback-only network namespace and run inside it")
+    ap.add_argument("--netns", default=None,
+                    help="make this loopback-only network namespace and run inside it (with --scheduler "
+                         "tcp://...: the namespace each worker runs its draws in, as root)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="draws at once on this machine (default 1; with --scheduler local: Dask workers)")
+    ap.add_argument("--scheduler", default=None, metavar="ADDR",
+                    help="run the draws on a Dask cluster: tcp://HOST:PORT of its scheduler, or 'local'")
+    ap.add_argument("--stand-in", type=float, default=None, metavar="SECONDS",
+                    help="fly nothing: each row computed from its spots (even draws take SECONDS); tests the dispatch")
     ap.add_argument("--reanalyse", default=None, metavar="JSON",
                     help="fly nothing: recompute a campaign's figures from its JSON's run directories")
-    args = ap.parse_args()
+    return ap.parse_args(argv)
+
+
+def main() -> int:
+    args = parse_args()
     if args.reanalyse:
         return reanalyse(Path(args.reanalyse))
     if not 1 <= args.draws <= 1000 or not args.duration > 0 or not 0 < args.speedup <= 20:
         print("bench/sitl.py: --draws 1..1000, --duration > 0, --speedup in (0, 20]", file=sys.stderr)
         return 2
+    if not 1 <= args.workers <= 64 or (args.stand_in is not None and not 0 <= args.stand_in <= 60):
+        print("bench/sitl.py: --workers 1..64, --stand-in 0..60 s", file=sys.stderr)
+        return 2
+    if args.scheduler is not None and args.scheduler != "local":
+        from mavswarm.plan import SCHEDULER_RE
+
+        if not SCHEDULER_RE.match(args.scheduler):
+            print(f"bench/sitl.py: --scheduler: expected tcp://HOST:PORT or 'local', got {args.scheduler!r}",
+                  file=sys.stderr)
+            return 2
+    stand_in = args.stand_in is not None
     binaries = {"ardupilot": args.arducopter, "px4": args.px4}
-    missing = [a for a in args.autopilot if not binaries[a] or not Path(binaries[a]).is_file()]
+    # a cluster's workers check their own builds: here, only that a path is named
+    missing = [] if stand_in else [a for a in args.autopilot if not binaries[a] or not (
+        remote_scheduler(args) or Path(binaries[a]).is_file())]
     if missing:
         print(f"bench/sitl.py: not run: no SITL build for {', '.join(missing)} (--arducopter / MAVSWARM_ARDUCOPTER, "
               f"--px4 / MAVSWARM_PX4)", file=sys.stderr)
         return 2
-    if not only_loopback():
+    if not stand_in and not remote_scheduler(args) and not only_loopback():
         if args.netns:
-            enter_netns(args.netns)
+            enter_netns(args.netns)  # before any executor: the pool's processes, a local cluster's workers are in it
         print("bench/sitl.py: SITL listens on every interface: run inside a loopback-only network namespace "
               "(--netns NAME makes one)", file=sys.stderr)
         return 2
-    out = {"machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-                       "python": platform.python_version()},
-           "draws_per_autopilot": args.draws, "seed": args.seed, "duration_s": args.duration,
-           "speedup": args.speedup, "square_m": SQUARE_M, "min_apart_m": MIN_APART_M, "bridge_overrides": args.bridge,
-           "override": args.override}
-    for a in args.autopilot:
-        out[a] = campaign(a, Path(binaries[a]), args)
-        if args.figure:
-            png = draw_figure(a, out[a]["rows"], args.figure.replace("{autopilot}", a))
-            if png is not None:
-                out[a]["figure"] = str(png)
+    from mavswarm.executors import ExecutorError
+
+    def on_term(signum, _frame):  # unwinds: the executor is terminated, every draw's SITL instances stopped
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        out = run_campaign(args)
+    except ExecutorError as exc:
+        print(f"bench/sitl.py: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("bench/sitl.py: interrupted (the finished draws' rows are above)", file=sys.stderr)
+        return 130
     print(json.dumps(out, indent=2))
     return 0
 
