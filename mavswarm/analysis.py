@@ -13,6 +13,8 @@ import numpy as np
 
 from . import reliability as rel
 from .config import Scenario
+from .formations import Shape
+from .graph_stability import analyze_formation_axes
 from .jsonable import json_ready
 from .stability import (
     StabilityReport,
@@ -23,8 +25,9 @@ from .stability import (
     steady_spacing_error_m,
 )
 
-__all__ = ["ReliabilityRow", "AnalysisReport", "WithVehicle", "analyze_scenario", "with_vehicle",
-           "format_with_vehicle", "BindingLimit", "binding_limit"]
+__all__ = ["ReliabilityRow", "LinkReliability", "AnalysisReport", "WithVehicle", "analyze_scenario",
+           "link_reliabilities", "weakest_link", "format_links", "with_vehicle", "format_with_vehicle",
+           "BindingLimit", "binding_limit"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,66 @@ class ReliabilityRow:
     exact: float
     monte_carlo: float | None = None
     monte_carlo_stderr: float | None = None
+
+
+@dataclass(frozen=True)
+class LinkReliability:
+    """Reliability at the delay requirement of one directed link, at its own target slot-to-slot distance.
+
+    ``target_id`` listens to ``source_id`` (1 = the leader); ``approx`` (Lemma 1) and ``exact`` hold one
+    value per interferer density, in the scenario's order.
+    """
+
+    source_id: int
+    target_id: int
+    distance_m: float
+    approx: tuple[float, ...]
+    exact: tuple[float, ...]
+
+    @property
+    def name(self) -> str:
+        return f"{self.source_id}->{self.target_id}"
+
+    @property
+    def follower_link(self) -> bool:
+        """A follower-to-follower link: its delay is the one in M2 (the leader's link carries the leader's
+        velocity, which the error dynamics see as constant: z_1 = 0)."""
+        return self.source_id != 1
+
+
+def link_reliabilities(scenario: Scenario) -> tuple[LinkReliability, ...]:
+    """Every directed link of the formation (:meth:`~mavswarm.config.Formation.links`: each follower's link
+    from the leader, then from each neighbour), its Lemma 1 and exact reliability at the delay requirement
+    per density, at the link's slot-to-slot distance (one vectorised call per formula)."""
+    links = scenario.formation.links()
+    if not links:
+        return ()
+    req = scenario.stability.delay_requirement_s
+    lp = scenario.wireless.link
+    d = np.array([lk.distance_m for lk in links], float)[:, None]
+    lam = np.array(scenario.wireless.interferer_densities_per_m2, float)[None, :]
+    approx = np.broadcast_to(rel.reliability_approx(d, lam, req, lp), (d.shape[0], lam.shape[1]))
+    exact = np.broadcast_to(rel.reliability_exact(d, lam, req, lp), (d.shape[0], lam.shape[1]))
+    return tuple(LinkReliability(lk.source_id, lk.target_id, lk.distance_m,
+                                 tuple(float(x) for x in approx[i]), tuple(float(x) for x in exact[i]))
+                 for i, lk in enumerate(links))
+
+
+def _weakness(links: tuple[LinkReliability, ...], i: int) -> tuple[float, float, int]:
+    lk = links[i]  # rounded: links equal up to floating point are ties, kept in listening order
+    return (round(min(lk.exact), 12), -round(lk.distance_m, 9), i)
+
+
+def weakest_link(links: tuple[LinkReliability, ...], follower_links: bool = True) -> int | None:
+    """Index of the weakest link: the lowest exact reliability at the requirement (at the densest field,
+    where every link is at its worst), ties to the longer link, then to the first listed.
+
+    ``follower_links``: among the follower-to-follower links only (the default: their delay is the
+    stability analysis's, as in ``mavswarm plan``'s reliability check); else among the leader's links.
+    With one link model for every link, reliability falls with distance: the weakest link is the longest.
+    """
+    idx = [i for i, lk in enumerate(links) if lk.follower_link == follower_links]
+    return min(idx, key=lambda i: _weakness(links, i)) if idx else None
 
 
 @dataclass(frozen=True)
@@ -174,6 +237,11 @@ class AnalysisReport:
     densities_per_m2: tuple[float, ...]
     follower_spacing_m: float
     vehicle: WithVehicle | None = None
+    links: tuple[LinkReliability, ...] = ()  # every directed link at its own distance
+    weakest_link: int | None = None  # index into links: the weakest follower-to-follower link
+    weakest_leader_link: int | None = None  # ... and the weakest of the leader's links
+    shape: Shape | None = None  # set when the formation was given by shape
+    n_followers: int = 0
 
     def to_dict(self) -> dict:
         """JSON-ready dict (``inf`` becomes the string ``"inf"``)."""
@@ -229,9 +297,48 @@ class AnalysisReport:
                 ],
             },
         }
+        if self.links:
+            out["formation"] = {
+                "followers": self.n_followers,
+                "shape": None if self.shape is None else {
+                    "name": self.shape.name, "count": self.shape.count, "spacing_m": self.shape.spacing_m,
+                    "heading_deg": self.shape.heading_deg, "forward_deg": self.shape.forward_deg,
+                    "nearest_neighbours": self.shape.nearest,
+                },
+                "directed_links": len(self.links),
+            }
+            out["links"] = self._links_dict()
         if self.vehicle is not None:
             out["with_vehicle"] = self.vehicle.to_dict()
         return json_ready(out)
+
+    def _links_dict(self) -> dict:
+        dens = list(self.densities_per_m2)
+
+        def weakest(i: int | None) -> dict | None:
+            if i is None:
+                return None
+            w = self.links[i]
+            k = int(np.argmin(w.exact))
+            return {"link": w.name, "source_id": w.source_id, "target_id": w.target_id,
+                    "distance_m": w.distance_m, "density_per_m2": dens[k], "exact": w.exact[k],
+                    "approx": w.approx[k], "meets_target": w.exact[k] >= self.target}
+
+        ff = [lk for lk in self.links if lk.follower_link]
+        return {
+            "delay_requirement_s": self.requirement_s,
+            "target": self.target,
+            "densities_per_m2": dens,
+            "rows": [
+                {"link": lk.name, "source_id": lk.source_id, "target_id": lk.target_id,
+                 "follower_link": lk.follower_link, "distance_m": lk.distance_m, "approx": list(lk.approx),
+                 "exact": list(lk.exact), "meets_target": [e >= self.target for e in lk.exact]}
+                for lk in self.links
+            ],
+            "weakest": weakest(self.weakest_link),
+            "weakest_leader_link": weakest(self.weakest_leader_link),
+            "follower_links_below_target": [sum(lk.exact[j] < self.target for lk in ff) for j in range(len(dens))],
+        }
 
 
 def analyze_scenario(
@@ -253,7 +360,8 @@ def analyze_scenario(
         Seed of the Monte Carlo generator.
     """
     req = scenario.stability.delay_requirement_s
-    stab = analyze_axes(scenario.axis_matrices(), scenario.printed_axis_matrices(), scenario.stability.k, req)
+    stab = analyze_formation_axes(scenario.axis_matrices(), scenario.printed_axis_matrices(),
+                                  scenario.stability.k, req)
     link = scenario.wireless.link
     dens = scenario.wireless.interferer_densities_per_m2
     d0 = scenario.formation.follower_spacing_m()
@@ -278,8 +386,58 @@ def analyze_scenario(
     tgt = scenario.reliability.target if target is None else target
     smax_a = tuple(rel.max_spacing_m(tgt, lam, req, link, exact=False) for lam in dens)
     smax_e = tuple(rel.max_spacing_m(tgt, lam, req, link, exact=True) for lam in dens)
+    links = link_reliabilities(scenario)
     return AnalysisReport(scenario.name, req, stab, tuple(rows), tgt, smax_a, smax_e, dens, d0,
-                          with_vehicle(scenario))
+                          with_vehicle(scenario), links, weakest_link(links), weakest_link(links, False),
+                          scenario.formation.shape, len(scenario.formation.followers))
+
+
+def format_links(report: AnalysisReport) -> list[str]:
+    """Lines for ``mavswarm analyze``: the formation, every directed link's reliability, the weakest link.
+
+    The follower-to-follower links first, then the leader's, each weakest first (exact reliability at
+    the requirement per density; Lemma 1 is in ``--json``).
+    """
+    if not report.links:
+        return []
+    lam = report.densities_per_m2
+    sh = report.shape
+    n = report.n_followers
+    if sh is None:
+        head = f"Formation: {n} followers (explicit slots), {len(report.links)} directed links"
+    else:
+        head = (f"Formation: {sh.name}, {sh.count} vehicles ({n} followers), spacing {sh.spacing_m:g} m, "
+                f"forward {sh.forward_deg:.1f} deg (heading {sh.heading_deg:+g} deg from the leader's velocity); "
+                f"each follower listens to the leader and its {sh.nearest} nearest follower"
+                + ("s" if sh.nearest > 1 else "") + f": {len(report.links)} directed links")
+    lines = ["", head,
+             f"Reliability P[tau <= {report.requirement_s * 1e3:.2f} ms] of every directed link at its slot "
+             "distance (exact; Lemma 1 in --json)",
+             f"  {'link':>9}  {'from':>8}  {'distance':>9}" + "".join(f"  {x:>8.3g}" for x in lam)
+             + "   (density /m^2)"]
+    for ff in (True, False):
+        idx = sorted((i for i, lk in enumerate(report.links) if lk.follower_link == ff),
+                     key=lambda i: _weakness(report.links, i))
+        for i in idx:
+            lk = report.links[i]
+            lines.append(f"  {lk.name:>9}  {'follower' if ff else 'leader':>8}  {lk.distance_m:>7.2f} m"
+                         + "".join(f"  {e:>8.4f}" for e in lk.exact))
+
+    def say(label: str, i: int | None, tail: str) -> None:
+        if i is None:
+            return
+        w = report.links[i]
+        k = int(np.argmin(w.exact))
+        group = [lk for lk in report.links if lk.follower_link == w.follower_link]
+        below = sum(lk.exact[k] < report.target for lk in group)
+        met = "met" if w.exact[k] >= report.target else "NOT met"
+        lines.append(f"  {label}: {w.name} at {w.distance_m:.2f} m, reliability {w.exact[k]:.4f} at density "
+                     f"{lam[k]:g} /m^2 (target {report.target:g}: {met};"
+                     f" {below} of {len(group)} {tail} below the target at that density)")
+
+    say("Weakest link", report.weakest_link, "follower links")
+    say("Weakest leader link", report.weakest_leader_link, "leader links")
+    return lines
 
 
 @dataclass(frozen=True)

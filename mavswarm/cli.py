@@ -89,6 +89,10 @@ def format_analysis(report) -> str:
     for lam, a, e in zip(report.densities_per_m2, report.max_spacing_approx_m, report.max_spacing_exact_m):
         lines.append(f"  {lam:>12.3g}  {_fmt_m(a):>9}  {_fmt_m(e):>9}")
     lines.append(f"  (configured follower spacing: {_fmt_m(report.follower_spacing_m)})")
+    if getattr(report, "links", ()):
+        from .analysis import format_links
+
+        lines += format_links(report)
     if getattr(report, "vehicle", None) is not None:
         from .analysis import format_with_vehicle
 
@@ -364,7 +368,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     try:
         rep = run_plan(sc, settings, progress=lambda m: print(f"[{time.perf_counter() - t0:6.1f} s] {m}",
                                                               file=sys.stderr, flush=True),
-                       figures=not args.no_figures, checkpoint=ck if settings.monte_carlo_runs > 0 else None)
+                       figures=not args.no_figures, checkpoint=ck if settings.monte_carlo_runs > 0 else None,
+                       compare=args.compare)
     except (PlanError, CheckpointMismatch, ExecutorError) as exc:
         raise UsageError(str(exc)) from None
     except BaseException:
@@ -538,6 +543,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="refuse a Monte Carlo estimated to take longer (default: the plan's, 24)")
     pl.add_argument("--replay", type=int, default=None, metavar="K",
                     help="fly run K of the plan's Monte Carlo again (the report names its worst runs' K)")
+    pl.add_argument("--compare", default=None, metavar="CAMPAIGN.json", help="set the predictions beside a "
+                    "bench/sitl.py campaign's flown draws (compare.png, a table in report.md, report.json's compare)")
     pl.add_argument("--no-figures", action="store_true", help="numbers only")
     pl.add_argument("--json", action="store_true", help="print the JSON report")
     pl.set_defaults(func=_cmd_plan)

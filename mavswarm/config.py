@@ -29,6 +29,9 @@ import numpy as np
 import yaml
 
 from .control import FollowerGains, error_matrices, printed_error_matrices
+from .formations import FIRST_FOLLOWER_ID, SHAPES, Link, Shape, directed_links, forward_deg, nearest_neighbours, \
+    slot_offsets_m
+from .graph_stability import formation_eigenvalues
 from .reliability import LinkParams, dbm_to_w
 
 __all__ = [
@@ -291,10 +294,17 @@ class LeaderLeg:
 
 @dataclass(frozen=True)
 class Formation:
+    """The leader's motion and the followers' slots, gains and neighbours.
+
+    ``shape`` is set when the config gave the formation by shape (the followers
+    were then built by :mod:`mavswarm.formations`); ``None`` for explicit slots.
+    """
+
     leader_velocity_m_s: tuple[float, float]
     altitude_m: float
     followers: tuple[Follower, ...]
     leader_legs: tuple[LeaderLeg, ...] = ()
+    shape: Shape | None = None
 
     def leader_velocity_at(self, t_s: float) -> tuple[float, float]:
         """The leader's target velocity ``t_s`` after the formation engaged.
@@ -324,6 +334,12 @@ class Formation:
         by_id = {f.id: f for f in self.followers}
         oj, oi = by_id[j].offset_m, by_id[i].offset_m
         return (oi[0] - oj[0], oi[1] - oj[1])
+
+    def links(self) -> tuple[Link, ...]:
+        """Every directed link a follower listens to (the leader's, then each neighbour's), at its target
+        slot-to-slot distance, follower by follower."""
+        return directed_links(np.array([f.offset_m for f in self.followers], float).reshape(-1, 2),
+                              self.neighbour_indices(), self.follower_ids)
 
     def follower_spacing_m(self) -> float:
         """Target distance between the first two followers (the link of Lemma 1)."""
@@ -617,13 +633,8 @@ def parse_shim_section(node: Node, scenario: "Scenario", base_dir: str | Path | 
                        trace_path, dist, scenario.wireless.link)
 
 
-def _build(root: Node, allow_unstable: bool = False) -> Scenario:
-    name = root.get_str("name", "scenario")
-    description = root.get_str("description", "")
-
-    fm = root.child("formation")
-    leader_v = fm.child("leader_velocity_m_s").as_vec(2)
-    altitude = fm.get_float("altitude_m", 10.0, gt=0.0)
+def _explicit_followers(fm: Node) -> list[Follower]:
+    """``formation.followers``: every follower's id, offset, gains and (optional) neighbours, by hand."""
     fnodes = fm.child("followers").items()
     if len(fnodes) < 2:
         raise fm.error(f"expected a list of at least 2 followers, found {len(fnodes)}", "followers")
@@ -651,12 +662,89 @@ def _build(root: Node, allow_unstable: bool = False) -> Scenario:
         if not nb:
             raise nb_node.error("expected at least one neighbour")
         followers.append(Follower(fid, (offset[0], offset[1]), gx, gy, tuple(nb)))
+    return followers
+
+
+#: the keys of a formation given by shape (``followers:`` is the alternative)
+SHAPE_KEYS = ("shape", "count", "spacing_m", "heading_deg", "gains", "nearest_neighbours", "neighbours")
+#: the keys of a formation given by explicit slots (``shape:`` is the alternative)
+EXPLICIT_KEYS = ("followers", "pair_targets_m")
+
+
+def _shape_followers(fm: Node, leader_v: tuple[float, ...]) -> tuple[list[Follower], Shape]:
+    """``formation: {shape, count, spacing_m, heading_deg, gains, nearest_neighbours, neighbours}``.
+
+    Slots from :func:`mavswarm.formations.slot_offsets_m`; followers are ids 2 .. count in the shape's
+    slot order; each follower's neighbours are its ``nearest_neighbours`` (default 1) nearest other
+    followers, ties to the lower id (:func:`mavswarm.formations.nearest_neighbours`), unless
+    ``neighbours: {id: [ids]}`` gives them for that follower.
+    """
+    if fm.has("shape") and fm.has("followers"):
+        raise fm.error("give either shape (with count and spacing_m) or explicit followers, not both", "shape")
+    if not fm.has("shape"):
+        raise fm.error("required key is missing: give followers (explicit slots) or shape "
+                       f"({', '.join(SHAPES)}) with count and spacing_m", "followers")
+    name = fm.get_str("shape", choices=SHAPES)
+    count_node = fm.child("count")
+    v = count_node.value
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v or not 3 <= v <= 255:
+        raise count_node.error("expected an integer from 3 to 255 (vehicles with the leader: at least 2 "
+                               f"followers, as for explicit followers), found {_show(v)}")
+    count = int(v)
+    spacing = fm.get_float("spacing_m", gt=0.0, le=1e5)
+    heading = fm.get_float("heading_deg", 0.0, ge=-360.0, le=360.0)
+    nearest = fm.get_int("nearest_neighbours", 1, ge=1)
+    if nearest > count - 2:
+        raise fm.error(f"expected an integer from 1 to {count - 2} (the other followers), found {nearest}",
+                       "nearest_neighbours")
+    gx, gy = _gains(fm.child("gains"))
+    fwd = forward_deg(leader_v, heading)
+    offsets = slot_offsets_m(name, count, spacing, fwd)
+    ids = list(range(FIRST_FOLLOWER_ID, FIRST_FOLLOWER_ID + count - 1))
+    derived = nearest_neighbours(offsets, nearest)
+    nbs = {fid: tuple(ids[j] for j in row) for fid, row in zip(ids, derived)}
+    given = fm.child("neighbours", None)
+    if given.value is not None:
+        for key, value in given._mapping().items():
+            try:
+                fid = int(key)
+            except (TypeError, ValueError):
+                fid = None
+            if isinstance(key, bool) or fid not in nbs:
+                raise given.error(f"expected a follower id from {ids[0]} to {ids[-1]}, found {key!r}", str(key))
+            row = Node(value, given.source, given._join(str(key)))
+            nb = tuple(x.as_int() for x in row.items())
+            for j in nb:
+                if j not in nbs or j == fid:
+                    raise row.error(f"expected ids of other followers ({ids[0]} to {ids[-1]}), found {j}")
+            if not nb or len(set(nb)) != len(nb):
+                raise row.error(f"expected at least one neighbour, each once, found {list(nb)}")
+            nbs[fid] = nb
+    followers = [Follower(fid, (float(o[0]), float(o[1])), gx, gy, nbs[fid]) for fid, o in zip(ids, offsets)]
+    return followers, Shape(name, count, spacing, heading, fwd, nearest)
+
+
+def _build(root: Node, allow_unstable: bool = False) -> Scenario:
+    name = root.get_str("name", "scenario")
+    description = root.get_str("description", "")
+
+    fm = root.child("formation")
+    leader_v = fm.child("leader_velocity_m_s").as_vec(2)
+    altitude = fm.get_float("altitude_m", 10.0, gt=0.0)
+    if fm.has("shape") or not fm.has("followers"):
+        followers, shape = _shape_followers(fm, leader_v)
+    else:
+        followers, shape = _explicit_followers(fm), None
+        extra = [k for k in SHAPE_KEYS if fm.has(k)]
+        if extra:
+            raise fm.error(f"{extra[0]} is only used with shape: (these followers are given explicitly)", extra[0])
+    ids = [f.id for f in followers]
     legs = []
     for ln in fm.child("leader_legs", []).items():
         vel = ln.child("velocity_m_s").as_vec(2)
         legs.append(LeaderLeg((vel[0], vel[1]), ln.get_float("duration_s", gt=0.0)))
         ln.done()
-    formation = Formation((leader_v[0], leader_v[1]), altitude, tuple(followers), tuple(legs))
+    formation = Formation((leader_v[0], leader_v[1]), altitude, tuple(followers), tuple(legs), shape)
 
     # Follower-to-follower targets, if given, must agree with the leader offsets.
     pt = fm.child("pair_targets_m", None)
@@ -738,7 +826,7 @@ def _build(root: Node, allow_unstable: bool = False) -> Scenario:
     for axis, (m1, m2) in scenario.axis_matrices().items():
         if allow_unstable:
             break
-        ev = np.linalg.eigvals(m1 + m2)
+        ev = formation_eigenvalues(m1, m2)  # by the graph's blocks for a large formation
         worst = ev[np.argmax(ev.real)]
         if not worst.real < 0:
             raise fm.error(
@@ -961,7 +1049,20 @@ def _resolve_extends(data: dict, source: str, base_dir: Path | None, depth: int 
         raise ConfigError(str(path), "", f"expected a mapping at the top level, found {_show(base)}")
     base = _resolve_extends(base, str(path), path.parent, depth + 1)
     rest = {k: v for k, v in data.items() if k != "extends"}
-    return _deep_merge(base, rest)
+    return _deep_merge(_drop_replaced_formation(base, rest), rest)
+
+
+def _drop_replaced_formation(base: dict, over: dict) -> dict:
+    """A formation by shape and one by explicit slots are alternatives: the extending file's choice
+    replaces the base's (its ``shape:`` drops the base's ``followers``/``pair_targets_m``, its
+    ``followers:`` the base's shape keys) instead of merging into "both given"."""
+    fb, fo = base.get("formation"), over.get("formation")
+    if not (isinstance(fb, dict) and isinstance(fo, dict)):
+        return base
+    drop = (EXPLICIT_KEYS if "shape" in fo else ()) + (SHAPE_KEYS if "followers" in fo else ())
+    if not drop:
+        return base
+    return {**base, "formation": {k: v for k, v in fb.items() if k not in drop}}
 
 
 def load_scenario_text(

@@ -123,7 +123,8 @@ def point_scenario(scenario: Scenario, settings: Any, point: dict[str, Any]) -> 
             raise ValueError("spacing_m needs a formation of two or more followers")
         k = point["spacing_m"] / s0
         fm = dataclasses.replace(fm, followers=tuple(
-            dataclasses.replace(f, offset_m=(f.offset_m[0] * k, f.offset_m[1] * k)) for f in fm.followers))
+            dataclasses.replace(f, offset_m=(f.offset_m[0] * k, f.offset_m[1] * k)) for f in fm.followers),
+            shape=None if fm.shape is None else dataclasses.replace(fm.shape, spacing_m=fm.shape.spacing_m * k))
     if "gain_scale" in point:
         g = point["gain_scale"]
 

@@ -38,7 +38,9 @@ PURE_MODULES = ["mavswarm.control", "mavswarm.stability", "mavswarm.reliability"
                 "mavswarm.tune",
                 # the plan at scale
                 "mavswarm.dryrun", "mavswarm.montecarlo", "mavswarm.mcstats", "mavswarm.executors",
-                "mavswarm.checkpoint", "mavswarm.sweep"]
+                "mavswarm.checkpoint", "mavswarm.sweep",
+                # formations by shape (issue 21)
+                "mavswarm.formations", "mavswarm.graph_stability"]
 
 
 @pytest.mark.parametrize("modname", PURE_MODULES)
@@ -52,7 +54,8 @@ def test_every_public_function_is_documented(modname):
 
 
 @pytest.mark.parametrize("modname", ["mavswarm.control", "mavswarm.stability", "mavswarm.reliability",
-                                     "mavswarm.vehicle_model"])
+                                     "mavswarm.vehicle_model", "mavswarm.formations",
+                                     "mavswarm.graph_stability"])
 def test_math_modules_are_pure(modname):
     """No sockets, files or clocks in the math (ARCHITECTURE.md: the math is pure)."""
     src = inspect.getsource(importlib.import_module(modname))
