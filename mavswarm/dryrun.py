@@ -81,12 +81,21 @@ def _shim_for(scenario: Scenario, mode: str | None, density: float, seed: int):
 @dataclass(frozen=True)
 class _Job:
     """What varies between the dry runs of a Monte Carlo: the initial conditions (in
-    ``scenario``), the seed of the shim and of the mock's noise, and the interferer density."""
+    ``scenario``), the seed of the shim and of the mock's noise, and the interferer density;
+    with take-off spots drawn (:mod:`mavswarm.takeoff`), also where the vehicles take off.
+
+    ``homes_ned_m``: every vehicle's take-off spot relative to the leader's (None: the mock's
+    instance offsets). ``prefix_id``: which shared prefix the job goes on from (jobs with the same
+    id and homes share their take-off, assembly and run-up); None: the job flies its own, from the
+    start.
+    """
 
     scenario: Scenario
     seed: int
     density_per_m2: float
     shim_mode: str | None = None
+    homes_ned_m: tuple | None = None
+    prefix_id: int | None = 0
 
 
 class _Served(BaseException):
@@ -238,7 +247,8 @@ def dry_run(
     dens = max(scenario.wireless.interferer_densities_per_m2) if density_per_m2 is None else density_per_m2
     world = _World(scenario, runup_s, personality, seed if prefix_seed is None else prefix_seed, record,
                    link_model_figures, homes_ned_m)
-    job = _Job(scenario, int(seed), float(dens), shim_mode)
+    job = _Job(scenario, int(seed), float(dens), shim_mode,
+               None if homes_ned_m is None else tuple(tuple(float(x) for x in h) for h in homes_ned_m), None)
     if runup_s > 0:
         world.bridge.on_branch = lambda _bridge: world.branch_to(job)
     else:  # no run-up, no branch point: the job from the start

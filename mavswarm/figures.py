@@ -6,6 +6,9 @@
 * :func:`fig3` — reliability versus follower spacing for each density:
   Lemma 1, the exact form and Monte Carlo points (the paper's Fig. 3).
 * :func:`trajectories` — a top-down plot of the formation's tracks.
+* :func:`compare` — a plan's predicted distributions (its Monte Carlo) beside
+  a real campaign's flown ones: settling time, worst spacing error, minimum
+  separation (``mavswarm plan PLAN --compare CAMPAIGN.json``).
 
 Importing this module raises ImportError when matplotlib is missing; callers
 report which figures they skipped.
@@ -24,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from . import reliability as rel  # noqa: E402
 
-__all__ = ["fig2", "fig3", "trajectories", "plan_figures"]
+__all__ = ["fig2", "fig3", "trajectories", "compare", "plan_figures"]
 
 
 def fig2(t_s: np.ndarray, err: np.ndarray, follower_ids: list[int], path: Path, title: str = "") -> Path:
@@ -109,6 +112,46 @@ def trajectories(pos: np.ndarray, names: list[str], path: Path) -> Path:
     return path
 
 
+def _ecdf(ax: Any, values: np.ndarray, label: str, flown: bool) -> None:
+    v = np.sort(np.asarray(values, float))
+    if not len(v):
+        return
+    y = np.arange(1, len(v) + 1) / len(v)
+    if flown:
+        ax.step(np.concatenate([[v[0]], v]), np.concatenate([[0.0], y]), where="post", color="C3", lw=1.8,
+                label=label)
+        ax.plot(v, y, "o", color="C3", ms=5)
+    else:
+        ax.step(np.concatenate([[v[0]], v]), np.concatenate([[0.0], y]), where="post", color="C0", lw=1.4,
+                label=label)
+
+
+def compare(predicted: dict[str, np.ndarray], flown: dict[str, list[float]], path: Path, title: str = "",
+            guard_m: float | None = None) -> Path:
+    """ECDFs, predicted (the Monte Carlo's runs) against flown (a campaign's draws), of the settling time
+    (converged runs), the worst spacing error and the minimum separation; ``guard_m`` marks the guard."""
+    panels = (("settling_time_s", "settling time (s), converged runs"),
+              ("worst_spacing_error_m", "worst spacing error (m)"),
+              ("min_separation_m", "minimum separation (m)"))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2))
+    for ax, (key, xlabel) in zip(axes, panels):
+        p, f = np.asarray(predicted.get(key, []), float), np.asarray(flown.get(key, []), float)
+        _ecdf(ax, p, f"predicted ({len(p)} runs)" if len(p) else "predicted (none)", flown=False)
+        _ecdf(ax, f, f"flown ({len(f)} draws)" if len(f) else "flown (none)", flown=True)
+        if key == "min_separation_m" and guard_m is not None:
+            ax.axvline(guard_m, color="k", ls=":", lw=1.0, label=f"guard {guard_m:g} m")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("fraction of runs ≤ x")
+        ax.set_ylim(0, 1.05)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle(title or "predicted (Monte Carlo of dry runs) vs flown (campaign)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plan_figures(rep: Any, out: Path) -> list[str]:
     """Every figure of a :class:`~mavswarm.plan.PlanReport`; returns the file names written."""
     sc = rep.scenario
@@ -134,4 +177,21 @@ def plan_figures(rep: Any, out: Path) -> list[str]:
     if rep.dry is not None and rep.dry.trajectory is not None:
         trajectories(rep.dry.trajectory["pos"], names, out / "trajectories.png")
         written.append("trajectories.png")
+    if getattr(rep, "comparison", None) is not None:
+        written.append(compare_figure(rep, out).name)
     return written
+
+
+def compare_figure(rep: Any, out: Path) -> Path:
+    """``compare.png`` of a :class:`~mavswarm.plan.PlanReport` compared with a campaign."""
+    c, mc = rep.comparison, rep.monte_carlo
+    predicted: dict[str, np.ndarray] = {}
+    if mc is not None and mc.runs:
+        predicted = {"settling_time_s": mc.settling().values(), "worst_spacing_error_m": mc.spacing_error.values(),
+                     "min_separation_m": mc.separation.values()}
+    r = c.get("settling_median_ratio")
+    pr = c["predicted"]["convergence_rate"]
+    title = (f"{rep.scenario.name}: mock {rep.settings.personality} personality (predicted) vs "
+             f"{Path(c['campaign']).name} (flown); converged {'n/a' if pr is None else f'{pr:.0%}'} vs "
+             f"{c['flown_figures']['convergence_rate']:.0%}" + ("" if r is None else f", settling median ratio {r:.2f}"))
+    return compare(predicted, c["flown_values"], out / "compare.png", title, rep.scenario.bridge.min_separation_m)

@@ -10,7 +10,10 @@ bit for bit whatever order the chunks finished in).
 Settling-time quantiles are exact while the values are few (up to
 :data:`EXACT_CAP`, about 300 kB of floats) and come from a DDSketch beyond (the
 ``ddsketch`` package: a mergeable sketch with relative accuracy 0.5 %,
-a few kB whatever the count).
+a few kB whatever the count). The runs' worst spacing errors and minimum
+separations are kept the same way (:class:`Distribution`), so that a report
+can set the predicted distributions beside a campaign's flown ones
+(:mod:`mavswarm.campaign_compare`).
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ from typing import Any
 import numpy as np
 from ddsketch import DDSketch
 
-__all__ = ["MonteCarloStats", "EXACT_CAP", "SKETCH_RELATIVE_ACCURACY", "WORST_KEPT", "outcome_class"]
+__all__ = ["MonteCarloStats", "Distribution", "EXACT_CAP", "SKETCH_RELATIVE_ACCURACY", "WORST_KEPT",
+           "outcome_class"]
 
 EXACT_CAP = 10_000
 SKETCH_RELATIVE_ACCURACY = 0.005
@@ -52,6 +56,53 @@ def _badness(row: dict) -> tuple:
 
 
 @dataclass
+class Distribution:
+    """One quantity over the runs, in bounded memory: exact values while there are at most
+    :data:`EXACT_CAP`, a DDSketch (relative accuracy :data:`SKETCH_RELATIVE_ACCURACY`) throughout.
+    Merged in chunk order, like the rest of the statistics."""
+
+    exact: list[float] | None = field(default_factory=list)  # None once past EXACT_CAP
+    sketch: DDSketch = field(default_factory=lambda: DDSketch(SKETCH_RELATIVE_ACCURACY))
+
+    @property
+    def count(self) -> int:
+        return int(self.sketch.count)
+
+    def add(self, x: float) -> None:
+        self.sketch.add(float(x))
+        if self.exact is not None:
+            self.exact.append(float(x))
+            if len(self.exact) > EXACT_CAP:
+                self.exact = None
+
+    def merge(self, other: "Distribution") -> None:
+        self.sketch.merge(other.sketch)
+        if self.exact is None or other.exact is None or len(self.exact) + len(other.exact) > EXACT_CAP:
+            self.exact = None
+        else:
+            self.exact.extend(other.exact)
+
+    def quantile(self, q: float) -> float | None:
+        if self.exact is not None:
+            return float(np.percentile(self.exact, 100.0 * q)) if self.exact else None
+        v = self.sketch.get_quantile_value(q) if self.sketch.count else None
+        return None if v is None else float(v)
+
+    def values(self, points: int = 200) -> np.ndarray:
+        """The values, sorted (exact), or ``points`` quantiles of the sketch (for an ECDF)."""
+        if self.exact is not None:
+            return np.sort(np.array(self.exact, float))
+        if not self.sketch.count:
+            return np.zeros(0)
+        qs = (np.arange(points) + 0.5) / points
+        return np.array([self.sketch.get_quantile_value(q) for q in qs], float)
+
+    @property
+    def method(self) -> str:
+        return "exact" if self.exact is not None else f"ddsketch (relative accuracy {SKETCH_RELATIVE_ACCURACY:g})"
+
+
+@dataclass
 class MonteCarloStats:
     """Everything the report needs of any number of runs, in bounded memory."""
 
@@ -68,11 +119,19 @@ class MonteCarloStats:
     sim_s_total: float = 0.0
     formation_s_total: float = 0.0
     worst: list[dict] = field(default_factory=list)  # the WORST_KEPT worst runs, worst first
+    spacing_error: Distribution = field(default_factory=Distribution)  # each run's worst spacing error (m)
+    separation: Distribution = field(default_factory=Distribution)  # each run's minimum separation (m)
+
+    def __setstate__(self, state: dict) -> None:  # a checkpoint written before the distributions were kept
+        state.setdefault("spacing_error", Distribution())
+        state.setdefault("separation", Distribution())
+        self.__dict__.update(state)
 
     # ---- reducing ------------------------------------------------------- #
 
-    def add(self, run: int, result: Any, initial_conditions: Any = None) -> None:
-        """Count one dry run (a :class:`~mavswarm.dryrun.DryRunResult`), run index ``run`` of its Monte Carlo."""
+    def add(self, run: int, result: Any, initial_conditions: Any = None, spots_ne_m: Any = None) -> None:
+        """Count one dry run (a :class:`~mavswarm.dryrun.DryRunResult`), run index ``run`` of its Monte Carlo
+        (``spots_ne_m``: where its vehicles took off, when the Monte Carlo draws that)."""
         s = result.summary
         self.runs += 1
         conv = bool(s["converged"])
@@ -90,9 +149,11 @@ class MonteCarloStats:
                     self.settle_exact = None
         w, sep = s["worst_spacing_error_m"], s["min_separation_m"]
         if w is not None:
+            self.spacing_error.add(w)
             self.worst_spacing_error_m_max = w if self.worst_spacing_error_m_max is None else max(
                 self.worst_spacing_error_m_max, w)
         if sep is not None:
+            self.separation.add(sep)
             self.min_separation_m_min = sep if self.min_separation_m_min is None else min(self.min_separation_m_min,
                                                                                          sep)
         ok, n = result.within_tau()
@@ -108,6 +169,8 @@ class MonteCarloStats:
             row["initial_conditions"] = [{"id": c.follower_id, "spacing_error_m": list(c.spacing_error_m),
                                           "velocity_error_m_s": list(c.velocity_error_m_s)}
                                          for c in initial_conditions]
+        if spots_ne_m is not None:
+            row["spots_ne_m"] = [[float(a), float(b)] for a, b in spots_ne_m]
         self._keep_worst([row])
 
     def _keep_worst(self, rows: list[dict]) -> None:
@@ -135,6 +198,8 @@ class MonteCarloStats:
         self.wall_s_total += other.wall_s_total
         self.sim_s_total += other.sim_s_total
         self.formation_s_total += other.formation_s_total
+        self.spacing_error.merge(other.spacing_error)
+        self.separation.merge(other.separation)
         self._keep_worst(other.worst)
         return self
 
@@ -150,6 +215,10 @@ class MonteCarloStats:
             return float(np.percentile(self.settle_exact, 100.0 * q)) if self.settle_exact else None
         v = self.settle_sketch.get_quantile_value(q) if self.settle_sketch.count else None
         return None if v is None else float(v)
+
+    def settling(self) -> Distribution:
+        """The converged runs' settling times as a :class:`Distribution` (a view: not to be added to)."""
+        return Distribution(self.settle_exact, self.settle_sketch)
 
     def convergence_interval(self, z: float = 1.96) -> tuple[float, float] | None:
         """Wilson score interval of the convergence rate (95 % by default)."""
@@ -178,6 +247,9 @@ class MonteCarloStats:
                                                f"ddsketch (relative accuracy {SKETCH_RELATIVE_ACCURACY:g})"),
             "worst_spacing_error_m_max": self.worst_spacing_error_m_max,
             "min_separation_m_min": self.min_separation_m_min,
+            "worst_spacing_error_m_quantiles": {f"p{100 * q:g}": self.spacing_error.quantile(q)
+                                                for q in (0.05, 0.5, 0.9)},
+            "min_separation_m_quantiles": {f"p{100 * q:g}": self.separation.quantile(q) for q in (0.05, 0.1, 0.5)},
             "fraction_within_tau_max": self.within_tau / self.messages if self.messages else None,
             "messages": self.messages,
             "sim_s_per_run_mean": self.sim_s_total / self.runs,

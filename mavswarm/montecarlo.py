@@ -5,7 +5,9 @@ how each is drawn and flown). Run ``k`` is a function of the spec and ``k``
 alone (:func:`run_job`: its initial conditions from ``default_rng([seed, k])``,
 its shim and noise seed ``seed + 1 + k``, the planned densities in turn), so the
 runs can be flown anywhere, in any order, and any one of them replayed
-(:func:`replay_run`).
+(:func:`replay_run`). With ``spec.takeoff`` (:class:`~mavswarm.takeoff.TakeoffDraw`) run ``k``
+also takes off from spots of its own, drawn from ``default_rng([seed, SPOT_STREAM, set])`` (set
+``k``, or ``k % spot_sets``) as a field campaign draws them (:func:`run_spots`).
 
 :func:`run_monte_carlo` cuts the runs into chunks of :attr:`MonteCarloSpec.chunk_size`
 (a function of the run count only), hands at most a few chunks per worker to an
@@ -19,7 +21,10 @@ completion, and after an interruption and ``--resume``
 A chunk (:func:`fly_chunk`) flies the shared prefix (take-off, assembly, most of
 the run-up) once per worker process and keeps the world copied at the branch
 point (:func:`fly_jobs`; the cache holds the last two specs), then flies each of
-its runs on from a fresh copy of it.
+its runs on from a fresh copy of it. The prefix depends on the take-off spots: with spots drawn per
+run (``spot_sets: 0``) every run flies its own prefix, from the start (slower, but each run is the
+run flown alone); with ``spot_sets: S`` the runs of one set share that set's prefix (one cached
+world per set and process).
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ import hashlib
 import math
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
 
 import numpy as np
@@ -38,9 +43,14 @@ import numpy as np
 from .config import InitialCondition, Scenario
 from .dryrun import DryRunResult, _Job, _Served, _World, dry_run
 from .mcstats import MonteCarloStats
+from .takeoff import TakeoffDraw, draw_spots, homes_ned_m
 
-__all__ = ["MonteCarloSpec", "run_job", "replay_run", "fly_jobs", "fly_chunk", "run_monte_carlo",
-           "monte_carlo_base", "random_initial_conditions", "chunk_size_for", "estimate_wall_s", "Progress"]
+__all__ = ["MonteCarloSpec", "run_job", "run_spots", "replay_run", "fly_jobs", "fly_chunk", "run_monte_carlo",
+           "monte_carlo_base", "random_initial_conditions", "scenario_errors", "chunk_size_for", "estimate_wall_s",
+           "Progress", "SPOT_STREAM"]
+
+SPOT_STREAM = 0x5B0751  # the take-off spots' generator stream: default_rng([seed, SPOT_STREAM, set])
+ERRORS_ABOUT = ("zero", "scenario")
 
 
 def chunk_size_for(runs: int) -> int:
@@ -64,10 +74,21 @@ class MonteCarloSpec:
     spacing_error_m: float
     velocity_error_m_s: float
     chunk_size: int = 0  # 0: chunk_size_for(runs)
+    # (added later: out of the repr, so that a spec without them keeps its fingerprint; see fingerprint())
+    takeoff: TakeoffDraw | None = field(default=None, repr=False)  # None: the mock's instance offsets
+    shim_mode: str | None = field(default=None, repr=False)  # None: the scenario's shim or the wireless model
+    errors_about: str = field(default="zero", repr=False)  # the initial errors are drawn about: zero | scenario
 
     def __post_init__(self) -> None:
         if self.chunk_size <= 0:
             object.__setattr__(self, "chunk_size", chunk_size_for(self.runs))
+        if self.errors_about not in ERRORS_ABOUT:
+            raise ValueError(f"errors_about: expected one of {ERRORS_ABOUT}, got {self.errors_about!r}")
+
+    @property
+    def shares_one_prefix(self) -> bool:
+        """Do all runs go on from one take-off, assembly and run-up (no spots drawn)?"""
+        return self.takeoff is None
 
     @property
     def chunks(self) -> int:
@@ -81,16 +102,40 @@ class MonteCarloSpec:
         """A digest of everything that decides the results (not the run count: a plan resumed with more
         runs is not the same plan; the checkpoint compares the two separately)."""
         base = dataclasses.replace(self.base, raw_sections={}, source="")  # the numbers, not where they came from
-        return hashlib.sha256(repr(dataclasses.replace(self, base=base, runs=0, chunk_size=1)).encode()).hexdigest()[:16]
+        text = repr(dataclasses.replace(self, base=base, runs=0, chunk_size=1))
+        extra = [(k, getattr(self, k)) for k, default in (("takeoff", None), ("shim_mode", None),
+                                                          ("errors_about", "zero")) if getattr(self, k) != default]
+        if extra:
+            text += repr(extra)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def monte_carlo_base(scenario: Scenario, runup_s: float, spacing_error_m: float, velocity_error_m_s: float) -> Scenario:
+def scenario_errors(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """The scenario's own initial spacing and velocity errors, (n, 2) each in follower order (zero for a
+    follower it gives none): what ``mavswarm fly`` and a SITL campaign fly."""
+    given = {c.follower_id: c for c in scenario.simulation.initial_conditions}
+    fs = scenario.formation.followers
+    delta = np.array([given[f.id].spacing_error_m if f.id in given else (0.0, 0.0) for f in fs], float).reshape(-1, 2)
+    z = np.array([given[f.id].velocity_error_m_s if f.id in given else (0.0, 0.0) for f in fs], float).reshape(-1, 2)
+    return delta, z
+
+
+def monte_carlo_base(scenario: Scenario, runup_s: float, spacing_error_m: float, velocity_error_m_s: float,
+                     errors_about: str = "zero") -> Scenario:
     """The scenario every Monte Carlo run shares: the plan's run-up, and one run-up lead for the
-    largest initial errors the plan draws (so that the runs share their prefix)."""
+    largest initial errors the plan draws (so that the runs share their prefix). ``errors_about``:
+    the errors are drawn about zero, or about the scenario's own initial conditions (the lead then
+    covers those plus the draw)."""
     from .bridge import ic_lead_s
 
     b = dataclasses.replace(scenario.bridge, runup_s=runup_s)
-    lead = ic_lead_s(b, math.sqrt(2.0) * spacing_error_m, math.sqrt(2.0) * velocity_error_m_s)
+    d_max, z_max = math.sqrt(2.0) * spacing_error_m, math.sqrt(2.0) * velocity_error_m_s
+    if errors_about == "scenario":
+        delta, z = scenario_errors(scenario)
+        if len(delta):
+            d_max += float(np.hypot(*delta.T).max())
+            z_max += float(np.hypot(*z.T).max())
+    lead = ic_lead_s(b, d_max, z_max)
     return dataclasses.replace(scenario, bridge=dataclasses.replace(b, runup_ic_s=lead))
 
 
@@ -112,33 +157,61 @@ def _initial_separation_m(scenario: Scenario, delta: np.ndarray, z: np.ndarray) 
     return float(d[:, iu[0], iu[1]].min())
 
 
-def random_initial_conditions(scenario: Scenario, rng: np.random.Generator, a_m: float, b_m_s: float) -> Scenario:
-    """Uniform random initial spacing and velocity errors, redrawn (up to 100 times) until the start
+def random_initial_conditions(scenario: Scenario, rng: np.random.Generator, a_m: float, b_m_s: float,
+                              about: tuple[np.ndarray, np.ndarray] | None = None) -> Scenario:
+    """Uniform random initial spacing and velocity errors (in ``[-a, a]`` and ``[-b, b]`` per axis, about
+    ``about = (delta, z)`` when given, else about zero), redrawn (up to 100 times) until the start
     configuration keeps every pair of UAVs 25 % farther apart than the separation guard."""
     n = len(scenario.formation.followers)
     need = 1.25 * scenario.bridge.min_separation_m
+    d0, z0 = (0.0, 0.0) if about is None else about
     for _ in range(100):
-        delta = rng.uniform(-a_m, a_m, (n, 2))
-        z = rng.uniform(-b_m_s, b_m_s, (n, 2))
+        delta = d0 + rng.uniform(-a_m, a_m, (n, 2))
+        z = z0 + rng.uniform(-b_m_s, b_m_s, (n, 2))
         if _initial_separation_m(scenario, delta, z) >= need:
             break
     ics = tuple(InitialCondition(f.id, tuple(delta[i]), tuple(z[i])) for i, f in enumerate(scenario.formation.followers))
     return dataclasses.replace(scenario, simulation=dataclasses.replace(scenario.simulation, initial_conditions=ics))
 
 
+def run_spots(spec: MonteCarloSpec, k: int) -> tuple[tuple[float, float], ...] | None:
+    """The take-off spots (north, east; m, relative to the leader's, leader first) of run ``k``; None
+    without ``spec.takeoff``. Drawn from ``default_rng([seed, SPOT_STREAM, set])``: a stream of its own,
+    so the initial errors of run ``k`` are the same with and without spots."""
+    t = spec.takeoff
+    if t is None:
+        return None
+    rng = np.random.default_rng([spec.seed, SPOT_STREAM, t.set_index(k)])
+    return tuple(draw_spots(rng, len(spec.base.formation.followers) + 1, t.square_m, t.min_apart_m))
+
+
 def run_job(spec: MonteCarloSpec, k: int) -> _Job:
     """Run ``k`` of the Monte Carlo: a function of the spec and ``k`` alone."""
     rng = np.random.default_rng([spec.seed, k])
-    sc = random_initial_conditions(spec.base, rng, spec.spacing_error_m, spec.velocity_error_m_s)
-    return _Job(sc, spec.seed + 1 + k, float(spec.densities_per_m2[k % len(spec.densities_per_m2)]))
+    about = scenario_errors(spec.base) if spec.errors_about == "scenario" else None
+    sc = random_initial_conditions(spec.base, rng, spec.spacing_error_m, spec.velocity_error_m_s, about)
+    dens = float(spec.densities_per_m2[k % len(spec.densities_per_m2)])
+    spots = run_spots(spec, k)
+    if spots is None:
+        return _Job(sc, spec.seed + 1 + k, dens, spec.shim_mode)
+    t = spec.takeoff
+    return _Job(sc, spec.seed + 1 + k, dens, spec.shim_mode, homes_ned_m(spots),
+                None if t.spot_sets == 0 else t.set_index(k))
+
+
+def _fly_alone(job: _Job, duration_s: float, runup_s: float, personality: str, prefix_seed: int,
+               hold_s: float | None, record: bool = False) -> DryRunResult:
+    """``job`` flown from the start (its own take-off, assembly and run-up)."""
+    return dry_run(job.scenario, job.seed, job.density_per_m2, duration_s, runup_s, personality,
+                   shim_mode=job.shim_mode, record=record, prefix_seed=prefix_seed, settle_hold_s=hold_s,
+                   link_model_figures=False, homes_ned_m=job.homes_ned_m)
 
 
 def replay_run(spec: MonteCarloSpec, k: int, record: bool = True) -> DryRunResult:
     """Fly run ``k`` again, from the start, as :func:`dry_run` (bit for bit the run of the Monte Carlo;
     ``record`` keeps its trajectory). The report's worst runs name their ``k``."""
-    job = run_job(spec, k)
-    return dry_run(job.scenario, job.seed, job.density_per_m2, spec.horizon_s, spec.runup_s, spec.personality,
-                   record=record, prefix_seed=spec.seed, settle_hold_s=spec.hold_s, link_model_figures=False)
+    return _fly_alone(run_job(spec, k), spec.horizon_s, spec.runup_s, spec.personality, spec.seed, spec.hold_s,
+                      record)
 
 
 # --------------------------------------------------------------------------- #
@@ -153,14 +226,16 @@ _NO_BRANCH = "no branch point"
 
 
 def _branch_world(base: Scenario, duration_s: float, runup_s: float, personality: str, prefix_seed: int,
-                  hold_s: float | None, key: tuple | None) -> Any:
+                  hold_s: float | None, key: tuple | None, homes: tuple | None = None,
+                  cache_size: int = _CACHE_SIZE) -> Any:
     """The world copied at the branch point (a :class:`_World`); the prefix's own result when the
     shared prefix ended before it (e.g. the assembly failed: so would every job); or
-    :data:`_NO_BRANCH` when the run-up is too short to hold a branch point."""
+    :data:`_NO_BRANCH` when the run-up is too short to hold a branch point. ``homes``: the
+    vehicles' take-off spots (None: the mock's instance offsets)."""
     if key is not None and key in _BRANCH_CACHE:
         _BRANCH_CACHE.move_to_end(key)
         return _BRANCH_CACHE[key]
-    world = _World(base, runup_s, personality, prefix_seed, link_model_figures=False)
+    world = _World(base, runup_s, personality, prefix_seed, link_model_figures=False, homes_ned_m=homes)
     b = world.bridge
     if runup_s <= b.ic_lead_s + b.cfg.velocity_time_constant_s + 2.0 / b.cfg.rate_hz:
         out: Any = _NO_BRANCH
@@ -180,26 +255,47 @@ def _branch_world(base: Scenario, duration_s: float, runup_s: float, personality
     del world
     if key is not None:
         _BRANCH_CACHE[key] = out
-        while len(_BRANCH_CACHE) > _CACHE_SIZE:
+        while len(_BRANCH_CACHE) > max(1, cache_size):
             _BRANCH_CACHE.popitem(last=False)
     return out
 
 
 def fly_jobs(base: Scenario, jobs: list[_Job], duration_s: float, runup_s: float, personality: str,
-             prefix_seed: int, hold_s: float | None, cache_key: tuple | None = None) -> list[DryRunResult]:
-    """Dry runs of some jobs of a Monte Carlo, bit for bit ``dry_run(job..., prefix_seed=prefix_seed,
-    settle_hold_s=hold_s, link_model_figures=False)`` each.
+             prefix_seed: int, hold_s: float | None, cache_key: tuple | None = None,
+             cache_size: int = _CACHE_SIZE) -> list[DryRunResult]:
+    """Dry runs of some jobs of a Monte Carlo, bit for bit ``dry_run(job..., shim_mode=job.shim_mode,
+    prefix_seed=prefix_seed, settle_hold_s=hold_s, link_model_figures=False,
+    homes_ned_m=job.homes_ned_m)`` each, in the order given.
 
-    The shared prefix (take-off, assembly, most of the run-up) is flown once (once per process for
-    a given ``cache_key``); at the branch point the whole world is copied, and each job flies on
-    from a fresh copy of that (:meth:`_World.copy`, :meth:`_World.resume`). A run-up too short to
-    hold the branch point (the initial conditions matter from its first tick) flies every job from
-    the start.
+    Jobs with the same ``prefix_id`` and take-off spots share their prefix (take-off, assembly, most
+    of the run-up): it is flown once (once per process for a given ``cache_key``, at most
+    ``cache_size`` prefixes kept); at the branch point the whole world is copied, and each job flies
+    on from a fresh copy of that (:meth:`_World.copy`, :meth:`_World.resume`). A job whose
+    ``prefix_id`` is None (take-off spots of its own) flies from the start, as does every job when the
+    run-up is too short to hold the branch point (the initial conditions matter from its first tick).
     """
-    branch = _branch_world(base, duration_s, runup_s, personality, prefix_seed, hold_s, cache_key)
+    results: list[DryRunResult | None] = [None] * len(jobs)
+    groups: dict[tuple, list[int]] = {}
+    for i, job in enumerate(jobs):
+        if job.prefix_id is None:
+            results[i] = _fly_alone(job, duration_s, runup_s, personality, prefix_seed, hold_s)
+            gc.collect()  # (a run leaves reference cycles behind)
+        else:
+            groups.setdefault((job.prefix_id, job.homes_ned_m), []).append(i)
+    for (pid, homes), idx in groups.items():
+        key = None if cache_key is None else (*cache_key, pid, homes)
+        branch = _branch_world(base, duration_s, runup_s, personality, prefix_seed, hold_s, key, homes, cache_size)
+        for i, r in zip(idx, _fly_from(branch, [jobs[i] for i in idx], duration_s, runup_s, personality,
+                                       prefix_seed, hold_s)):
+            results[i] = r
+    return results  # type: ignore[return-value]
+
+
+def _fly_from(branch: Any, jobs: list[_Job], duration_s: float, runup_s: float, personality: str,
+              prefix_seed: int, hold_s: float | None) -> list[DryRunResult]:
+    """``jobs`` (of one prefix) on from ``branch`` (:func:`_branch_world`)."""
     if isinstance(branch, str):
-        return [dry_run(j.scenario, j.seed, j.density_per_m2, duration_s, runup_s, personality,
-                        prefix_seed=prefix_seed, settle_hold_s=hold_s, link_model_figures=False) for j in jobs]
+        return [_fly_alone(j, duration_s, runup_s, personality, prefix_seed, hold_s) for j in jobs]
     if isinstance(branch, DryRunResult):
         return [dataclasses.replace(branch, seed=j.seed, density_per_m2=j.density_per_m2) for j in jobs]
     # What exists now lives through the chunk (frozen: no collection looks at it again); each run's
@@ -225,11 +321,13 @@ def fly_chunk(spec: MonteCarloSpec, index: int, token: str) -> MonteCarloStats:
     """Chunk ``index`` of the Monte Carlo, flown and reduced where it runs (a worker)."""
     k0, k1 = spec.chunk_range(index)
     jobs = [run_job(spec, k) for k in range(k0, k1)]
+    sets = spec.takeoff.spot_sets if spec.takeoff is not None else 0
     results = fly_jobs(spec.base, jobs, spec.horizon_s, spec.runup_s, spec.personality, spec.seed, spec.hold_s,
-                       cache_key=(token,))
+                       cache_key=(token,), cache_size=max(_CACHE_SIZE, sets + 1))
     st = MonteCarloStats()
     for k, job, r in zip(range(k0, k1), jobs, results):
-        st.add(k, r, job.scenario.simulation.initial_conditions)
+        spots = None if job.homes_ned_m is None else [h[:2] for h in job.homes_ned_m]
+        st.add(k, r, job.scenario.simulation.initial_conditions, spots)
     return st
 
 
@@ -277,12 +375,24 @@ def _duration(s: float) -> str:
     return f"{s / (365.25 * 86400):.3g} years"
 
 
-def estimate_wall_s(spec: MonteCarloSpec, sim_speed_x: float, workers: int, typical_formation_s: float) -> float:
+def estimate_wall_s(spec: MonteCarloSpec, sim_speed_x: float, workers: int, typical_formation_s: float,
+                    prefix_s: float = 0.0) -> float:
     """Wall time the Monte Carlo should take: each run flies from the branch point (the run-up's last
-    ``runup_ic_s`` + a few ticks) through ``typical_formation_s`` at ``sim_speed_x`` times real time."""
+    ``runup_ic_s`` + a few ticks) through ``typical_formation_s`` at ``sim_speed_x`` times real time.
+
+    ``prefix_s``: simulated seconds of a dry run before its formation (take-off, assembly, run-up).
+    With take-off spots per run every run flies that too; with ``spot_sets`` each worker may fly
+    every set's prefix once."""
+    speed = max(sim_speed_x, 1e-9)
     lead = spec.base.bridge.runup_ic_s or 0.0
-    per_run = (min(lead, spec.runup_s) + typical_formation_s) / max(sim_speed_x, 1e-9)
-    return spec.runs * per_run / max(workers, 1)
+    per_run = (min(lead, spec.runup_s) + typical_formation_s) / speed
+    t = spec.takeoff
+    if t is not None and t.spot_sets == 0:
+        per_run = (max(prefix_s, min(lead, spec.runup_s)) + typical_formation_s) / speed
+    total = spec.runs * per_run / max(workers, 1)
+    if t is not None and t.spot_sets:
+        total += min(t.spot_sets, spec.runs) * prefix_s / speed
+    return total
 
 
 def run_monte_carlo(spec: MonteCarloSpec, executor: Any, say: Callable[[str], None] | None = None,

@@ -28,8 +28,19 @@ optional ``plan:`` section::
       scheduler: null            # a Dask scheduler (tcp://HOST:8786) or "local" (a Dask LocalCluster)
                                  # to run the Monte Carlo on (default: a local process pool)
       monte_carlo_max_hours: 24  # a Monte Carlo estimated to take longer is refused before it starts
+      shim: auto                 # the links of the dry runs: auto (the scenario's shim: section, else the
+                                 # wireless model at the planned densities) | none (no shim: as a SITL campaign flies)
+      initial_errors_about: zero # the Monte Carlo's initial errors are drawn about: zero | scenario (its own
+                                 # simulation.initial_conditions, what `mavswarm fly` flies)
+      takeoff: null              # {square_m: 16, min_apart_m: 2.5, spot_sets: 0}: every run takes off from spots
+                                 # drawn as bench/sitl.py draws them (mavswarm.takeoff); null: the mock's offsets
 
 and optionally a ``sweep:`` section (:mod:`mavswarm.sweep`).
+
+``run_plan(..., compare=CAMPAIGN.json)`` (``mavswarm plan PLAN --compare``) sets the
+Monte Carlo's distributions beside a real campaign's (:mod:`mavswarm.campaign_compare`);
+the report says what its verdict rests on (:mod:`mavswarm.plan_basis`): the personality
+and the recordings it is calibrated against, and how well it predicted that campaign.
 
 The checks are one function each (:func:`check_stable_without_delay`,
 :func:`check_stability_bound`, :func:`check_link_reliability`,
@@ -55,21 +66,27 @@ import numpy as np
 
 from . import reliability as rel
 from .analysis import AnalysisReport, analyze_scenario
+from .campaign_compare import CampaignError, FlownCampaign, compare_line, compare_markdown, load_campaign
+from .campaign_compare import compare as compare_campaign
 from .config import Node, Scenario, load_scenario
 from .dryrun import DryRunResult, dry_run
 from .jsonable import json_default as _json_default  # report.json's default= (sweep.py uses it too)
 from .jsonable import json_ready
 from .mcstats import MonteCarloStats
 from .mcstats import outcome_class as _outcome_class  # noqa: F401  (the name earlier versions had here)
-from .montecarlo import MonteCarloSpec, monte_carlo_base
+from .montecarlo import MonteCarloSpec, monte_carlo_base, run_spots
+from .plan_basis import basis_markdown, verdict_basis
 from .stability import is_hurwitz
+from .takeoff import SpotsImpossible, TakeoffDraw, homes_ned_m, parse_takeoff_section
 
 __all__ = ["PlanSettings", "parse_plan_section", "dry_run", "DryRunResult", "PlanReport", "run_plan",
            "write_report", "load_plan", "monte_carlo_spec", "PlanError", "PlanTooLong",
            "check_stable_without_delay", "check_stability_bound", "check_vehicle_margin", "check_link_reliability",
-           "check_dry_run", "check_monte_carlo"]
+           "check_dry_run", "check_monte_carlo", "compare_with_campaign", "dry_run_spots"]
 
 BOUNDS = ("time_varying", "constant", "corollary1")
+SHIMS = ("auto", "none")  # plan.shim
+ERRORS_ABOUT = ("zero", "scenario")  # plan.initial_errors_about
 SCHEDULER_RE = re.compile(r"^(tcp|tls|inproc|ucx|ws|wss)://[^\s/]+$")
 WARN_LONGER_THAN_S = 600.0  # a Monte Carlo estimated longer than this says so (with the estimate) as it starts
 
@@ -101,6 +118,14 @@ class PlanSettings:
     workers: int | None = None
     scheduler: str | None = None
     monte_carlo_max_hours: float = 24.0
+    shim: str = "auto"
+    initial_errors_about: str = "zero"
+    takeoff: TakeoffDraw | None = None
+
+    @property
+    def shim_mode(self) -> str | None:
+        """The dry runs' ``shim_mode`` (:func:`dry_run`): None (auto) or "none"."""
+        return None if self.shim == "auto" else self.shim
 
 
 def parse_plan_section(node: Node) -> PlanSettings:
@@ -128,6 +153,9 @@ def parse_plan_section(node: Node) -> PlanSettings:
         workers=None if workers.value is None else workers.as_int(ge=1, le=256),
         scheduler=_scheduler(node.child("scheduler", None)),
         monte_carlo_max_hours=node.get_float("monte_carlo_max_hours", d.monte_carlo_max_hours, gt=0.0, le=1e6),
+        shim=node.get_str("shim", d.shim, choices=SHIMS),
+        initial_errors_about=node.get_str("initial_errors_about", d.initial_errors_about, choices=ERRORS_ABOUT),
+        takeoff=parse_takeoff_section(node.child("takeoff", None)),
     )
     node.done()
     return out
@@ -146,7 +174,13 @@ def load_plan(path: str | Path) -> tuple[Scenario, PlanSettings]:
     """Load a plan file: the scenario (unstable gains allowed: they are a NO-GO, not an error) and its settings."""
     sc = load_scenario(path, allow_unstable=True)
     node = Node(sc.raw_sections.get("plan"), sc.source, "plan")
-    return sc, parse_plan_section(node)
+    settings = parse_plan_section(node)
+    if settings.takeoff is not None:  # the spots must fit: refused here, not in a worker
+        try:
+            run_spots(monte_carlo_spec(sc, settings, runs=1), 0)
+        except SpotsImpossible as exc:
+            raise Node(None, sc.source, "plan.takeoff").error(str(exc)) from None
+    return sc, settings
 
 
 
@@ -160,18 +194,26 @@ def monte_carlo_spec(scenario: Scenario, settings: PlanSettings, runs: int | Non
     dens = ((settings.density_per_m2,) if settings.density_per_m2 is not None
             else tuple(float(x) for x in scenario.wireless.interferer_densities_per_m2))
     return MonteCarloSpec(
-        base=monte_carlo_base(scenario, settings.runup_s, settings.initial_spacing_error_m,
-                              settings.initial_velocity_error_m_s),
+        base=_mc_base(scenario, settings),
         runs=settings.monte_carlo_runs if runs is None else runs, seed=settings.seed, densities_per_m2=dens,
         horizon_s=settings.dry_run_s if settings.monte_carlo_s is None else settings.monte_carlo_s,
         runup_s=settings.runup_s, hold_s=settings.monte_carlo_hold_s or None, personality=settings.personality,
-        spacing_error_m=settings.initial_spacing_error_m, velocity_error_m_s=settings.initial_velocity_error_m_s)
+        spacing_error_m=settings.initial_spacing_error_m, velocity_error_m_s=settings.initial_velocity_error_m_s,
+        takeoff=settings.takeoff, shim_mode=settings.shim_mode, errors_about=settings.initial_errors_about)
 
 
 def _mc_base(scenario: Scenario, settings: PlanSettings) -> Scenario:
     """The scenario every Monte Carlo run shares (:func:`mavswarm.montecarlo.monte_carlo_base`)."""
     return monte_carlo_base(scenario, settings.runup_s, settings.initial_spacing_error_m,
-                            settings.initial_velocity_error_m_s)
+                            settings.initial_velocity_error_m_s, settings.initial_errors_about)
+
+
+def dry_run_spots(scenario: Scenario, settings: PlanSettings) -> tuple | None:
+    """Where the plan's dry run takes off: Monte Carlo run 0's spots with ``plan.takeoff``, else None
+    (the mock's instance offsets)."""
+    if settings.takeoff is None:
+        return None
+    return run_spots(monte_carlo_spec(scenario, settings, runs=1), 0)
 
 
 @dataclass
@@ -191,6 +233,8 @@ class PlanReport:
     monte_carlo_wall_s: float = math.nan
     monte_carlo_executor: str = ""
     monte_carlo_resumed_runs: int = 0
+    campaign: FlownCampaign | None = None  # --compare: the campaign the predictions are set beside
+    comparison: dict | None = None  # ... and the comparison (the report's "compare" block)
     reasons: list[str] = field(default_factory=list)
     checks: list[tuple[str, bool, str]] = field(default_factory=list)  # (name, passed, detail)
 
@@ -232,6 +276,9 @@ class PlanReport:
             d["dry_run"] = {"summary": self.dry.summary, "wall_s": self.dry.wall_s, "sim_s": self.dry.sim_s,
                             "density_per_m2": self.dry.density_per_m2}
         d["monte_carlo"] = self.mc_stats()
+        d["basis"] = verdict_basis(self.settings, self.comparison)
+        if self.comparison is not None:
+            d["compare"] = self.comparison
         return json_ready(d)  # plain Python throughout (numpy scalars come up from the analysis and the runs)
 
 
@@ -332,9 +379,14 @@ def check_link_reliability(rep: PlanReport) -> bool:
 def check_dry_run(rep: PlanReport, say: Callable[[str], None], figures: bool = True) -> bool:
     """One dry run of the whole plan (and, for the figures, one with delays uniform in (0, requirement))."""
     settings = rep.settings
-    say(f"dry run: {settings.dry_run_s:g} s formation on mock {settings.personality} vehicles with the delay shim")
+    spots = dry_run_spots(rep.scenario, settings)
+    say(f"dry run: {settings.dry_run_s:g} s formation on mock {settings.personality} vehicles "
+        + ("with the delay shim" if settings.shim_mode is None else "without a delay shim")
+        + ("" if spots is None else ", taking off from Monte Carlo run 0's spots "
+           + ", ".join(f"({n:.1f}, {e:.1f})" for n, e in spots) + " m"))
     rep.dry = dry_run(rep.scenario, settings.seed, settings.density_per_m2, settings.dry_run_s, settings.runup_s,
-                      settings.personality, record=True)
+                      settings.personality, shim_mode=settings.shim_mode, record=True,
+                      homes_ned_m=None if spots is None else homes_ned_m(spots))
     sm = rep.dry.summary
     ok = rep.add_check("dry run converges", rep.dry.converged,
                        f"{sm['outcome']}; settling {_f(sm['settling_time_s'])} s, worst spacing error "
@@ -358,7 +410,8 @@ def estimate_monte_carlo_s(rep: PlanReport, spec: MonteCarloSpec, workers: int) 
     typical = spec.horizon_s
     if spec.hold_s and sm.get("settling_time_s") is not None:
         typical = min(spec.horizon_s, sm["settling_time_s"] + spec.hold_s)
-    return estimate_wall_s(spec, rep.dry.sim_s / rep.dry.wall_s, workers, typical)
+    prefix_s = max(0.0, rep.dry.sim_s - float(sm.get("formation_duration_s") or 0.0))
+    return estimate_wall_s(spec, rep.dry.sim_s / rep.dry.wall_s, workers, typical, prefix_s)
 
 
 def check_run_count(rep: PlanReport, spec: MonteCarloSpec, executor: Any, say: Callable[[str], None],
@@ -419,6 +472,15 @@ def check_monte_carlo(rep: PlanReport) -> bool:
                          f"only {rate:.1%} of the Monte Carlo dry runs converged")
 
 
+def compare_with_campaign(rep: PlanReport, say: Callable[[str], None]) -> None:
+    """With a campaign (``--compare``), the Monte Carlo's distributions beside its flown ones (the report's
+    ``compare`` block; the predicted figures are n/a when no Monte Carlo was flown)."""
+    if rep.campaign is None:
+        return
+    rep.comparison = compare_campaign(rep.monte_carlo, rep.campaign, rep.settings)
+    say(compare_line(rep.comparison))
+
+
 def run_plan(
     scenario: Scenario,
     settings: PlanSettings,
@@ -426,16 +488,25 @@ def run_plan(
     figures: bool = True,
     executor: Any = None,
     checkpoint: Any = None,
+    compare: str | Path | None = None,
 ) -> PlanReport:
     """Analyse the plan, dry-run it, run the Monte Carlo and decide GO / NO-GO.
 
     ``executor`` (:mod:`mavswarm.executors`) runs the Monte Carlo's chunks (default: made from
     ``settings.workers`` and ``settings.scheduler``, closed at the end); ``checkpoint``
-    (:class:`~mavswarm.checkpoint.Checkpoint`) keeps its progress and resumes from it.
+    (:class:`~mavswarm.checkpoint.Checkpoint`) keeps its progress and resumes from it. ``compare``: a
+    ``bench/sitl.py`` campaign JSON whose flown draws of the plan's personality the predictions are set
+    beside (read first: a bad file is a :class:`PlanError` before anything is flown).
     """
     say = progress or (lambda _s: None)
     rep = PlanReport(scenario, settings, True, None, scenario.stability.delay_requirement_s, 0.0)
+    if compare is not None:
+        try:
+            rep.campaign = load_campaign(compare, settings.personality)
+        except CampaignError as exc:
+            raise PlanError(str(exc)) from None
     if not check_stable_without_delay(rep):
+        compare_with_campaign(rep, say)
         return rep
     say("analysis: stability bounds and link reliability")
     check_stability_bound(rep, monte_carlo_n=20_000 if figures else 0)
@@ -445,6 +516,7 @@ def run_plan(
     if settings.monte_carlo_runs > 0:
         run_monte_carlo_of(rep, say, executor, checkpoint)
         check_monte_carlo(rep)
+    compare_with_campaign(rep, say)
     if rep.go:
         rep.reasons.append("every check passed")
     return rep
@@ -465,6 +537,7 @@ def _markdown(rep: PlanReport, figures: list[str], skipped: list[str]) -> str:
              "| check | result | detail |", "|---|---|---|"]
     for n, ok, det in rep.checks:
         lines.append(f"| {n} | {'pass' if ok else '**FAIL**'} | {det} |")
+    lines += [""] + basis_markdown(d["basis"])
     if rep.analysis is not None:
         s = rep.analysis.stability
         lines += ["", "## Stability", "",
@@ -486,17 +559,23 @@ def _markdown(rep: PlanReport, figures: list[str], skipped: list[str]) -> str:
             zip(a.densities_per_m2, a.max_spacing_approx_m, a.max_spacing_exact_m))]
     if rep.dry is not None:
         sm = rep.dry.summary
+        links = {name: st for name, st in sm["links"].items() if isinstance(st, dict) and "count" in st}
+        spots = dry_run_spots(rep.scenario, rep.settings)
         lines += ["", "## Dry run", "", f"{rep.dry.sim_s:.0f} s simulated in {rep.dry.wall_s:.2f} s wall, "
-                  f"wireless model at λ = {rep.dry.density_per_m2:g}: {sm['outcome']}, settling "
+                  + (f"wireless model at λ = {rep.dry.density_per_m2:g}" if rep.settings.shim_mode is None
+                     else "no delay shim")
+                  + ("" if spots is None else ", take-off spots " + ", ".join(f"({n:.2f}, {e:.2f})" for n, e in spots)
+                     + " m (Monte Carlo run 0's)")
+                  + f": {sm['outcome']}, settling "
                   f"{_f(sm['settling_time_s'])} s, worst spacing error {_f(sm['worst_spacing_error_m'])} m, "
-                  f"minimum separation {_f(sm['min_separation_m'])} m.", "",
-                  "| link | messages | within τ_max | Lemma 1 exact at mean distance |", "|---|---|---|---|"]
-        for name, st in sm["links"].items():
-            if isinstance(st, dict) and "count" in st:
-                lem = st.get("lemma1") or {}
-                lines.append(f"| {name} | {st['count']} | {st['observed_reliability']:.4f} ± "
-                             f"{st['observed_reliability_stderr']:.4f} | "
-                             f"{lem.get('exact', float('nan')):.4f} at {lem.get('distance_m', float('nan')):.2f} m |")
+                  f"minimum separation {_f(sm['min_separation_m'])} m."]
+        if links:
+            lines += ["", "| link | messages | within τ_max | Lemma 1 exact at mean distance |", "|---|---|---|---|"]
+        for name, st in links.items():
+            lem = st.get("lemma1") or {}
+            lines.append(f"| {name} | {st['count']} | {st['observed_reliability']:.4f} ± "
+                         f"{st['observed_reliability_stderr']:.4f} | "
+                         f"{lem.get('exact', float('nan')):.4f} at {lem.get('distance_m', float('nan')):.2f} m |")
     st = rep.mc_stats()
     if st["runs"]:
         lines += ["", "## Monte Carlo", "", "| quantity | value |", "|---|---|"]
@@ -505,6 +584,8 @@ def _markdown(rep: PlanReport, figures: list[str], skipped: list[str]) -> str:
                 continue
             if isinstance(v, list):
                 v = "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+            if isinstance(v, dict) and k.endswith("_quantiles"):
+                v = ", ".join(f"{q} {'n/a' if x is None else f'{x:.3f}'}" for q, x in v.items())
             lines.append(f"| {k} | {v if not isinstance(v, float) else f'{v:.4g}'} |")
         q = st["settling_time_s_quantiles"]
         lines.append("| settling_time_s quantiles | " + ", ".join(
@@ -513,24 +594,47 @@ def _markdown(rep: PlanReport, figures: list[str], skipped: list[str]) -> str:
                       "`mavswarm.montecarlo.replay_run(monte_carlo_spec(scenario, settings), K)`):", "",
                   "| K | seed | λ /m² | outcome | settling | worst spacing error | min separation |",
                   "|---|---|---|---|---|---|---|"]
+        with_spots = any("spots_ne_m" in w for w in st["worst_runs"])
+        if with_spots:
+            lines[-2] += " take-off spots (N, E) |"
+            lines[-1] += "---|"
         for w in st["worst_runs"]:
             lines.append(f"| {w['run']} | {w['seed']} | {w['density_per_m2']:g} | {w['outcome']} | "
                          f"{_f(w['settling_time_s'])} s | {_f(w['worst_spacing_error_m'])} m | "
-                         f"{_f(w['min_separation_m'])} m |")
-        se = rep.settings
-        horizon = se.dry_run_s if se.monte_carlo_s is None else se.monte_carlo_s
-        lines += ["", f"Each run: initial spacing errors uniform in ±{se.initial_spacing_error_m:g} m and velocity "
-                      f"errors in ±{se.initial_velocity_error_m_s:g} m/s per axis, its own seed, the planned densities "
-                      f"in turn; formation up to {horizon:g} s"
-                      + (f", ending {se.monte_carlo_hold_s:g} s after every error settled within tolerance"
-                         if se.monte_carlo_hold_s else "")
-                      + ". The runs share one take-off, assembly and run-up, each going on from a copy taken where "
-                        "its initial conditions start to matter (bit for bit the run flown from the start)."]
+                         f"{_f(w['min_separation_m'])} m |"
+                         + (" " + ", ".join(f"({a:.1f}, {b:.1f})" for a, b in w.get("spots_ne_m", [])) + " |"
+                            if with_spots else ""))
+        lines += ["", _monte_carlo_text(rep.settings)]
+    if rep.comparison is not None:
+        lines += [""] + compare_markdown(rep.comparison, "compare.png" if "compare.png" in figures else None)
     if figures:
         lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
     if skipped:
         lines += ["", "Figures skipped: " + "; ".join(skipped)]
     return "\n".join(lines) + "\n"
+
+
+def _monte_carlo_text(se: PlanSettings) -> str:
+    """How each Monte Carlo run was drawn and flown (report.md)."""
+    horizon = se.dry_run_s if se.monte_carlo_s is None else se.monte_carlo_s
+    about = " about the scenario's own initial conditions" if se.initial_errors_about == "scenario" else ""
+    text = (f"Each run: initial spacing errors uniform in ±{se.initial_spacing_error_m:g} m and velocity "
+            f"errors in ±{se.initial_velocity_error_m_s:g} m/s per axis{about}, its own seed, "
+            + ("the planned densities in turn" if se.shim_mode is None else "no delay shim")
+            + (f", {se.takeoff.describe()}" if se.takeoff is not None else "")
+            + f"; formation up to {horizon:g} s"
+            + (f", ending {se.monte_carlo_hold_s:g} s after every error settled within tolerance"
+               if se.monte_carlo_hold_s else "") + ". ")
+    t = se.takeoff
+    if t is None:
+        return text + ("The runs share one take-off, assembly and run-up, each going on from a copy taken where "
+                       "its initial conditions start to matter (bit for bit the run flown from the start).")
+    if t.spot_sets == 0:
+        return text + ("Each run flies its own take-off, assembly and run-up from its own spots (the prefix "
+                       "depends on them).")
+    return text + ("The runs of a spot set share that set's take-off, assembly and run-up, each going on from a "
+                   "copy taken where its initial conditions start to matter (bit for bit the run flown from the "
+                   "start).")
 
 
 def write_report(rep: PlanReport, out_dir: str | Path, figures: bool = True) -> dict:
