@@ -7,6 +7,11 @@ translated while it climbed aborted there at 0.95-0.96 m on both autopilots; on 
 (calibrated to them, sitl_mock's defaults) it aborts too: `aborted: minimum separation 0.94 m < 1 m
 (follower2-follower3, assembly)` on the ArduPilot personality and 0.93 m on PX4, flown with the
 bridge of commit de74989 (0.96 m and 0.99 m on the mock before its calibration).
+
+Since issue 21 the bridge assigns the slots by least total path at setup: here the vehicle that took
+off as follower 3 plays follower 2 and the other way round, and the paths no longer cross. The two
+slots are 1.41 m apart, less than the guard plus the plan's margin, so the two still fly in two
+layers (13 and 16 m). Many followers: tests/test_bridge_assembly_scale.py.
 """
 
 from __future__ import annotations
@@ -77,7 +82,13 @@ def test_crossing_take_off_paths_assemble_without_tripping_the_guard(personality
     # the plan and what it kept are in the log
     plan = next(e for e in events if e.startswith("assembly: followers climb to their layers"))
     assert "planned separation climb" in plan and "(guard 1 m)" in plan
-    assert any(e.startswith("assembly: every follower in its layer (13 m, 16 m)") for e in events)
+    # the assignment swapped the two (their configured paths cross), before anything moved
+    swap = next(e for e in events if e.startswith("assignment"))
+    assert "vehicle sysid 3 -> follower2, vehicle sysid 2 -> follower3" in swap
+    assert bridge.assignment == [1, 0] and [v.target_system for v in bridge.vehicles] == [1, 3, 2]
+    # slots 1.41 m apart (< guard + margin): one layer each
+    assert "(13 m: follower2; 16 m: follower3)" in plan
+    assert any(e.startswith("assembly: every follower in its layer (13 m: 1, 16 m: 1)") for e in events)
     kept = next(e for e in events if e.startswith("assembled at hover (separation kept:"))
     kept_m = [float(x.split()[1]) for x in kept.split("kept: ")[1].split(")")[0].split(", ")]
     assert min(kept_m) >= guard
@@ -96,7 +107,9 @@ def test_followers_hold_their_spots_until_every_one_is_in_its_layer(tmp_path):
     rows = [r for r in csv.DictReader(open(tmp_path / "ticks.csv")) if r["phase"] == "assemble"]
     before = [r for r in rows if float(r["t_s"]) < t_layers]
     assert len(before) > 20
-    for name, (n0, e0) in zip(NAMES[1:], CROSSING_SPOTS_NE_M[1:]):
+    # each follower's spot is that of the vehicle that plays it (the assignment swapped the two)
+    spots = [CROSSING_SPOTS_NE_M[1 + k] for k in bridge.assignment]
+    for name, (n0, e0) in zip(NAMES[1:], spots):
         drift = max(math.hypot(float(r[f"{name}_n_m"]) - n0, float(r[f"{name}_e_m"]) - e0) for r in before)
         assert drift < 0.3, (name, drift)
     assert min(float(r["min_separation_m"]) for r in rows) >= bridge.cfg.min_separation_m
@@ -121,9 +134,12 @@ def test_a_follower_that_takes_off_at_its_slot_joins_at_once():
     plan = AssemblyPlan(2, 10.0, 1.0)
     plan.start([(0.0, 0.0), (-3.0, -4.0), (-2.0, -9.0)], [(-3.0, -4.0), (-4.0, -3.0)])
     assert plan.stage == ["joined", "climb"]
-    # follower 2 (index 1) climbs alone; in its layer it transits, and descends (follower 1 is joined)
-    assert plan.update([10.0, 16.0], [0.0, 6.1], 5.0) and plan.stage[1] == "transit"
-    plan.update([10.0, 16.0], [0.0, 0.5], 5.0)
+    # follower 2 (index 1) climbs alone, to the lowest layer; in it, it transits, and over its slot descends
+    layer = plan.transit_altitude_m(1)
+    assert layer == 13.0 and plan.altitude_for(1) == layer and plan.holds_spot(1)
+    assert plan.update([10.0, layer], [0.0, 6.1], 5.0) and plan.stage[1] == "transit"
+    assert not plan.holds_spot(1)
+    plan.update([10.0, layer], [0.0, 0.5], 5.0)
     assert plan.stage[1] == "descend" and plan.altitude_for(1) == 10.0
     plan.update([10.0, 10.1], [0.0, 0.5], 1.5)
     assert plan.done
@@ -135,10 +151,18 @@ def test_formation_layers_stagger_the_followers_in_height_and_the_plan_counts_th
     summary, bridge, true_min = fly("ardupilot", CROSSING_SPOTS_NE_M, tmp_path, duration_s=20.0,
                                     formation_layer_m=1.5)
     assert summary.outcome == "converged", summary.outcome
-    assert bridge.assembly.layers_m == [14.5, 17.5]
+    # the transit layers sit above the highest formation altitude (11.5 m); the slots are 1.41 m apart (< guard +
+    # margin), so the two fly in two of them, the one that descends first (to 10 m) in the lower
+    assert bridge.assembly.layers_m == [14.5, 17.5, 20.5] and bridge.assembly.layers_used_m == [14.5, 17.5]
+    assert bridge.assembly.transit_altitude_m(0) == 14.5 and bridge.assembly.transit_altitude_m(1) == 17.5
     alts = [v.state.relative_alt_m for v in bridge.vehicles]
     assert alts[0] == pytest.approx(10.0, abs=0.3) and alts[1] == pytest.approx(10.0, abs=0.3)
     assert alts[2] == pytest.approx(11.5, abs=0.3)
     plan = next(e for _, e in summary.events if e.startswith("assembly: followers climb"))
-    assert "descend 2.06 m" in plan  # hypot(1.41, 1.5): the slots are 1.41 m apart and 1.5 m in height
+    # the lower descends first, the higher after it: never closer than hypot(1.41, 1.5) = 2.06 m, the slots'
+    # 1.41 m apart and 1.5 m in height (the plan ends with both within the join radius of their slots)
+    descend = float(plan.split("descend ")[1].split(" m")[0])
+    assert 2.06 <= descend < 2.5
+    assert any(e.startswith("assembly: every follower over its slot: descending (to 10 m first") for _, e in
+               summary.events)
     assert true_min["all"] >= 1.5  # never less than the layer: the height difference holds throughout

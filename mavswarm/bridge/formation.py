@@ -27,8 +27,8 @@ from ..config import BridgeConfig, Scenario
 from ..control import FormationLaw
 from ..taps import Tap, Taps, TickRecord  # taps (issue 16)
 from ..vehicle import NotReady, Vehicle, VehicleError, wait_reading
-from .assembly import (IC_LEAD_MIN_S, IC_LEAD_S, JOIN_RADIUS_M, STAGGER_M, AssemblyPlan, AssemblyUnsafe,  # noqa: F401
-                       ic_lead_s, slot_shift)
+from .assembly import (CLIMB_RATE_MAX_M_S, IC_LEAD_MIN_S, IC_LEAD_S, JOIN_RADIUS_M, STAGGER_M,  # noqa: F401
+                       AssemblyPlan, AssemblyUnsafe, ic_lead_s, optimal_assignment, slot_shift)
 from .estimate import VelocityFusion
 from .guards import (MAX_EXTRAPOLATION_S, FormationAborted, ModeGuard, PositionJumpGuard, SeparationGuard,
                      StaleMonitor, phase_of)
@@ -114,8 +114,7 @@ class Bridge:
         self.on_second = on_second
         self.on_tick = on_tick
         self.taps = Taps(taps)  # taps (issue 16)
-        for k, v in enumerate(self.vehicles if self.taps else ()):  # taps (issue 16)
-            v.listeners.append(self.taps.listener(k))  # taps (issue 16)
+        self._tap_listeners: list = []  # (vehicle, listener) the taps get each vehicle's frames by (_bind_vehicles)
         self.n = n
         fs = scenario.formation.followers
         self.offsets = np.array([f.offset_m for f in fs], float)  # (n, 2): leader minus follower
@@ -146,7 +145,14 @@ class Bridge:
         alt = scenario.formation.altitude_m
         #: where each vehicle flies the run-up and the formation (leader first; bridge.formation_layer_m)
         self.altitudes_m = [alt] + [alt + self.cfg.formation_layer_m * i for i in range(n)]
-        self.assembly = AssemblyPlan(n, alt, self.cfg.min_separation_m, self.altitudes_m[1:])
+        self.assembly = AssemblyPlan(n, alt, self.cfg.min_separation_m, self.altitudes_m[1:], cfg=self.cfg,
+                                     names=[v.name for v in self.vehicles])
+        #: setup assigns the followers' slots by the take-off spots (assembly.optimal_assignment); False: every
+        #: vehicle plays the follower it was given as
+        self.assign_slots = True
+        #: per follower (slot), the index among the given followers of the vehicle that plays it (setup)
+        self.assignment: list[int] = list(range(n))
+        self._refused: str | None = None  # the assembly plan's refusal at setup (run() then aborts with it)
         # one set-point compensator per vehicle (leader first): see setpoint.py
         self.compensators = [ShortfallCompensator(self.cfg.velocity_time_constant_s, self.cfg.accel_max_m_s2,
                                                   self.cfg.shortfall_gain_1_s, self.cfg.shortfall_max_m_s)
@@ -164,9 +170,6 @@ class Bridge:
         # the settle rule's moving averages of the largest spacing and velocity errors (see _loop)
         self._settle_window: deque = deque()
         self._settle_sums: list = [None]
-        names = [v.name for v in self.vehicles]
-        self.separation = SeparationGuard(names, self.cfg.min_separation_m)
-        self.stale_monitor = StaleMonitor(names, self.cfg.stale_info_s, self._event)
         self._slot_err = [math.inf] * len(self.offsets)
         for v in self.vehicles:
             v.idle_hook = self._keepalive_all
@@ -176,10 +179,22 @@ class Bridge:
         self._uses = np.zeros((n, n + 1), bool)  # [i, k]: follower i (0-based) uses vehicle k's state
         self._uses[:, 0] = True
         self._uses[:, 1:] = adj | np.eye(n, dtype=bool)
-        self.jumps = PositionJumpGuard(self.vehicles, self.cfg, self._uses, self._event)
-        self.modes = ModeGuard(self.vehicles)
+        self._bind_vehicles()
         self._reboots_seen = [0] * (n + 1)
         self._rerequested_s: dict[int, float] = {}  # vehicle index -> when its position was last asked for
+
+    def _bind_vehicles(self) -> None:
+        """The collaborators that know the vehicles by index (leader first, then formation order)."""
+        for v, listener in self._tap_listeners:  # taps (issue 16)
+            v.listeners.remove(listener)
+        self._tap_listeners = [(v, self.taps.listener(k)) for k, v in enumerate(self.vehicles if self.taps else ())]
+        for v, listener in self._tap_listeners:
+            v.listeners.append(listener)
+        names = [v.name for v in self.vehicles]
+        self.separation = SeparationGuard(names, self.cfg.min_separation_m)
+        self.stale_monitor = StaleMonitor(names, self.cfg.stale_info_s, self._event)
+        self.jumps = PositionJumpGuard(self.vehicles, self.cfg, self._uses, self._event)
+        self.modes = ModeGuard(self.vehicles)
 
     def set_initial_conditions(self, conditions: Sequence[Any]) -> None:
         """Spacing and velocity errors (``InitialCondition`` per follower id) the run-up sets up."""
@@ -221,7 +236,8 @@ class Bridge:
         for v in self.vehicles:
             v.origin = origin
         self._event(f"common NED origin lat {origin[0]:.7f} lon {origin[1]:.7f} alt {origin[2]:.1f} m")
-        if not takeoff:
+        self._assign_and_plan(ready_timeout)
+        if not takeoff or self._refused is not None:
             return
         alt = self.sc.formation.altitude_m
         for v in self.vehicles:
@@ -276,12 +292,65 @@ class Bridge:
         """
         try:
             self.setup(takeoff)
+            if self._refused is not None:
+                raise FormationAborted(self._refused)
         except (VehicleError, FormationAborted) as exc:
             self.summary.outcome = f"aborted: {exc}"
             self.hold_all(str(exc))
             self._close_records()
             return str(exc)
         return None
+
+    def _assign_and_plan(self, timeout_s: float) -> None:
+        """Before anything moves: who plays which follower, and the assembly from the take-off spots.
+
+        Every vehicle's take-off spot in the common frame; the slots around the leader's; the assignment
+        of least total path (:func:`.assembly.optimal_assignment`): the vehicles the bridge flies are
+        permuted so that ``vehicles[i + 1]`` plays follower ``i`` (its id, neighbours, links, records and
+        name: each name stays with its slot), every index-bound collaborator rebuilt. Then the plan
+        (:meth:`AssemblyPlan.start`); a refusal is kept: setup takes nobody off and :meth:`run` aborts
+        with it (:meth:`try_setup` at once).
+        """
+        self._wait_all(lambda v: math.isfinite(v.state.pos_ned_m[0]), timeout_s, "a position in the common frame",
+                       lambda v: "no position in the common frame yet")
+        spots = np.array([v.state.pos_ned_m[:2] for v in self.vehicles], float)
+        n = self.n
+        order = list(range(n))
+        if self.assign_slots and n > 1:
+            order = optimal_assignment(spots[1:], spots[0] - self.offsets)
+        if order != list(range(n)):
+            given, names = self.vehicles, [v.name for v in self.vehicles]
+            self.vehicles = [given[0]] + [given[1 + k] for k in order]
+            for v, name in zip(self.vehicles[1:], names[1:]):
+                v.name = name
+            self.assignment = [self.assignment[k] for k in order]
+            self._bind_vehicles()
+            spots = np.vstack([spots[:1], spots[1:][order]])
+            self._event("assignment (least total path: no two paths cross): " + ", ".join(
+                f"vehicle sysid {v.target_system} -> {v.name}" for v in self.vehicles[1:])
+                + f" ({sum(j != k for j, k in enumerate(order))} of {n} followers play another's slot)")
+        elif n:
+            self._event("assignment (least total path: no two paths cross): as configured (" + ", ".join(
+                f"vehicle sysid {v.target_system} -> {v.name}" for v in self.vehicles[1:]) + ")")
+        try:
+            self.assembly.start(spots.tolist(), (spots[0] - self.offsets).tolist())
+        except AssemblyUnsafe as exc:
+            self._refused = str(exc)
+            self._event(f"assembly refused before take-off: {exc}")
+            return
+        self._event(self._plan_text())
+
+    def _plan_text(self) -> str:
+        plan = self.assembly
+        by_layer = "; ".join(
+            f"{alt:g} m: " + ", ".join(self.vehicles[i + 1].name for i in range(self.n) if plan.layer[i] == k)
+            for k, alt in enumerate(plan.layers_m) if k in plan.layer)
+        waves = f"{plan.n_waves} wave{'s' if plan.n_waves != 1 else ''}"
+        if plan.relaxed:
+            waves += "; margin relaxed: in a layer as close as at the take-off spots or slots"
+        return (f"assembly: followers climb to their layers over their take-off spots ({by_layer or 'none'}), then "
+                f"fly to their slots ({waves}), then descend; planned separation {plan.planned_summary() or '-'}"
+                f" (guard {self.cfg.min_separation_m:g} m); planned {plan.duration_s:.1f} s")
 
     def _stream_zero(self, v: Vehicle, duration_s: float) -> None:
         end = self.clock.now() + duration_s
@@ -343,7 +412,7 @@ class Bridge:
         err = v.state.relative_alt_m - target
         if math.isnan(err):
             return 0.0
-        return min(max(self.cfg.altitude_gain_1_s * err, -2.0), 2.0)
+        return min(max(self.cfg.altitude_gain_1_s * err, -CLIMB_RATE_MAX_M_S), CLIMB_RATE_MAX_M_S)
 
     def _event(self, text: str) -> None:
         self.summary.events.append((round(self.clock.now(), 3), text))
@@ -420,7 +489,7 @@ class Bridge:
         v = self.vehicles[k]
         i = k - 1
         alt = self.altitudes_m[k]  # its formation altitude
-        join_alt = self.assembly.layers_m[i]
+        join_alt = self.assembly.transit_altitude_m(i)
         period = 1.0 / cfg.rate_hz
         stage = ["waiting for its heartbeat"]
         others = [u for j, u in enumerate(self.vehicles) if j != k]
@@ -556,21 +625,23 @@ class Bridge:
     def _assembly_step(self, P: list, dmin: float, now: float) -> None:
         """Plan the assembly on its first tick, then advance its stages (see :class:`AssemblyPlan`)."""
         plan = self.assembly
-        if not plan.spots_m:
-            self._leader_spot = (float(P[0][0]), float(P[0][1]))
+        if not plan.started:  # (run without setup): planned from where they are now
             try:
-                planned = plan.start(P, [(P[0][0] - o[0], P[0][1] - o[1]) for o in self._offsets])
+                plan.start(P, [(P[0][0] - o[0], P[0][1] - o[1]) for o in self._offsets],
+                           [v.state.relative_alt_m for v in self.vehicles])
             except AssemblyUnsafe as exc:
                 raise FormationAborted(str(exc)) from None
-            self._event("assembly: followers climb to their layers over their take-off spots ("
-                        + ", ".join(f"{self.vehicles[i + 1].name} {plan.layers_m[i]:g} m" for i in range(self.n)
-                                    if plan.stage[i] != "joined")
-                        + "), then fly to their slots, then descend in order; planned separation "
-                        + ", ".join(f"{k} {v:.2f} m" for k, v in planned.items() if math.isfinite(v))
-                        + f" (guard {self.cfg.min_separation_m:g} m)")
+            self._event(self._plan_text())
+        if self._leader_spot is None:  # the plan's geometry is the leader where it took off (or was at its start)
+            self._leader_spot = plan.leader_spot_m
         alts = [self.vehicles[i + 1].state.relative_alt_m for i in range(self.n)]
         for text in plan.update(alts, self._slot_err, dmin):
             self._event(f"assembly: {text}")
+
+    def _assembly_limit_s(self) -> float:
+        """How long the assembly may take: twice the plan's time and 30 s, at least ASSEMBLE_TIMEOUT_S."""
+        d = self.assembly.duration_s
+        return max(ASSEMBLE_TIMEOUT_S, 2.0 * d + 30.0) if math.isfinite(d) else ASSEMBLE_TIMEOUT_S
 
     def _assembled(self) -> bool:
         """Every follower joined its slot at the formation altitude (the plan's last stage)."""
@@ -763,6 +834,8 @@ class Bridge:
             self._suspended = None
         else:
             t_start = self.clock.now()
+            if self._refused is not None:  # setup took nobody off (see _assign_and_plan)
+                raise FormationAborted(self._refused)
             self.modes.arm()  # every vehicle stays in the mode setup left it in (GUIDED / OFFBOARD)
             # assemble (leader hovers, followers join their slots), then run up for runup_s
             self.t_engage_s = math.inf
@@ -856,8 +929,9 @@ class Bridge:
                     phase = "runup" if cfg.runup_s > 0 else "formation"
                     if self._floor_samples is not None:
                         self._floor_samples.clear()
-                elif now > assemble_deadline:
-                    raise FormationAborted(f"followers did not reach their slots within {ASSEMBLE_TIMEOUT_S:g} s")
+                elif now > assemble_deadline + self._assembly_limit_s() - ASSEMBLE_TIMEOUT_S:
+                    raise FormationAborted(f"followers did not reach their slots within {self._assembly_limit_s():.0f}"
+                                           f" s (planned {self.assembly.duration_s:.0f} s)")
             else:
                 phase = "runup" if now < self.t_engage_s else "formation"
                 if self._floor_samples is not None:  # the noise floor of the settle rule (settle_floor_k)
