@@ -73,7 +73,9 @@ def fly(personality, spots, tmp_path, duration_s=25.0, **bridge_cfg):
 
 @pytest.mark.parametrize("personality", ["ardupilot", "px4"])
 def test_crossing_take_off_paths_assemble_without_tripping_the_guard(personality, tmp_path):
-    summary, bridge, true_min = fly(personality, CROSSING_SPOTS_NE_M, tmp_path)
+    # the followers' formation heights staggered as both real-autopilot profiles fly them: the paper's slots are
+    # 1.41 m apart, and a wobbling PX4 run-up comes within 0.41 m of them (0.98 m seen with the guard at 1 m)
+    summary, bridge, true_min = fly(personality, CROSSING_SPOTS_NE_M, tmp_path, formation_layer_m=1.5)
     events = [e for _, e in summary.events]
     assert not summary.outcome.startswith("aborted"), summary.outcome
     guard = bridge.cfg.min_separation_m
@@ -87,8 +89,10 @@ def test_crossing_take_off_paths_assemble_without_tripping_the_guard(personality
     assert "vehicle sysid 3 -> follower2, vehicle sysid 2 -> follower3" in swap
     assert bridge.assignment == [1, 0] and [v.target_system for v in bridge.vehicles] == [1, 3, 2]
     # slots 1.41 m apart (< guard + margin): one layer each
-    assert "(13 m: follower2; 16 m: follower3)" in plan
-    assert any(e.startswith("assembly: every follower in its layer (13 m: 1, 16 m: 1)") for e in events)
+    lo, hi = bridge.assembly.layers_m[:2]  # 3 m apart above the highest formation height (11.5 m)
+    assert (lo, hi) == (14.5, 17.5)
+    assert f"({lo:g} m: follower2; {hi:g} m: follower3)" in plan
+    assert any(e.startswith(f"assembly: every follower in its layer ({lo:g} m: 1, {hi:g} m: 1)") for e in events)
     kept = next(e for e in events if e.startswith("assembled at hover (separation kept:"))
     kept_m = [float(x.split()[1]) for x in kept.split("kept: ")[1].split(")")[0].split(", ")]
     assert min(kept_m) >= guard

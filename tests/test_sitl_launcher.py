@@ -482,6 +482,10 @@ def _fly_config(tmp_path) -> Path:
     """configs/mock.yaml flown as ArduPilot (fly --sitl takes the autopilot from vehicles.dialect)."""
     text = (REPO / "configs" / "mock.yaml").read_text().replace("dialect: auto", "dialect: ardupilot")
     text = text.replace("extends: paper-triangle.yaml", f"extends: {REPO / 'configs' / 'paper-triangle.yaml'}")
+    # the followers' heights staggered as the real profiles fly them: at --speedup 5 on a loaded machine the
+    # run-up came within 0.85 m of the leader on the paper's 1.41-m slots (what is tested here is the launcher)
+    text = text.replace("  min_separation_m: 1.0\n", "  min_separation_m: 1.0\n  formation_layer_m: 1.5\n")
+    assert "formation_layer_m" in text
     cfg = tmp_path / "fly.yaml"
     cfg.write_text(text)
     return cfg

@@ -280,7 +280,9 @@ def test_telemetry_read_as_it_arrives_keeps_the_tick_position_true():
     assert abs(speed - 5.0) < 0.05
     # what is left: lat quantised to 1e-7 deg (1.1 cm, 0.32 cm sd) and how late the process wakes for a
     # datagram (1-2 ms on this 2-core machine with three PX4 SITLs flying: 0.8-1.1 cm sd)
-    assert arrived_sd < 0.02, arrived_sd
+    # (0.8-1.1 cm sd alone; 2.5 cm once with the suite's other workers and a CPU burner beside it: the bound
+    # that matters is the one against reading at the tick, below)
+    assert arrived_sd < 0.03, arrived_sd
     # the same stream read at the tick: 5 m/s x 23 ms / sqrt(12) = 3.4 cm sd (the reason for the above)
     assert at_tick_sd > 0.028 and arrived_sd < 0.6 * at_tick_sd, (at_tick_sd, arrived_sd)
 
