@@ -10,13 +10,18 @@ from .vehicle import TELEMETRY_MESSAGES, M, MockVehicle, _AP_STREAMS, _FORCE_MAG
 __all__ = ["ArduPilotVehicle", "CALIBRATED"]
 
 
-#: The response and noise this personality reproduces (ArduCopter SITL 4.7-dev, fitted with bench/probe.py to the
-#: step response in tests/data; see tests/data/README.md).  MockConfig fields left at None take these.
+#: The response and noise this personality reproduces (ArduCopter SITL 4.7-dev: the step response and the
+#: identified closed-loop model in tests/data, see tests/data/README.md and docs/sitl-mock.md).  MockConfig
+#: fields left at None take these.  Horizontal: 0.26 s of dead time (its position controller and EKF path:
+#: identified 0.29 ± 0.14 s), then a target velocity shaped by a 0.28 s lag limited to 2.65 m/s², flown at
+#: 86 % at once and caught up by the position error against the target's track (P 0.9 /s, I 0.22 /s²).
 CALIBRATED = {
-    "velocity_tau_s": 0.45, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 2.0, "accel_max_z_m_s2": 2.5,
-    "climb_speed_m_s": 2.5, "xy_fast_gain": 1.03, "xy_creep_tau_s": 3.0,
+    "velocity_tau_s": 0.28, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 2.65, "accel_max_z_m_s2": 2.5,
+    "climb_speed_m_s": 2.5, "xy_fast_gain": 0.86, "xy_creep_tau_s": 3.0,
+    "xy_catchup_p_1_s": 0.9, "xy_catchup_i_1_s2": 0.22,
     "gps_noise_m": 0.0, "gps_noise_tau_s": 0.0, "velocity_noise_m_s": 0.0007, "velocity_noise_tau_s": 0.45,
-    "velocity_wobble": 0.0, "velocity_wobble_tau_s": 0.0, "velocity_delay_s": 0.0,
+    "velocity_wobble": 0.0, "velocity_wobble_tau_s": 0.0, "velocity_wobble_onset_m_s": 0.0,
+    "velocity_delay_s": 0.26,
     "velocity_bias_m_s": 0.0, "velocity_bias_tau_s": 0.0,
 }
 

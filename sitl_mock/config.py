@@ -16,7 +16,8 @@ __all__ = ["MockConfig", "ConfigError", "load_config"]
 RESPONSE_FIELDS = ("velocity_tau_s", "velocity_tau_z_s", "accel_max_m_s2", "accel_max_z_m_s2", "climb_speed_m_s",
                    "xy_fast_gain", "xy_creep_tau_s", "gps_noise_m", "gps_noise_tau_s", "velocity_noise_m_s",
                    "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s",
-                   "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s")
+                   "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s", "velocity_wobble_onset_m_s",
+                   "xy_catchup_p_1_s", "xy_catchup_i_1_s2")
 
 
 class ConfigError(ValueError):
@@ -55,10 +56,17 @@ class MockConfig:
         (1: all of it, and no integrator).  Otherwise a slow integrator with
         time constant ``xy_creep_tau_s`` makes up the difference: below 1,
         PX4 SIH's steady-state shortfall and slow stop (it holds 4.4 of 5 m/s
-        after 10 s and takes > 8 s to stop); a little above 1, ArduCopter's
-        slow overshoot of about 2 %.
+        after 10 s and takes > 8 s to stop).  With the catch-up below, the
+        fraction of the shaped target flown at once (ArduCopter: 0.86).
     xy_creep_tau_s : float or None
         Time constant of that integrator.
+    xy_catchup_p_1_s, xy_catchup_i_1_s2 : float or None
+        Instead of the integrator (when either is > 0): the rate-limited lag shapes a target velocity, and
+        the vehicle flies ``xy_fast_gain`` of it plus these gains times its position error against the
+        target's track (m/s per m) and that error's integral (m/s per m s): ArduCopter's position
+        controller following its kinematic shaping, which falls behind in a step and catches up by
+        overshooting (SITL: 5.14 m/s at 5 s of a 5 m/s step, 5.03 by 8 s, -0.09 m/s after the stop).
+        0 (the default elsewhere): off.  See :mod:`sitl_mock.dynamics`.
     gps_noise_m, gps_noise_tau_s : float or None
         Standard deviation and correlation time of the noise on the reported
         position (first-order Gauss-Markov, seeded; vertical sd 1.5 times the
@@ -71,16 +79,20 @@ class MockConfig:
         velocity drifting from its own position track).  PX4 SIH: 0.1-0.3 m/s
         sd over 5-s windows, about 3 s correlated, in hover and cruise, while its
         positions agree with the GPS fixes; ArduCopter SITL: 0.01 m/s.
-    velocity_wobble, velocity_wobble_tau_s : float or None
-        True motion, not telemetry: a Gauss-Markov disturbance on the velocity the
-        vehicle's loop tracks, per horizontal axis, with a standard deviation of
-        this fraction of the horizontal speed.  PX4 SIH wobbles like this in
-        cruise (±0.12 m/s at 5 m/s, ±0.16 m/s at (5, 5) m/s; position-derived,
-        not an estimate); ArduCopter SITL does not.
+    velocity_wobble, velocity_wobble_tau_s, velocity_wobble_onset_m_s : float or None
+        True motion, not telemetry: a Gauss-Markov disturbance on the speed the
+        vehicle's loop tracks, along its horizontal velocity, with a standard
+        deviation of ``velocity_wobble`` times the horizontal speed above
+        ``velocity_wobble_onset_m_s`` (none below it).  PX4 SIH wobbles like
+        this in cruise, along the track: at (5, 5) m/s (7.1 m/s, tilt 35°)
+        0.14-0.31 m/s along and 0.06-0.08 across, while holding a 5 m/s step
+        (4.4 m/s) it shows 0.025 along, the telemetry's noise alone
+        (``tests/data/px4-cruise-leader.csv``, ``step-px4.csv``); ArduCopter
+        SITL does not wobble.
     velocity_delay_s : float or None
         Dead time between a horizontal set-point and the velocity loop's first
-        response (PX4 SIH: 0.22 s identified, its attitude loop; ArduCopter's
-        ramp is calibrated without one).
+        response (PX4 SIH: 0.22 s identified, its attitude loop; ArduCopter
+        SITL: 0.29 ± 0.14 s identified, its position controller and EKF path).
     ideal : bool
         The ideal vehicle: every response and noise field left at ``None``
         takes the ideal value (a first-order lag of 0.6 s with a 1.6 m/s²
@@ -169,6 +181,9 @@ class MockConfig:
     velocity_delay_s: float | None = None
     velocity_bias_m_s: float | None = None
     velocity_bias_tau_s: float | None = None
+    velocity_wobble_onset_m_s: float | None = None
+    xy_catchup_p_1_s: float | None = None
+    xy_catchup_i_1_s2: float | None = None
     ideal: bool = False
     speed_max_m_s: float = 10.0
     descent_speed_m_s: float = 1.5
@@ -210,7 +225,7 @@ class MockConfig:
                         "land_disarm_delay_s", "gps_noise_m", "gps_noise_tau_s", "gps_glitch_reset_s",
                         "velocity_noise_m_s", "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s",
                         "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s", "wind_tracking_error",
-                        "hover_current_a")
+                        "hover_current_a", "velocity_wobble_onset_m_s", "xy_catchup_p_1_s", "xy_catchup_i_1_s2")
         if not isinstance(self.ideal, bool):
             raise ConfigError(f"ideal: expected true or false, got {self.ideal!r}")
         for name in positive + non_negative:

@@ -38,13 +38,16 @@ def px4_mode_name(main: int, sub: int) -> str | None:
 
 
 #: The response and noise this personality reproduces (PX4 SITL (SIH), fitted with bench/probe.py to the
-#: step response in tests/data; see tests/data/README.md).  MockConfig fields left at None take these.
+#: step response in tests/data and to the identified model tests/data/identify-px4-sih.fit.json (lag 0.35 s,
+#: delay 0.22 s, acceleration limit 6.8 m/s²); see tests/data/README.md and docs/sitl-mock.md).  The cruise
+#: wobble grows along the track above 4.4 m/s: none while holding a 5 m/s step (4.4 m/s), 0.14-0.31 m/s
+#: along at (5, 5) m/s.  MockConfig fields left at None take these.
 CALIBRATED = {
-    "velocity_tau_s": 0.3, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 5.0, "accel_max_z_m_s2": 2.5,
+    "velocity_tau_s": 0.34, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 7.0, "accel_max_z_m_s2": 2.5,
     "climb_speed_m_s": 1.5, "xy_fast_gain": 0.68, "xy_creep_tau_s": 7.0,
     "gps_noise_m": 0.035, "gps_noise_tau_s": 0.7, "velocity_noise_m_s": 0.055, "velocity_noise_tau_s": 0.4,
-    "velocity_wobble": 0.035, "velocity_wobble_tau_s": 0.45,
-    "velocity_delay_s": 0.22,
+    "velocity_wobble": 0.12, "velocity_wobble_tau_s": 0.45, "velocity_wobble_onset_m_s": 4.4,
+    "velocity_delay_s": 0.22, "xy_catchup_p_1_s": 0.0, "xy_catchup_i_1_s2": 0.0,
     "velocity_bias_m_s": 0.18, "velocity_bias_tau_s": 3.0,
 }
 

@@ -526,11 +526,14 @@ class MockVehicle:
                 ce += w[1] * k
                 cd += w[2] * k
             if not self.landed and cfg.velocity_wobble > 0.0:
-                # the airframe's own wobble in cruise, in proportion to the speed (true motion)
+                # the airframe's own wobble in cruise (true motion): along the track, growing with the speed
+                # above an onset
                 s = math.hypot(self.vn, self.ve)
-                wn, we, _ = self.wobble.sample(self.t_s)
-                cn += wn * s
-                ce += we * s
+                amp = cfg.velocity_wobble * (s - cfg.velocity_wobble_onset_m_s)
+                if amp > 0.0:
+                    w = self.wobble.sample(self.t_s)[0] * amp / s
+                    cn += w * self.vn
+                    ce += w * self.ve
             if not self.landed and self.velocity_bias.sd > 0.0:
                 # the velocity loop flies its estimate to the set-point: truly off by the estimate's error
                 bn, be = self._velocity_bias_now()
@@ -687,8 +690,8 @@ class MockVehicle:
         self.position_noise = GaussMarkov3(self.rng, cfg.gps_noise_m, cfg.gps_noise_tau_s, sd_d_factor=1.5)
         self.velocity_noise = GaussMarkov3(self.rng, cfg.velocity_noise_m_s, cfg.velocity_noise_tau_s)
         # its own generator: the telemetry noise draws the same numbers with or without it
-        self.wobble = GaussMarkov3(random.Random(self.seed * 1000003 + self.index + 0x5EED5), cfg.velocity_wobble,
-                                   cfg.velocity_wobble_tau_s)
+        self.wobble = GaussMarkov3(random.Random(self.seed * 1000003 + self.index + 0x5EED5), 1.0,
+                                   cfg.velocity_wobble_tau_s)  # unit sd: scaled by the speed where flown
         # a Gauss-Markov process smoothed once more over BIAS_SMOOTH_S (an estimator's error is no rougher than
         # what it filters), its input scaled so that the sd is velocity_bias_m_s
         tau, sm = cfg.velocity_bias_tau_s, BIAS_SMOOTH_S

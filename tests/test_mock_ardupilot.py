@@ -139,9 +139,10 @@ def test_guided_velocity_step_response_and_guid_timeout():
         c.step(0.05, 2)  # set-points at 10 Hz
         if reach is None and v.vn >= 4.9:
             reach = fleet.clock.now() - t0
-    # calibrated to ArduCopter SITL (bench/probe.py): an acceleration-limited ramp, 90 % after 2.35 s,
-    # so 98 % after about 2.6 s
-    assert reach is not None and 2.2 <= reach <= 3.0, reach
+    # calibrated to ArduCopter SITL (bench/probe.py): after 0.26 s of dead time an acceleration-limited ramp,
+    # 90 % after 2.3 s, then the position controller's slow catch-up: 98 % (4.9 m/s) after 3.3 s in
+    # tests/data/step-ardupilot.csv (within 15 %)
+    assert reach is not None and 2.8 <= reach <= 3.8, reach
     assert 4.95 <= v.vn <= 5.2  # ArduCopter overshoots its set-point by ~2 % and settles slowly
     # set-points stop: velocity held for GUID_TIMEOUT (3 s), then brake
     t_stop = fleet.clock.now()
@@ -173,7 +174,7 @@ def test_speed_limit_parameter():
     v = fleet.vehicles[0]
     c.send(c.mav.param_set_encode(1, 1, b"WPNAV_SPEED", 300.0, M.MAV_PARAM_TYPE_REAL32))  # cm/s
     c.step(0.02)
-    for _ in range(100):
+    for _ in range(150):  # 15 s: the limit holds once ArduCopter's ~2 % overshoot of a step has settled
         c.velocity(8.0, 0.0, 0.0)
         c.step(0.1)
     assert v.vn == pytest.approx(3.0, abs=0.01)

@@ -73,9 +73,9 @@ def test_each_effect_switches_off_alone():
     v = f.vehicles[0]
     assert v.cfg.xy_fast_gain == 1.0 and v.cfg.velocity_tau_s == probe_calibrated("px4")["velocity_tau_s"]
     assert v.response.cfg is v.cfg
-    # the response step alone: 5 m/s held after 5 s with the integrator off
+    # the response step alone: 5 m/s held after 6 s with the integrator off
     vn = 0.0
-    for _ in range(250):
+    for _ in range(300):
         dvn, _, _ = v.response.step(5.0, 0.0, 0.0, vn, 0.0, 0.0, 0.02)
         vn += dvn
     assert vn == pytest.approx(5.0, abs=1e-6)
@@ -105,7 +105,9 @@ def test_explicit_fields_win_over_the_calibration_and_ideal():
 
 @pytest.mark.parametrize("bad", [{"xy_fast_gain": 1.6}, {"xy_fast_gain": 0}, {"xy_creep_tau_s": -1},
                                  {"velocity_noise_tau_s": -0.1}, {"ideal": "yes"}, {"velocity_tau_z_s": math.nan},
-                                 {"velocity_wobble": -0.01}, {"velocity_delay_s": -0.2}])
+                                 {"velocity_wobble": -0.01}, {"velocity_delay_s": -0.2},
+                                 {"velocity_wobble_onset_m_s": -1.0}, {"xy_catchup_p_1_s": -0.1},
+                                 {"xy_catchup_i_1_s2": math.inf}])
 def test_bad_response_settings_are_refused(bad):
     with pytest.raises(ConfigError, match=next(iter(bad))):
         MockConfig(**bad)
