@@ -56,13 +56,28 @@ def read_formation(csv_path):
     return t - t[0], P, V, E
 
 
-def rms_vs_reference(sc, csv_path):
-    """RMS distance of the logged errors from the reference simulator's, relative to the initial error norm."""
+def identified_response(name="arducopter"):
+    """The velocity response `mavswarm identify` fitted on the real autopilot (tests/data/identify-NAME.fit.json):
+    the independent reference for a formation flown on the personality calibrated to it."""
+    m = json.loads((REPO / "tests" / "data" / f"identify-{name}.fit.json").read_text())["model"]
+    return {"lag_s": m["lag_s"], "delay_s": m["delay_s"], "accel_m_s2": m["accel_max_m_s2"]}
+
+
+def rms_vs_reference(sc, csv_path, response=None):
+    """RMS distance of the logged errors from the reference simulator's, relative to the initial error norm.
+
+    ``response`` (lag, delay, acceleration limit; :func:`identified_response`): the reference flies the law
+    through the bridge's set-point rule on that vehicle response; None: double integrators (an ideal vehicle)."""
     t, P, V, E = read_formation(csv_path)
     offs = np.array([f.offset_m for f in sc.formation.followers])
+    extra, accel = {}, sc.bridge.accel_max_m_s2
+    if response:
+        accel = min(accel, response["accel_m_s2"])
+        extra = dict(vehicle_lag_s=response["lag_s"], vehicle_delay_s=response["delay_s"],
+                     setpoint_time_constant_s=sc.bridge.velocity_time_constant_s)
     ft = simulate_formation([(f.gains_x, f.gains_y) for f in sc.formation.followers], offs,
                             np.array(sc.formation.leader_velocity_m_s), P[0, 1:], V[0, 1:], t[-1], 1e-3,
-                            leader_pos0_m=P[0, 0], accel_max_m_s2=sc.bridge.accel_max_m_s2)
+                            leader_pos0_m=P[0, 0], accel_max_m_s2=accel, **extra)
     idx = np.clip(np.round(t / 1e-3).astype(int), 0, len(ft.t_s) - 1)
     ref = np.concatenate([ft.spacing_error_m[idx], ft.velocity_error_m_s[idx]], axis=2)
     return float(np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / np.linalg.norm(E[0])), E
@@ -79,7 +94,9 @@ def assert_converged_within_30_s(E, t_rate_hz=20.0):
 
 @pytest.mark.parametrize("personality", ["ardupilot", "px4"])
 def test_in_memory_closed_loop_converges_and_matches_the_reference(personality, tmp_path):
-    sc = mock_scenario()
+    # follower 3 1.5 m above follower 2, as the real profiles fly: the calibrated ArduPilot personality's
+    # transients bring the paper's 1.41-m slots to 1.06 m horizontally (ArduCopter SITL flew the same)
+    sc = mock_scenario(formation_layer_m=1.5)
     # ideal until the bridge handles PX4's response (issue 12)
     fleet, clock, bridge, tlog = in_memory(personality, sc, tmp_path, ideal=personality == "px4")
     bridge.setup()
@@ -89,7 +106,8 @@ def test_in_memory_closed_loop_converges_and_matches_the_reference(personality, 
     tlog.close()
     assert summary.outcome == "converged", summary.events
     assert summary.min_separation_m > 1.3
-    rel, E = rms_vs_reference(sc, tmp_path / "ticks.csv")
+    # the calibrated ArduPilot personality flies like ArduCopter SITL: its reference is the identified response
+    rel, E = rms_vs_reference(sc, tmp_path / "ticks.csv", identified_response() if personality == "ardupilot" else None)
     assert np.linalg.norm(E[0]) > 1.0  # it started genuinely off target
     assert rel < 0.10, rel
     assert_converged_within_30_s(E)
@@ -203,7 +221,8 @@ def test_udp_closed_loop_with_the_cli(personality, tmp_path):
         assert "converged" in r.stdout
         run = next((tmp_path / "runs").iterdir())
         sc = load_scenario(cfg)
-        rel, E = rms_vs_reference(sc, run / "ticks.csv")
+        rel, E = rms_vs_reference(sc, run / "ticks.csv",
+                                  identified_response() if personality == "ardupilot" else None)
         assert rel < 0.10, rel
         assert_converged_within_30_s(E)
         summary = json.loads((run / "summary.json").read_text())

@@ -15,15 +15,16 @@ from mavswarm.reliability import reliability_exact
 from test_bridge import REPO, in_memory, read_formation
 
 
-def scenario_with_shim(shim: dict):
+def scenario_with_shim(shim: dict, **bridge):
     d = yaml.safe_load((REPO / "configs" / "mock.yaml").read_text())
     d["extends"] = str(REPO / "configs" / "paper-triangle.yaml")
     d["shim"] = shim
+    d["bridge"].update(bridge)
     return load_scenario_text(yaml.safe_dump(d), "shim-test.yaml")
 
 
-def fly(sc, tmp_path, duration=30.0):
-    fleet, clock, bridge, tlog = in_memory("ardupilot", sc, tmp_path)
+def fly(sc, tmp_path, duration=30.0, ideal=False):
+    fleet, clock, bridge, tlog = in_memory("ardupilot", sc, tmp_path, ideal=ideal)
     bridge.links = make_links(sc, clock)
     bridge.setup()
     summary = bridge.run(duration)
@@ -49,14 +50,20 @@ def test_uniform_delays_up_to_the_requirement_converge_like_fig2(tmp_path):
     rows = [r for r in csv.DictReader(open(tmp_path / "ticks.csv")) if r["phase"] == "formation"]
     nd = np.array([float(r["follower2_neighbour_delay_s"]) for r in rows])
     assert nd.min() >= 0.0 and nd.max() < 0.0182 + 0.05 + 1e-6
-    # and it matches the reference simulator driven by delays of the same law
+    # and it matches the reference simulator driven by delays of the same law, on the vehicle response the
+    # calibrated ArduPilot personality stands for (ArduCopter SITL's, as identified)
+    from test_bridge import identified_response
+
+    resp = identified_response()
     rng = np.random.default_rng(0)
     draws = rng.uniform(0, 0.0182, 100_000)
     offs = np.array([f.offset_m for f in sc.formation.followers])
     ft = simulate_formation([(f.gains_x, f.gains_y) for f in sc.formation.followers], offs,
                             np.array(sc.formation.leader_velocity_m_s), P[0, 1:], V[0, 1:], t[-1], 1e-3,
                             delay_fn=lambda tt, s, d: draws[int(tt / 0.05)], leader_pos0_m=P[0, 0],
-                            accel_max_m_s2=sc.bridge.accel_max_m_s2)
+                            accel_max_m_s2=min(sc.bridge.accel_max_m_s2, resp["accel_m_s2"]),
+                            vehicle_lag_s=resp["lag_s"], vehicle_delay_s=resp["delay_s"],
+                            setpoint_time_constant_s=sc.bridge.velocity_time_constant_s)
     idx = np.clip(np.round(t / 1e-3).astype(int), 0, len(ft.t_s) - 1)
     ref = np.concatenate([ft.spacing_error_m[idx], ft.velocity_error_m_s[idx]], axis=2)
     assert np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / np.linalg.norm(E[0]) < 0.10
@@ -85,9 +92,12 @@ def test_reliability_model_at_lambda_5e_2_converges_and_reports_observed_reliabi
 
 
 def test_constant_delay_beyond_what_the_run_tolerates_is_visible_in_the_log(tmp_path):
-    """A 0.3 s constant delay (below the 454 ms certified bound) still converges, more slowly."""
-    sc = scenario_with_shim({"mode": "constant", "constant_delay_s": 0.3, "seed": 1})
-    bridge, summary = fly(sc, tmp_path, duration=40.0)
+    """A 0.3 s constant delay (below the 454 ms certified bound of the paper's ideal vehicles) still converges on
+    them, more slowly. (On the calibrated ArduCopter-like personality it does not settle: with the vehicle in the
+    loop the certified bound is 259 ms (`mavswarm analyze configs/vehicle-arducopter.yaml`), and 0.3 s leaves
+    a 0.14-0.18 m/s oscillation after 40-80 s; `plan` says so for such a vehicle.)"""
+    sc = scenario_with_shim({"mode": "constant", "constant_delay_s": 0.3, "seed": 1}, formation_layer_m=1.5)
+    bridge, summary = fly(sc, tmp_path, duration=40.0, ideal=True)
     assert summary.outcome == "converged", summary.events
     import csv
     rows = [r for r in csv.DictReader(open(tmp_path / "ticks.csv")) if r["phase"] == "formation"]

@@ -129,7 +129,9 @@ def test_a_glitch_that_reverts_inside_the_window_is_forgiven(tmp_path):
 
 def test_short_loss_bursts_hold_the_followers_that_depend_on_them_and_the_run_converges(tmp_path):
     """Gilbert–Elliott bursts of 0.3–0.9 s on follower3's link (both ways): below the lost-link timeout."""
-    sc = mock_scenario()
+    # the followers' heights staggered as on the real vehicles (configs/ardupilot-sitl.yaml): held on stale
+    # information, the calibrated (ArduCopter-like) followers pass 0.99 m apart on the paper's 1.41-m slots
+    sc = mock_scenario(formation_layer_m=1.5)
     fleet, clock, bridge, _ = in_memory("ardupilot", sc, tmp_path)
     bridge.setup()
     true_sep = track_true_separation(fleet, clock)
