@@ -208,7 +208,9 @@ def write_udp_config(tmp_path, connections, personality):
 
 @pytest.mark.parametrize("personality", ["ardupilot", "px4"])
 def test_udp_closed_loop_with_the_cli(personality, tmp_path):
-    speedup = 5
+    # PX4 leaves OFFBOARD 1 s (simulated) after its set-points stop: at 5x that is 0.2 s of wall time, which a
+    # loaded machine (the suite's other worker and a CPU burner beside it) once took from the bridge's process
+    speedup = 5 if personality == "ardupilot" else 3
     # ideal until the bridge handles PX4's response (issue 12)
     mock = start_mock(3, personality, speedup, ideal=personality == "px4")
     try:
