@@ -288,3 +288,17 @@ class OutputLines:
             if os.environ.get("MOCK_DEBUG"):
                 print(f"{time.monotonic():.2f} {line.rstrip()}")
             yield line
+
+
+def local_dask_cluster():
+    """A Dask LocalCluster of 2 worker processes (one thread each) on 127.0.0.1, with the plan's worker
+    configuration; the caller closes it (``cl.close(timeout=20)``)."""
+    import dask
+    import distributed
+
+    from mavswarm.executors import WORKER_CONFIG
+
+    with dask.config.set(WORKER_CONFIG):
+        return distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                        dashboard_address="127.0.0.1:0", worker_dashboard_address=None,
+                                        silence_logs=40)

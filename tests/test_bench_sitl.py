@@ -109,15 +109,9 @@ def bench(monkeypatch):
 @pytest.fixture(scope="module")
 def dask_cluster():
     """A Dask LocalCluster of 2 worker processes (one thread each) on 127.0.0.1."""
-    import dask
-    import distributed
+    from mockutil import local_dask_cluster
 
-    from mavswarm.executors import WORKER_CONFIG
-
-    with dask.config.set(WORKER_CONFIG):
-        cl = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                      dashboard_address="127.0.0.1:0", worker_dashboard_address=None,
-                                      silence_logs=40)
+    cl = local_dask_cluster()
     try:
         yield cl
     finally:

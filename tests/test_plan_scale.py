@@ -57,15 +57,9 @@ def local_pool_report(sc):
 @pytest.fixture(scope="module")
 def cluster():
     """A Dask LocalCluster of 2 worker processes (one thread each) on 127.0.0.1, started and stopped here."""
-    import dask
-    import distributed
+    from mockutil import local_dask_cluster
 
-    from mavswarm.executors import WORKER_CONFIG
-
-    with dask.config.set(WORKER_CONFIG):
-        cl = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                      dashboard_address="127.0.0.1:0", worker_dashboard_address=None,
-                                      silence_logs=40)
+    cl = local_dask_cluster()
     try:
         yield cl
     finally:
