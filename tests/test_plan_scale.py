@@ -138,12 +138,11 @@ def test_any_order_of_completion_gives_the_same_result_bit_for_bit(sc):
 
 
 class _StopAfter(Executor):
-    """In-process, then Ctrl-C after ``n`` chunks."""
+    """In-process, then Ctrl-C after ``n`` chunks (``workers``: what it reports, which sizes the chunks)."""
 
-    workers = 2
-
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, workers: int = 2) -> None:
         self.n = n
+        self.workers = workers
 
     def run_unordered(self, tasks, window):
         for i, (key, fn, args) in enumerate(tasks):

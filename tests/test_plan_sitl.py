@@ -21,7 +21,7 @@ import yaml
 
 from mavswarm.checkpoint import Checkpoint, CheckpointMismatch
 from mavswarm.config import ConfigError, Node
-from mavswarm.executors import Executor, InProcess
+from mavswarm.executors import InProcess
 from mavswarm.mcstats import MonteCarloStats
 from mavswarm.montecarlo import fly_chunk, replay_run, run_job, run_monte_carlo, run_spots
 from mavswarm.plan import load_plan, monte_carlo_spec, parse_plan_section, run_plan, write_report
@@ -178,19 +178,11 @@ def test_the_runs_of_a_spot_set_share_its_prefix_bit_for_bit():
     assert without_walls(chunk.to_dict()) == without_walls(alone.to_dict())
 
 
-class _StopAfter(Executor):
-    """In-process, then Ctrl-C after ``n`` chunks."""
+def _StopAfter(n: int):
+    """In-process, then Ctrl-C after ``n`` chunks, one worker (tests/test_plan_scale.py's)."""
+    from test_plan_scale import _StopAfter as StopAfter
 
-    workers = 1
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-
-    def run_unordered(self, tasks, window):
-        for i, (key, fn, args) in enumerate(tasks):
-            if i == self.n:
-                raise KeyboardInterrupt
-            yield key, fn(*args)
+    return StopAfter(n, workers=1)
 
 
 def test_a_monte_carlo_with_drawn_spots_resumes_to_the_uninterrupted_result(tmp_path):
