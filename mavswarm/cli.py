@@ -471,12 +471,25 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import run_demo
+    from .demo import DemoInputError, demo_formation, run_demo
 
     if not args.speedup > 0:
         raise UsageError(f"--speedup must be > 0, got {args.speedup:g}")
     if not args.duration > 0:
         raise UsageError(f"--duration must be > 0, got {args.duration:g}")
+    count, spacing = args.count, args.spacing
+    try:
+        count = None if count is None else int(count)
+    except ValueError:
+        raise UsageError(f"--count: expected an integer, got {args.count!r}") from None
+    try:
+        spacing = None if spacing is None else float(spacing)
+    except ValueError:
+        raise UsageError(f"--spacing: expected metres, got {args.spacing!r}") from None
+    try:  # checked before anything starts
+        args.scenario = demo_formation(args.shape, count, spacing)
+    except DemoInputError as exc:
+        raise UsageError(str(exc)) from None
     return run_demo(args)
 
 
@@ -551,11 +564,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     dm = sub.add_parser(
         "demo",
-        help="three mock vehicles, the delay shim and the bridge over UDP on 127.0.0.1, on the paper's scenario",
-        description="Starts sitl-mock (3 vehicles), flies the embedded paper scenario through the delay shim "
-        "over real UDP on 127.0.0.1 at a speed-up, prints a line per simulated second and a summary, "
+        help="mock vehicles, the delay shim and the bridge over UDP on 127.0.0.1: the paper's scenario, "
+        "or --count N --shape S",
+        description="Starts sitl-mock (3 vehicles, or --count N), flies the embedded paper scenario (or a "
+        "formation of --count vehicles in --shape, --spacing apart, the neighbour graph derived) through the "
+        "delay shim over real UDP on 127.0.0.1 at a speed-up, prints a line per simulated second and a summary, "
         "writes logs and figures. Exit status 0 when the formation converged.",
     )
+    dm.add_argument("--count", default=None, metavar="N",
+                    help="vehicles with the leader, 3..250 (default: the paper's three; with --shape: 3)")
+    dm.add_argument("--shape", default=None, metavar="SHAPE",
+                    help="triangle | line | v | grid | ring (default: the paper's triangle; with --count: triangle)")
+    dm.add_argument("--spacing", default=None, metavar="M",
+                    help="metres between nearest slots of a --shape/--count formation (default 6)")
     dm.add_argument("--speedup", type=float, default=10.0, metavar="N", help="simulated seconds per wall second")
     dm.add_argument("--duration", type=float, default=30.0, metavar="S", help="formation seconds (default 30)")
     dm.add_argument("--personality", choices=("ardupilot", "px4"), default="ardupilot")

@@ -1,12 +1,15 @@
-"""``mavswarm demo``: the paper's scenario, end to end, in one command.
+"""``mavswarm demo``: the paper's scenario, or a swarm of any shape, end to end, in one command.
 
-Starts ``sitl-mock`` (three vehicles, a subprocess, UDP on 127.0.0.1 at a
-speed-up), builds the embedded paper scenario with the delay shim (the
-wireless model at the chosen density) between the vehicles, and flies it
-with the same bridge that flies real vehicles: take-off, run-up, the paper's
-law, hold. One line per simulated second, a summary at the end, logs and
-figures in ``--log-dir``. Every process it started is stopped on exit,
-Ctrl-C and SIGTERM included.
+Starts ``sitl-mock`` (one vehicle per slot, a subprocess, UDP on 127.0.0.1 at a
+speed-up), builds the scenario — the embedded paper scenario (three vehicles)
+by default, or ``--count N --shape {triangle,line,v,grid,ring} [--spacing M]``
+over it (:mod:`mavswarm.formations`: the slots and the derived neighbour
+graph) — with the delay shim (the wireless model at the chosen density: one
+delay line per directed link the graph uses, each drawn at its own live
+distance) between the vehicles, and flies it with the same bridge that flies
+real vehicles: take-off, assembly, run-up, the paper's law, hold. One line per
+simulated second, a summary at the end, logs and figures in ``--log-dir``.
+Every process it started is stopped on exit, Ctrl-C and SIGTERM included.
 """
 
 from __future__ import annotations
@@ -30,9 +33,59 @@ from .clock import WallClock
 from .config import BridgeConfig, Endpoint, VehiclesConfig, load_scenario
 from .vehicle import TlogWriter, Vehicle, open_transport
 
-__all__ = ["run_demo", "start_mock", "MockProcess"]
+__all__ = ["run_demo", "start_mock", "MockProcess", "demo_formation", "DemoInputError", "MAX_COUNT",
+           "DEFAULT_SPACING_M"]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+#: vehicles the demo can start: sitl-mock's fleet (system ids 1..250, a free UDP port each)
+MAX_COUNT = 250
+#: ``--spacing`` when a shape is given without one: room for the assembly's paths between the slots
+DEFAULT_SPACING_M = 6.0
+
+
+class DemoInputError(ValueError):
+    """A ``--count``/``--shape``/``--spacing`` the demo cannot fly (one line, for exit status 2)."""
+
+
+def demo_formation(shape: str | None, count: int | None, spacing_m: float | None):
+    """The demo's scenario before its vehicles and shim: the embedded paper scenario when neither ``shape``
+    nor ``count`` is given; else the paper's scenario with ``formation: {shape, count, spacing_m}`` (shape
+    default ``triangle``, count default 3, spacing default :data:`DEFAULT_SPACING_M`), the paper's gains for
+    every follower, the neighbour graph derived (:func:`mavswarm.formations.nearest_neighbours`).
+
+    Raises
+    ------
+    DemoInputError
+        An unknown shape, a count outside 3..:data:`MAX_COUNT`, a spacing not > 0, or a spacing without a shape.
+    """
+    import math
+
+    from .config import ConfigError, default_scenario_path, load_scenario_text
+    from .formations import SHAPES
+
+    if shape is None and count is None:
+        if spacing_m is not None:
+            raise DemoInputError("--spacing needs --shape or --count (the paper's triangle has its own slots)")
+        return load_scenario()
+    shape = "triangle" if shape is None else shape
+    if shape not in SHAPES:
+        raise DemoInputError(f"--shape: unknown shape {shape!r}: expected one of {', '.join(SHAPES)}")
+    count = 3 if count is None else count
+    if isinstance(count, bool) or int(count) != count or not 3 <= count <= MAX_COUNT:
+        raise DemoInputError(f"--count: expected an integer from 3 (the leader and two followers) to {MAX_COUNT} "
+                             f"(sitl-mock's fleet: system ids 1..{MAX_COUNT}), got {count}")
+    spacing_m = DEFAULT_SPACING_M if spacing_m is None else float(spacing_m)
+    if not (math.isfinite(spacing_m) and 0.0 < spacing_m <= 1e4):
+        raise DemoInputError(f"--spacing: expected metres > 0 (at most 10000), got {spacing_m:g}")
+    g = load_scenario().formation.followers[0].gains_x  # the paper's Table I, for every follower
+    text = (f"extends: {default_scenario_path().name}\nname: demo-{shape}-{int(count)}\n"
+            f"formation: {{shape: {shape}, count: {int(count)}, spacing_m: {spacing_m!r}, "
+            f"gains: {{a: {g.a!r}, b: {g.b!r}, a_hat: {g.a_hat!r}, b_hat: {g.b_hat!r}}}}}\n")
+    try:
+        return load_scenario_text(text, f"mavswarm demo --shape {shape} --count {int(count)}",
+                                  default_scenario_path().parent)
+    except ConfigError as exc:  # e.g. a graph whose stability check fails
+        raise DemoInputError(str(exc)) from None
 
 
 class MockProcess:
@@ -96,33 +149,88 @@ def start_mock(count: int = 3, personality: str = "ardupilot", speedup: float = 
     return MockProcess(count, personality, speedup, ideal=ideal)
 
 
-def _demo_scenario(connections: list[str], density: float):
+#: slots closer than this (the paper's 1.41 m) fly a height layer apart in the demo
+CLOSE_SLOTS_M = 3.0
+
+
+def _closest_slots_m(formation) -> float:
+    """The smallest target distance between two vehicles of the formation (the leader's slot included)."""
+    p = np.vstack([[0.0, 0.0], [f.offset_m for f in formation.followers]])
+    d = np.hypot(p[:, None, 0] - p[None, :, 0], p[:, None, 1] - p[None, :, 1])
+    return float(d[np.triu_indices(len(p), 1)].min())
+
+
+def _demo_scenario(connections: list[str], density: float, base=None):
     from .config import Node
     from .shim import parse_shim_section
 
-    sc = load_scenario()
+    sc = load_scenario() if base is None else base
     eps = [Endpoint("leader", connections[0], 1)] + [
         Endpoint(f"follower{f.id}", connections[k + 1], k + 2) for k, f in enumerate(sc.formation.followers)
     ]
     sc = dataclasses.replace(
         sc,
         vehicles=VehiclesConfig("auto", eps[0], tuple(eps[1:]), 10.0, 60.0),
-        bridge=BridgeConfig(velocity_time_constant_s=0.6, accel_max_m_s2=1.6, runup_s=20.0),
+        # followers a layer apart in height (as configs/ardupilot-sitl.yaml flies ArduCopter SITL): with the
+        # calibrated dead time the paper's 1.41-m slots come within 1 m of each other at one height. Slots
+        # CLOSE_SLOTS_M apart or more (a shape's default 6 m) fly at one height: a stack of N - 1 layers would
+        # put a 10-vehicle V's last follower 13.5 m up and make its assembly descend follower by follower
+        bridge=BridgeConfig(velocity_time_constant_s=0.6, accel_max_m_s2=1.6, runup_s=20.0,
+                            formation_layer_m=1.5 if _closest_slots_m(sc.formation) < CLOSE_SLOTS_M else 0.0),
     )
     shim = parse_shim_section(Node({"mode": "model", "density_per_m2": density, "seed": 1,
                                     "preserve_order": False}, "demo", "shim"), sc)
     return dataclasses.replace(sc, shim=shim)
 
 
-def _delay_brief(links) -> str:
+#: links named one by one in the live line and the final listing; beyond, the weakest this many and a count
+BRIEF_LINKS = 4
+
+
+def _weakest(stats: dict, k: int) -> tuple[list[tuple[str, dict]], int]:
+    """The ``k`` links with the lowest fraction within τ (ties: the higher p95 delay), and how many links had data."""
     from .linkstats import headline
 
-    parts = []
-    for name, s in links.stats(model=False).items():
-        if isinstance(s, dict) and s.get("count"):
-            h = headline(s)
-            parts.append(f"{name} {h['median_delay_s'] * 1e3:.1f}/{h['p95_delay_s'] * 1e3:.1f} ms/{h['within_tau']:.0%}")
-    return ("  delay median/p95/within τ: " + ", ".join(parts)) if parts else ""
+    heads = [(name, headline(s)) for name, s in stats.items() if isinstance(s, dict) and s.get("count")]
+
+    def num(x: float, missing: float) -> float:
+        return missing if x is None or x != x else x
+
+    heads.sort(key=lambda nh: (num(nh[1]["within_tau"], -1.0), -num(nh[1]["p95_delay_s"], 0.0)))
+    return heads[:k], len(heads)
+
+
+def _delay_brief(links) -> str:
+    stats = links.stats(model=False)
+    n_links = sum(1 for s in stats.values() if isinstance(s, dict) and s.get("count"))
+    heads, n = _weakest(stats, BRIEF_LINKS if n_links > BRIEF_LINKS else n_links)
+    if not heads:
+        return ""
+    if n <= BRIEF_LINKS:  # in the links' own order, as the summary lists them
+        order = {name: k for k, name in enumerate(stats)}
+        heads.sort(key=lambda nh: order[nh[0]])
+    parts = [f"{name} {h['median_delay_s'] * 1e3:.1f}/{h['p95_delay_s'] * 1e3:.1f} ms/{h['within_tau']:.0%}"
+             for name, h in heads]
+    head = "  delay median/p95/within τ: " if n <= BRIEF_LINKS else \
+        f"  delay median/p95/within τ, weakest {len(heads)} of {n} links: "
+    return head + ", ".join(parts)
+
+
+def _link_listing(links: dict) -> list[str]:
+    """The final per-link lines: every link for a few, else the weakest :data:`BRIEF_LINKS` (all are in
+    summary.json and the report)."""
+    if sum(1 for s in links.values() if isinstance(s, dict) and s.get("count")) <= BRIEF_LINKS:
+        return link_lines(links)
+    heads, n = _weakest(links, BRIEF_LINKS)
+    return [f"mavswarm demo: {n} delayed links; the weakest {len(heads)} (every link in summary.json and "
+            "report.html):"] + link_lines({name: links[name] for name, _ in heads})
+
+
+def _fleet_words(sc, personality: str) -> str:
+    """'3 ardupilot vehicles' (the paper's), or '10 ardupilot vehicles, a v 6 m apart' (a shape)."""
+    shape = sc.formation.shape
+    return f"{1 + len(sc.formation.followers)} {personality} vehicles" + (
+        "" if shape is None else f", a {shape.name} {shape.spacing_m:g} m apart")
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -140,14 +248,17 @@ def run_demo(args: argparse.Namespace) -> int:
     tlog = None
     taps: list = []
     try:
-        print(f"mavswarm demo: starting sitl-mock (3 {args.personality} vehicles, {args.speedup:g}x real time)",
-              flush=True)
+        base = getattr(args, "scenario", None) or demo_formation(
+            getattr(args, "shape", None), getattr(args, "count", None), getattr(args, "spacing", None))
+        n = 1 + len(base.formation.followers)
+        print(f"mavswarm demo: starting sitl-mock ({_fleet_words(base, args.personality)}, {args.speedup:g}x real "
+              "time)", flush=True)
         try:
-            mock = start_mock(3, args.personality, args.speedup)
+            mock = start_mock(n, args.personality, args.speedup)
         except RuntimeError as exc:
             print(f"mavswarm demo: {exc}", file=sys.stderr)
             return EXIT_FAILED
-        sc = _demo_scenario(mock.connections, args.density)
+        sc = _demo_scenario(mock.connections, args.density, base)
         clock = WallClock(args.speedup)
         tlog = TlogWriter(str(out / "flight.tlog"), epoch_s=time.time() - clock.now())
         for ep in (sc.vehicles.leader, *sc.vehicles.followers):
@@ -177,7 +288,7 @@ def run_demo(args: argparse.Namespace) -> int:
         summary = bridge.run(args.duration)
         d = summary.to_dict()
         print(f"mavswarm demo: {summary.headline()}")
-        for line in link_lines(d["links"]):
+        for line in _link_listing(d["links"]):
             print(line)
         if not args.no_figures and ticks["t"]:
             _figures(sc, ticks, out, d["links"])
@@ -214,8 +325,10 @@ def _figures(sc, ticks, out: Path, links: dict | None = None) -> None:
     observed = [(name, s["mean_distance_m"], s["observed_reliability"], s["observed_reliability_stderr"])
                 for name, s in (links or {}).items()
                 if isinstance(s, dict) and s.get("count") and s.get("mean_distance_m") is not None]
+    far_m = max((d for _, d, _, _ in observed), default=0.0)  # a swarm's longest links on the chart too
     figures.fig3(sc.wireless.link, list(sc.wireless.interferer_densities_per_m2), sc.stability.delay_requirement_s,
-                 out / "fig3_reliability.png", target=sc.reliability.target, observed=observed)
+                 out / "fig3_reliability.png", target=sc.reliability.target, observed=observed,
+                 spacing_max_m=max(20.0, 1.1 * far_m))
     figures.trajectories(np.array(ticks["pos"]), ["leader"] + [f"follower{i}" for i in ids],
                          out / "trajectories.png")
     print(f"mavswarm demo: figures fig2_errors.png, fig3_reliability.png, trajectories.png in {out}")

@@ -4,6 +4,14 @@
   var ERRORS_MS = 400, lastErrors = -Infinity;
   var MAXPTS = 6000, TRAIL_S = 20.0, POLL_MS = 100, LIVE_WINDOW_S = 90.0;
   var COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf"];
+  // a swarm: beyond the eight colours above, every vehicle its own hue (golden-angle steps: neighbours in the
+  // order differ most); legends list followers, not axes, and give way to the markers' own labels when long
+  var LEGEND_MAX = 12, LINK_BARS = 8;
+  function color(v, n) {
+    if (n <= COLORS.length) return COLORS[v % COLORS.length];
+    return "hsl(" + ((v * 137.508) % 360).toFixed(1) + ", 70%, " + (v % 2 ? 38 : 50) + "%)";
+  }
+  function shortName(name, n) { var m = /(\d+)$/.exec(name); return n > LEGEND_MAX && m ? m[1] : name; }
   var eventsDrawn = -1;
   var GUARD = /hold|abort|lost|jump|stale|reboot|separation|geofence|interrupt/i;
   var S = { meta: null, seq: 0, seqCount: 0, t: [], phase: [], pos: [], err: [], minsep: [], events: [], links: {},
@@ -52,18 +60,21 @@
     var slotsX = m.slots_m.map(function (s) { return s[1]; }), slotsY = m.slots_m.map(function (s) { return s[0]; });
     traces.push({ x: slotsX, y: slotsY, mode: "markers", name: "target slots", hoverinfo: "name",
                   marker: { symbol: "circle-open", size: 16, color: "#555", line: { width: 2 } } });
+    var nv = m.names.length, many = nv > LEGEND_MAX;
     m.names.forEach(function (name, v) {
       var xs = [], ys = [];
       for (var i = i0; i < n; i++) {
         var p = S.pos[i], l = p[0];
         if (p[v] && l && p[v][0] !== null && l[0] !== null) { xs.push(p[v][1] - l[1]); ys.push(p[v][0] - l[0]); }
       }
-      var c = COLORS[v % COLORS.length];
+      var c = color(v, nv);
       traces.push({ x: xs, y: ys, mode: "lines", name: name + " trail", showlegend: false,
-                    line: { color: c, width: 1.5 }, opacity: 0.6, hoverinfo: "skip" });
+                    line: { color: c, width: many ? 1 : 1.5 }, opacity: 0.6, hoverinfo: "skip" });
+      // many vehicles: no legend (the markers carry their ids), smaller markers and labels
       traces.push({ x: [last[v][1] - last[0][1]], y: [last[v][0] - last[0][0]], mode: "markers+text", name: name,
-                    text: [name], textposition: "top center",
-                    marker: { size: 12, color: c, symbol: v === 0 ? "diamond" : "circle" } });
+                    text: [v === 0 ? name : shortName(name, nv)], textposition: "top center", showlegend: !many,
+                    textfont: { size: many ? 9 : 12 }, hovertemplate: name + "<extra></extra>",
+                    marker: { size: many ? 8 : 12, color: c, symbol: v === 0 ? "diamond" : "circle" } });
     });
     Plotly.react("formation", traces, {
       title: { text: "formation (relative to the leader)", font: { size: 13 } },
@@ -91,15 +102,20 @@
     }
     var i0 = S.live ? Math.max(0, n - LIVE_POINTS) : 0, traces = [];
     var xs0 = S.t.slice(i0).map(function (t) { return t - z; });
+    var nv = m.names.length, grouped = nf > 2;  // a swarm: one legend entry per follower (x solid, y dashed)
     m.follower_ids.forEach(function (fid, i) {
       ["x", "y"].forEach(function (ax, a) {
         traces.push({ x: xs0, y: column(i0, i, a), mode: "lines", name: what + fid + " " + ax,
-                      line: { color: COLORS[(i + 1) % COLORS.length], dash: a ? "dash" : "solid", width: 1.3 } });
+                      legendgroup: grouped ? String(fid) : undefined, showlegend: !grouped || a === 0,
+                      line: { color: color(i + 1, nv), dash: a ? "dash" : "solid",
+                              width: nf > LEGEND_MAX ? 1 : 1.3 } });
       });
     });
+    if (grouped) traces.forEach(function (t) { if (t.showlegend) t.name = t.name.replace(/ x$/, ""); });
     var engaged = S.tEngage !== null && isFinite(S.tEngage);
     Plotly.react(div, traces, {
-      title: { text: (base ? "velocity" : "spacing") + " error (" + unit + ") per follower", font: { size: 12 } },
+      title: { text: (base ? "velocity" : "spacing") + " error (" + unit + ") per follower" +
+                     (grouped ? " (x solid, y dashed)" : ""), font: { size: 12 } },
       margin: { l: 45, r: 10, t: 26, b: 40 }, autosize: true,
       xaxis: { title: { text: engaged ? "time since the formation engaged (s); before 0: assembly and run-up"
                                       : "time since the first record (s); assembling", font: { size: 10 } } },
@@ -109,21 +125,63 @@
   }
 
   var linksDrawn = null;
+  function within(h) {  // the observed P[delay <= tau]; -1 when there is none (sorts first: the weakest)
+    return (h.within_tau === null || h.within_tau === undefined || !isFinite(h.within_tau)) ? -1 : h.within_tau;
+  }
+  var MATRIX_SCALE = [[0, "#b2182b"], [0.5, "#f4a582"], [0.8, "#fee08b"], [0.9, "#a6d96a"], [1, "#1a9850"]];
+  // a few links: all of them, by name; a swarm's N(N-1)-sized graph: the table weakest first (scrolling), the chart
+  // the weakest LINK_BARS, and a matrix of every link (who listens to whom, how reliably)
+  function linkOrder(names) {
+    if (names.length <= LINK_BARS) return names;
+    return names.slice().sort(function (a, b) { return within(S.links[a]) - within(S.links[b]) || (a < b ? -1 : 1); });
+  }
+  function linkMatrix(names) {
+    var div = el("linkmatrix");
+    if (names.length <= LINK_BARS) { div.style.display = "none"; return; }
+    div.style.display = "";
+    var ends = names.map(function (nm) { return nm.split("->"); }), ids = {};
+    ends.forEach(function (e) { ids[e[0]] = 1; ids[e[1]] = 1; });
+    var order = Object.keys(ids).sort(function (a, b) { return (+a) - (+b) || (a < b ? -1 : 1); });
+    var at = {}; order.forEach(function (id, k) { at[id] = k; });
+    var z = order.map(function () { return order.map(function () { return null; }); });
+    var txt = order.map(function () { return order.map(function () { return ""; }); });
+    names.forEach(function (nm, k) {
+      var h = S.links[nm], e = ends[k], w = within(h);
+      z[at[e[1]]][at[e[0]]] = w < 0 ? null : w;
+      txt[at[e[1]]][at[e[0]]] = nm + ": " + fmt(h.within_tau, 3) + (h.lemma1 ? " (exact " + fmt(h.lemma1.exact, 3) +
+        " at " + fmt(h.lemma1.distance_m, 1) + " m)" : "");
+    });
+    Plotly.react("linkmatrix", [{ type: "heatmap", x: order, y: order, z: z, text: txt, hoverinfo: "text",
+      zmin: 0, zmax: 1, colorscale: MATRIX_SCALE, xgap: 1, ygap: 1,
+      colorbar: { title: { text: "≤ τ", side: "right" }, thickness: 10 } }],
+      { title: { text: "every link: P[delay ≤ τ], receiver (row) from sender (column); blank: not a link",
+                 font: { size: 11 } }, margin: { l: 40, r: 10, t: 26, b: 40 },
+        xaxis: { title: { text: "sender", font: { size: 10 } }, type: "category", tickfont: { size: 9 } },
+        yaxis: { title: { text: "receiver", font: { size: 10 } }, type: "category", autorange: "reversed",
+                 tickfont: { size: 9 } },
+        uirevision: "linkmatrix" }, { displaylogo: false, responsive: true });
+  }
   function links() {
     var key = JSON.stringify(S.links);
     if (key === linksDrawn) return;  // the links' figures change about once a second
     linksDrawn = key;
-    var names = Object.keys(S.links).sort(), body = el("linktable").tBodies[0];
+    var names = linkOrder(Object.keys(S.links).sort()), body = el("linktable").tBodies[0];
     // no delayed links: one line instead of an empty chart (live, they may still come: the first after a second)
     el("linkpanel").classList.toggle("nolinks", !names.length);
     el("nolinks").textContent = S.live ? "Link delays: none received yet (none come if this run has no delay shim)."
                                        : "Link delays: no delay shim in this run (no link delays were recorded).";
     if (!names.length) return;
+    var many = names.length > LINK_BARS, bars = names.slice(0, LINK_BARS);
+    el("linkscroll").classList.toggle("many", many);
+    el("linknote").textContent = many ? names.length + " links, weakest first (lowest observed P[delay ≤ τ]); " +
+      "the chart: the weakest " + LINK_BARS + ", the matrix: all" : "";
     var obs = [], se = [], apx = [], ex = [];
-    var rows = names.map(function (nm) {
+    var rows = names.map(function (nm, k) {
       var h = S.links[nm], l1 = h.lemma1;
-      obs.push(h.within_tau); se.push(3 * (h.within_tau_stderr || 0));
-      apx.push(l1 ? l1.approx : null); ex.push(l1 ? l1.exact : null);
+      if (k < LINK_BARS) {
+        obs.push(h.within_tau); se.push(3 * (h.within_tau_stderr || 0));
+        apx.push(l1 ? l1.approx : null); ex.push(l1 ? l1.exact : null);
+      }
       return "<tr><td>" + nm + "</td><td>" + h.count + "</td><td>" + ms(h.median_delay_s) + "</td><td>" +
         ms(h.p95_delay_s) + "</td><td>" + fmt(h.within_tau, 4) + " ± " + fmt(h.within_tau_stderr, 4) + "</td><td>" +
         (l1 ? fmt(l1.approx, 4) + " / " + fmt(l1.exact, 4) + " at " + fmt(l1.distance_m, 2) + " m" : "n/a") +
@@ -132,13 +190,15 @@
     body.innerHTML = rows.join("") || "<tr><td colspan=9>no delayed links in this run (pass-through)</td></tr>";
     var tau = S.meta.tau_max_s;
     Plotly.react("links", [
-      { type: "bar", x: names, y: obs, name: "observed (± 3σ)", error_y: { type: "data", array: se, visible: true } },
-      { type: "bar", x: names, y: apx, name: "Lemma 1" },
-      { type: "bar", x: names, y: ex, name: "exact (Nakagami)" }
-    ], { title: { text: "per link: P[delay ≤ " + (tau ? (tau * 1e3).toFixed(1) + " ms" : "τ") + "]",
-                  font: { size: 12 } },
+      { type: "bar", x: bars, y: obs, name: "observed (± 3σ)", error_y: { type: "data", array: se, visible: true } },
+      { type: "bar", x: bars, y: apx, name: "Lemma 1" },
+      { type: "bar", x: bars, y: ex, name: "exact (Nakagami)" }
+    ], { title: { text: (many ? "the weakest " + bars.length + " of " + names.length + " links" : "per link") +
+                        ": P[delay ≤ " + (tau ? (tau * 1e3).toFixed(1) + " ms" : "τ") + "]", font: { size: 12 } },
          barmode: "group", yaxis: { range: [0, 1.05] }, margin: { l: 40, r: 10, t: 26, b: 30 },
+         xaxis: { type: "category" },
          legend: { orientation: "h", y: -0.15 }, uirevision: "links" }, { displaylogo: false, responsive: true });
+    linkMatrix(names);
   }
 
   function status() {
