@@ -1119,3 +1119,110 @@ def read_config_text(path: str | Path, source: str | None = None) -> str:
 def default_scenario_path() -> Path:
     """Path of the embedded paper scenario (``configs/paper-triangle.yaml``)."""
     return Path(str(resources.files("mavswarm.configs").joinpath("paper-triangle.yaml")))
+
+
+# --------------------------------------------------------------------------- #
+# plan.wind and plan.faults: the weather and the faults a plan's Monte Carlo draws
+# --------------------------------------------------------------------------- #
+
+WIND_MODELS = ("dryden", "sitl")  # sitl_mock.wind's turbulence models
+MAX_DIRECTION_SETS = 32
+
+
+@dataclass(frozen=True)
+class PlanWind:
+    """``plan.wind``: the wind every dry run of the plan flies in (at the flight altitude).
+
+    ``direction_deg`` None (``random``): run ``k`` flies from direction set ``k % direction_sets``,
+    ``direction_sets`` directions evenly spaced from an offset drawn from the plan's seed (the runs of one
+    set share their take-off, assembly and run-up).
+    """
+
+    mean_m_s: float = 0.0
+    gust_m_s: float = 0.0  # the turbulence's standard deviation (Dryden sigma_u = sigma_v)
+    direction_deg: float | None = None  # where the wind comes from (deg true); None: random
+    direction_sets: int = 8
+    model: str = "dryden"
+
+    def direction_of(self, k: int, offset_deg: float) -> float:
+        """The direction run ``k`` flies in, given the plan's drawn offset."""
+        if self.direction_deg is not None:
+            return self.direction_deg
+        return (offset_deg + 360.0 * (k % self.direction_sets) / self.direction_sets) % 360.0
+
+    def describe(self) -> str:
+        d = "a random direction" if self.direction_deg is None else f"from {self.direction_deg:g}°"
+        return (f"{self.mean_m_s:g} m/s mean, {self.gust_m_s:g} m/s gusts ({self.model}), " + d
+                + (f" (one of {self.direction_sets} a run)" if self.direction_deg is None else ""))
+
+
+@dataclass(frozen=True)
+class PlanFaults:
+    """``plan.faults``: per run, the probability of each fault (on one follower drawn at random, at an instant
+    drawn uniform over the formation's first ``within_s``)."""
+
+    reboot: float = 0.0
+    gps_glitch: float = 0.0
+    gps_glitch_m: float = 3.0  # the jump, horizontal, in a random direction
+    telemetry_loss: float = 0.0
+    telemetry_loss_s: float = 2.0
+    within_s: float | None = None  # None: half the Monte Carlo's formation horizon
+
+    @property
+    def any(self) -> bool:
+        return self.reboot > 0 or self.gps_glitch > 0 or self.telemetry_loss > 0
+
+    def describe(self) -> str:
+        parts = [f"reboot {self.reboot:.0%}" if self.reboot else "",
+                 f"GPS glitch of {self.gps_glitch_m:g} m {self.gps_glitch:.0%}" if self.gps_glitch else "",
+                 f"telemetry lost for {self.telemetry_loss_s:g} s {self.telemetry_loss:.0%}"
+                 if self.telemetry_loss else ""]
+        return ", ".join(p for p in parts if p) + " of the runs"
+
+
+def parse_plan_wind(node: Node) -> PlanWind | None:
+    """``plan.wind``: ``{mean_m_s, gust_m_s (or turbulence_m_s), direction_deg (degrees, or random),
+    direction_sets, model}``; absent or null: no wind."""
+    if node.value is None:
+        return None
+    node._mapping()
+    if node.has("gust_m_s") and node.has("turbulence_m_s"):
+        raise node.error("give gust_m_s or turbulence_m_s (the same thing), not both", "turbulence_m_s")
+    gust_key = "turbulence_m_s" if node.has("turbulence_m_s") else "gust_m_s"
+    d = PlanWind()
+    dn = node.child("direction_deg", "random")
+    if isinstance(dn.value, str):
+        if dn.value != "random":
+            raise dn.error(f"expected a direction in degrees (where the wind comes from) or random, found "
+                           f"{dn.value!r}")
+        direction = None
+    else:
+        direction = dn.as_float(ge=-360.0, le=360.0) % 360.0
+    out = PlanWind(mean_m_s=node.get_float("mean_m_s", ge=0.0, le=30.0),
+                   gust_m_s=node.get_float(gust_key, d.gust_m_s, ge=0.0, le=15.0),
+                   direction_deg=direction,
+                   direction_sets=node.get_int("direction_sets", d.direction_sets, ge=1, le=MAX_DIRECTION_SETS),
+                   model=node.get_str("model", d.model, choices=WIND_MODELS))
+    node.done()
+    return out
+
+
+def parse_plan_faults(node: Node) -> PlanFaults | None:
+    """``plan.faults``: ``{reboot, gps_glitch, telemetry_loss}`` (probabilities per run, 0..1), ``gps_glitch_m``,
+    ``telemetry_loss_s``, ``within_s``; absent or null: none."""
+    if node.value is None:
+        return None
+    node._mapping()
+    d = PlanFaults()
+    w = node.child("within_s", None)
+    out = PlanFaults(reboot=node.get_float("reboot", d.reboot, ge=0.0, le=1.0),
+                     gps_glitch=node.get_float("gps_glitch", d.gps_glitch, ge=0.0, le=1.0),
+                     gps_glitch_m=node.get_float("gps_glitch_m", d.gps_glitch_m, gt=0.0, le=1000.0),
+                     telemetry_loss=node.get_float("telemetry_loss", d.telemetry_loss, ge=0.0, le=1.0),
+                     telemetry_loss_s=node.get_float("telemetry_loss_s", d.telemetry_loss_s, gt=0.0, le=600.0),
+                     within_s=None if w.value is None else w.as_float(gt=0.0, le=3600.0))
+    node.done()
+    if not out.any:
+        raise node.error("expected at least one fault with a probability above 0 (reboot, gps_glitch, "
+                         "telemetry_loss)")
+    return out

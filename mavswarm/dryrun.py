@@ -96,6 +96,22 @@ class _Job:
     shim_mode: str | None = None
     homes_ned_m: tuple | None = None
     prefix_id: int | None = 0
+    wind: tuple | None = None  # (mean_m_s, gust_m_s, direction_deg, model): from the start (the prefix's too)
+    faults: tuple = ()  # sitl_mock faults: entries (tuples of items), at_s from the formation's engagement
+
+
+def mock_config(physics_dt_s: float, personality: str, wind: tuple | None = None) -> Any:
+    """The dry runs' sitl_mock config: the step, the personality's real time to be armable after a reboot, and
+    the wind (at the flight altitude: no height profile)."""
+    from sitl_mock import MockConfig, ardupilot, px4
+
+    ready = (px4 if personality == "px4" else ardupilot).READY_AFTER_BOOT_S
+    kw: dict[str, Any] = {}
+    if wind is not None:
+        mean, gust, direction, model = wind
+        kw = dict(wind_speed_m_s=float(mean), wind_turbulence_m_s=float(gust), wind_direction_deg=float(direction),
+                  wind_turbulence_model=model, wind_profile="none")
+    return MockConfig(physics_dt_s=physics_dt_s, reboot_ready_delay_s=ready, **kw)
 
 
 class _Served(BaseException):
@@ -116,7 +132,7 @@ class _World:
 
     def __init__(self, scenario: Scenario, runup_s: float, personality: str, prefix_seed: int,
                  record: bool = False, link_model_figures: bool = True,
-                 homes_ned_m: Any = None) -> None:
+                 homes_ned_m: Any = None, wind: tuple | None = None) -> None:
         from sitl_mock import Fleet, MockConfig
         from sitl_mock import VirtualClock as MockClock
 
@@ -131,7 +147,7 @@ class _World:
             telemetry_rate_hz=scenario.bridge.telemetry_rate_hz or scenario.bridge.rate_hz))
         n = len(self.sc.formation.followers)
         # the mock integrates in two sub-steps per control tick (its velocity lag is integrated exactly)
-        mock_cfg = MockConfig(physics_dt_s=min(0.5 / self.sc.bridge.rate_hz, MockConfig().physics_dt_s * 1.25))
+        mock_cfg = mock_config(min(0.5 / self.sc.bridge.rate_hz, MockConfig().physics_dt_s * 1.25), personality, wind)
         self.fleet = Fleet(count=n + 1, personality=personality, clock=MockClock(), seed=prefix_seed,
                            config=mock_cfg, homes_ned_m=homes_ned_m)
         self.clock = VirtualClock()
@@ -168,6 +184,13 @@ class _World:
         shim = None if job.shim_mode == "none" else _shim_for(self.sc, job.shim_mode, job.density_per_m2, job.seed)
         self.bridge.links = make_links(dataclasses.replace(self.sc, shim=shim), self.clock)
         self.fleet.reseed(job.seed)
+        # the job's faults, counted from the formation's engagement (from now when that is not yet known)
+        t_engage = self.bridge.t_engage_s
+        lead = t_engage - self.clock.now() if math.isfinite(t_engage) else 0.0
+        for f in job.faults:
+            entry = dict(f)
+            entry["at_s"] = max(0.0, lead + entry["at_s"])
+            self.fleet.add_fault(entry)
 
     def fly(self, duration_s: float, settle_hold_s: float | None = None) -> DryRunResult:
         def setup_and_run() -> Any:
@@ -207,6 +230,8 @@ def dry_run(
     settle_hold_s: float | None = None,
     link_model_figures: bool = True,
     homes_ned_m: Any = None,
+    wind: tuple | None = None,
+    faults: tuple = (),
 ) -> DryRunResult:
     """Fly the scenario on three (or more) in-process sitl_mock vehicles on the virtual clock.
 
@@ -243,12 +268,17 @@ def dry_run(
     homes_ned_m : sequence of (n, e, d), optional
         Each vehicle's take-off spot relative to the leader's (leader first), as a field has them
         (default: the mock's instance offsets).
+    wind : (mean_m_s, gust_m_s, direction_deg, model), optional
+        The wind from the start (sitl_mock's, at the flight altitude).
+    faults : tuple, optional
+        sitl_mock ``faults:`` entries (tuples of items), ``at_s`` counted from the formation's engagement.
     """
     dens = max(scenario.wireless.interferer_densities_per_m2) if density_per_m2 is None else density_per_m2
     world = _World(scenario, runup_s, personality, seed if prefix_seed is None else prefix_seed, record,
-                   link_model_figures, homes_ned_m)
+                   link_model_figures, homes_ned_m, wind)
     job = _Job(scenario, int(seed), float(dens), shim_mode,
-               None if homes_ned_m is None else tuple(tuple(float(x) for x in h) for h in homes_ned_m), None)
+               None if homes_ned_m is None else tuple(tuple(float(x) for x in h) for h in homes_ned_m), None,
+               wind, tuple(faults))
     if runup_s > 0:
         world.bridge.on_branch = lambda _bridge: world.branch_to(job)
     else:  # no run-up, no branch point: the job from the start

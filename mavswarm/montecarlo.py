@@ -40,16 +40,18 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from .config import InitialCondition, Scenario
+from .config import InitialCondition, PlanFaults, PlanWind, Scenario
 from .dryrun import DryRunResult, _Job, _Served, _World, dry_run
 from .mcstats import MonteCarloStats
 from .takeoff import TakeoffDraw, draw_spots, homes_ned_m
 
 __all__ = ["MonteCarloSpec", "run_job", "run_spots", "replay_run", "fly_jobs", "fly_chunk", "run_monte_carlo",
            "monte_carlo_base", "random_initial_conditions", "scenario_errors", "chunk_size_for", "estimate_wall_s",
-           "Progress", "SPOT_STREAM"]
+           "Progress", "SPOT_STREAM", "run_wind", "run_faults"]
 
 SPOT_STREAM = 0x5B0751  # the take-off spots' generator stream: default_rng([seed, SPOT_STREAM, set])
+WIND_STREAM = 0x3111D  # the wind directions' offset: default_rng([seed, WIND_STREAM])
+FAULT_STREAM = 0xFA17  # run k's faults: default_rng([seed, FAULT_STREAM, k])
 ERRORS_ABOUT = ("zero", "scenario")
 
 
@@ -78,6 +80,8 @@ class MonteCarloSpec:
     takeoff: TakeoffDraw | None = field(default=None, repr=False)  # None: the mock's instance offsets
     shim_mode: str | None = field(default=None, repr=False)  # None: the scenario's shim or the wireless model
     errors_about: str = field(default="zero", repr=False)  # the initial errors are drawn about: zero | scenario
+    wind: PlanWind | None = field(default=None, repr=False)  # the weather every run flies in
+    faults: PlanFaults | None = field(default=None, repr=False)  # the faults each run may draw
 
     def __post_init__(self) -> None:
         if self.chunk_size <= 0:
@@ -104,7 +108,8 @@ class MonteCarloSpec:
         base = dataclasses.replace(self.base, raw_sections={}, source="")  # the numbers, not where they came from
         text = repr(dataclasses.replace(self, base=base, runs=0, chunk_size=1))
         extra = [(k, getattr(self, k)) for k, default in (("takeoff", None), ("shim_mode", None),
-                                                          ("errors_about", "zero")) if getattr(self, k) != default]
+                                                          ("errors_about", "zero"), ("wind", None),
+                                                          ("faults", None)) if getattr(self, k) != default]
         if extra:
             text += repr(extra)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -185,6 +190,43 @@ def run_spots(spec: MonteCarloSpec, k: int) -> tuple[tuple[float, float], ...] |
     return tuple(draw_spots(rng, len(spec.base.formation.followers) + 1, t.square_m, t.min_apart_m))
 
 
+def run_wind(spec: MonteCarloSpec, k: int) -> tuple | None:
+    """The wind run ``k`` flies in: ``(mean_m_s, gust_m_s, direction_deg, model)``, or None (calm). A random
+    direction is one of ``direction_sets`` evenly spaced from an offset drawn from
+    ``default_rng([seed, WIND_STREAM])`` (a stream of its own: the other draws are the same with and without
+    wind)."""
+    w = spec.wind
+    if w is None or (w.mean_m_s <= 0.0 and w.gust_m_s <= 0.0):
+        return None
+    offset = float(np.random.default_rng([spec.seed, WIND_STREAM]).uniform(0.0, 360.0))
+    return (w.mean_m_s, w.gust_m_s, w.direction_of(k, offset), w.model)
+
+
+def run_faults(spec: MonteCarloSpec, k: int) -> tuple:
+    """The faults of run ``k``: sitl_mock ``faults:`` entries (as tuples of items), their ``at_s`` counted from
+    the formation's engagement. From ``default_rng([seed, FAULT_STREAM, k])``, the same numbers drawn for every
+    kind whatever its probability (a probability changed leaves the other kinds' draws alone)."""
+    f = spec.faults
+    if f is None:
+        return ()
+    rng = np.random.default_rng([spec.seed, FAULT_STREAM, k])
+    n = len(spec.base.formation.followers)
+    within = f.within_s if f.within_s is not None else spec.horizon_s / 2.0
+    out = []
+    for kind, p in (("reboot", f.reboot), ("gps_jump", f.gps_glitch), ("outage", f.telemetry_loss)):
+        u, vehicle, at_s, angle = rng.random(), int(rng.integers(1, n + 1)), float(rng.uniform(0.0, within)), \
+            float(rng.uniform(0.0, 2.0 * math.pi))
+        if u >= p:
+            continue
+        entry: dict[str, Any] = {"kind": kind, "vehicle": vehicle, "at_s": at_s}
+        if kind == "gps_jump":
+            entry["offset_ned_m"] = (f.gps_glitch_m * math.cos(angle), f.gps_glitch_m * math.sin(angle), 0.0)
+        elif kind == "outage":
+            entry["duration_s"] = f.telemetry_loss_s
+        out.append(tuple(entry.items()))
+    return tuple(out)
+
+
 def run_job(spec: MonteCarloSpec, k: int) -> _Job:
     """Run ``k`` of the Monte Carlo: a function of the spec and ``k`` alone."""
     rng = np.random.default_rng([spec.seed, k])
@@ -192,11 +234,12 @@ def run_job(spec: MonteCarloSpec, k: int) -> _Job:
     sc = random_initial_conditions(spec.base, rng, spec.spacing_error_m, spec.velocity_error_m_s, about)
     dens = float(spec.densities_per_m2[k % len(spec.densities_per_m2)])
     spots = run_spots(spec, k)
+    weather = dict(wind=run_wind(spec, k), faults=run_faults(spec, k))
     if spots is None:
-        return _Job(sc, spec.seed + 1 + k, dens, spec.shim_mode)
+        return _Job(sc, spec.seed + 1 + k, dens, spec.shim_mode, **weather)
     t = spec.takeoff
     return _Job(sc, spec.seed + 1 + k, dens, spec.shim_mode, homes_ned_m(spots),
-                None if t.spot_sets == 0 else t.set_index(k))
+                None if t.spot_sets == 0 else t.set_index(k), **weather)
 
 
 def _fly_alone(job: _Job, duration_s: float, runup_s: float, personality: str, prefix_seed: int,
@@ -204,7 +247,7 @@ def _fly_alone(job: _Job, duration_s: float, runup_s: float, personality: str, p
     """``job`` flown from the start (its own take-off, assembly and run-up)."""
     return dry_run(job.scenario, job.seed, job.density_per_m2, duration_s, runup_s, personality,
                    shim_mode=job.shim_mode, record=record, prefix_seed=prefix_seed, settle_hold_s=hold_s,
-                   link_model_figures=False, homes_ned_m=job.homes_ned_m)
+                   link_model_figures=False, homes_ned_m=job.homes_ned_m, wind=job.wind, faults=job.faults)
 
 
 def replay_run(spec: MonteCarloSpec, k: int, record: bool = True) -> DryRunResult:
@@ -227,7 +270,7 @@ _NO_BRANCH = "no branch point"
 
 def _branch_world(base: Scenario, duration_s: float, runup_s: float, personality: str, prefix_seed: int,
                   hold_s: float | None, key: tuple | None, homes: tuple | None = None,
-                  cache_size: int = _CACHE_SIZE) -> Any:
+                  cache_size: int = _CACHE_SIZE, wind: tuple | None = None) -> Any:
     """The world copied at the branch point (a :class:`_World`); the prefix's own result when the
     shared prefix ended before it (e.g. the assembly failed: so would every job); or
     :data:`_NO_BRANCH` when the run-up is too short to hold a branch point. ``homes``: the
@@ -235,7 +278,7 @@ def _branch_world(base: Scenario, duration_s: float, runup_s: float, personality
     if key is not None and key in _BRANCH_CACHE:
         _BRANCH_CACHE.move_to_end(key)
         return _BRANCH_CACHE[key]
-    world = _World(base, runup_s, personality, prefix_seed, link_model_figures=False, homes_ned_m=homes)
+    world = _World(base, runup_s, personality, prefix_seed, link_model_figures=False, homes_ned_m=homes, wind=wind)
     b = world.bridge
     if runup_s <= b.ic_lead_s + b.cfg.velocity_time_constant_s + 2.0 / b.cfg.rate_hz:
         out: Any = _NO_BRANCH
@@ -267,7 +310,7 @@ def fly_jobs(base: Scenario, jobs: list[_Job], duration_s: float, runup_s: float
     prefix_seed=prefix_seed, settle_hold_s=hold_s, link_model_figures=False,
     homes_ned_m=job.homes_ned_m)`` each, in the order given.
 
-    Jobs with the same ``prefix_id`` and take-off spots share their prefix (take-off, assembly, most
+    Jobs with the same ``prefix_id``, take-off spots and wind share their prefix (take-off, assembly, most
     of the run-up): it is flown once (once per process for a given ``cache_key``, at most
     ``cache_size`` prefixes kept); at the branch point the whole world is copied, and each job flies
     on from a fresh copy of that (:meth:`_World.copy`, :meth:`_World.resume`). A job whose
@@ -281,10 +324,11 @@ def fly_jobs(base: Scenario, jobs: list[_Job], duration_s: float, runup_s: float
             results[i] = _fly_alone(job, duration_s, runup_s, personality, prefix_seed, hold_s)
             gc.collect()  # (a run leaves reference cycles behind)
         else:
-            groups.setdefault((job.prefix_id, job.homes_ned_m), []).append(i)
-    for (pid, homes), idx in groups.items():
-        key = None if cache_key is None else (*cache_key, pid, homes)
-        branch = _branch_world(base, duration_s, runup_s, personality, prefix_seed, hold_s, key, homes, cache_size)
+            groups.setdefault((job.prefix_id, job.homes_ned_m, job.wind), []).append(i)
+    for (pid, homes, wind), idx in groups.items():
+        key = None if cache_key is None else (*cache_key, pid, homes, wind)
+        branch = _branch_world(base, duration_s, runup_s, personality, prefix_seed, hold_s, key, homes, cache_size,
+                               wind)
         for i, r in zip(idx, _fly_from(branch, [jobs[i] for i in idx], duration_s, runup_s, personality,
                                        prefix_seed, hold_s)):
             results[i] = r
@@ -322,6 +366,8 @@ def fly_chunk(spec: MonteCarloSpec, index: int, token: str) -> MonteCarloStats:
     k0, k1 = spec.chunk_range(index)
     jobs = [run_job(spec, k) for k in range(k0, k1)]
     sets = spec.takeoff.spot_sets if spec.takeoff is not None else 0
+    if spec.wind is not None and spec.wind.direction_deg is None:  # a prefix per spot set and wind direction
+        sets = max(sets, 1) * spec.wind.direction_sets
     results = fly_jobs(spec.base, jobs, spec.horizon_s, spec.runup_s, spec.personality, spec.seed, spec.hold_s,
                        cache_key=(token,), cache_size=max(_CACHE_SIZE, sets + 1))
     st = MonteCarloStats()

@@ -34,6 +34,15 @@ optional ``plan:`` section::
                                  # simulation.initial_conditions, what `mavswarm fly` flies)
       takeoff: null              # {square_m: 16, min_apart_m: 2.5, spot_sets: 0}: every run takes off from spots
                                  # drawn as bench/sitl.py draws them (mavswarm.takeoff); null: the mock's offsets
+      wind: null                 # {mean_m_s: 6, gust_m_s: 1, direction_deg: random, direction_sets: 8,
+                                 #  model: dryden}: the wind at the flight altitude every run flies in (the mock's
+                                 # sitl_mock.wind: Dryden gusts, or ArduPilot SITL's "sitl" ones); random: run k
+                                 # from one of direction_sets directions evenly spaced (each set shares its prefix)
+      faults: null               # {reboot: 0.1, gps_glitch: 0.05, gps_glitch_m: 3, telemetry_loss: 0.1,
+                                 #  telemetry_loss_s: 2, within_s: null}: per run, the probability of each fault
+                                 # on one follower drawn at random, at an instant uniform in the formation's first
+                                 # within_s (default: half the Monte Carlo's horizon); a rebooted mock takes its
+                                 # autopilot's real time to be armable again (ArduCopter 41 s, PX4 5.5 s)
 
 and optionally a ``sweep:`` section (:mod:`mavswarm.sweep`).
 
@@ -68,13 +77,13 @@ from . import reliability as rel
 from .analysis import AnalysisReport, analyze_scenario
 from .campaign_compare import CampaignError, FlownCampaign, compare_line, compare_markdown, load_campaign
 from .campaign_compare import compare as compare_campaign
-from .config import Node, Scenario, load_scenario
+from .config import Node, PlanFaults, PlanWind, Scenario, load_scenario, parse_plan_faults, parse_plan_wind
 from .dryrun import DryRunResult, dry_run
 from .jsonable import json_default as _json_default  # report.json's default= (sweep.py uses it too)
 from .jsonable import json_ready
 from .mcstats import MonteCarloStats
 from .mcstats import outcome_class as _outcome_class  # noqa: F401  (the name earlier versions had here)
-from .montecarlo import MonteCarloSpec, monte_carlo_base, run_spots
+from .montecarlo import MonteCarloSpec, monte_carlo_base, run_spots, run_wind
 from .plan_basis import basis_markdown, verdict_basis
 from .stability import is_hurwitz
 from .takeoff import SpotsImpossible, TakeoffDraw, homes_ned_m, parse_takeoff_section
@@ -121,6 +130,8 @@ class PlanSettings:
     shim: str = "auto"
     initial_errors_about: str = "zero"
     takeoff: TakeoffDraw | None = None
+    wind: PlanWind | None = None
+    faults: PlanFaults | None = None
 
     @property
     def shim_mode(self) -> str | None:
@@ -156,6 +167,8 @@ def parse_plan_section(node: Node) -> PlanSettings:
         shim=node.get_str("shim", d.shim, choices=SHIMS),
         initial_errors_about=node.get_str("initial_errors_about", d.initial_errors_about, choices=ERRORS_ABOUT),
         takeoff=parse_takeoff_section(node.child("takeoff", None)),
+        wind=parse_plan_wind(node.child("wind", None)),
+        faults=parse_plan_faults(node.child("faults", None)),
     )
     node.done()
     return out
@@ -199,7 +212,8 @@ def monte_carlo_spec(scenario: Scenario, settings: PlanSettings, runs: int | Non
         horizon_s=settings.dry_run_s if settings.monte_carlo_s is None else settings.monte_carlo_s,
         runup_s=settings.runup_s, hold_s=settings.monte_carlo_hold_s or None, personality=settings.personality,
         spacing_error_m=settings.initial_spacing_error_m, velocity_error_m_s=settings.initial_velocity_error_m_s,
-        takeoff=settings.takeoff, shim_mode=settings.shim_mode, errors_about=settings.initial_errors_about)
+        takeoff=settings.takeoff, shim_mode=settings.shim_mode, errors_about=settings.initial_errors_about,
+        wind=settings.wind, faults=settings.faults)
 
 
 def _mc_base(scenario: Scenario, settings: PlanSettings) -> Scenario:
@@ -384,9 +398,12 @@ def check_dry_run(rep: PlanReport, say: Callable[[str], None], figures: bool = T
         + ("with the delay shim" if settings.shim_mode is None else "without a delay shim")
         + ("" if spots is None else ", taking off from Monte Carlo run 0's spots "
            + ", ".join(f"({n:.1f}, {e:.1f})" for n, e in spots) + " m"))
+    wind = run_wind(monte_carlo_spec(rep.scenario, settings, runs=1), 0)  # Monte Carlo run 0's (no faults)
+    if wind is not None:
+        say(f"dry run in wind: {wind[0]:g} m/s from {wind[2]:.0f}°, gusts {wind[1]:g} m/s ({wind[3]})")
     rep.dry = dry_run(rep.scenario, settings.seed, settings.density_per_m2, settings.dry_run_s, settings.runup_s,
                       settings.personality, shim_mode=settings.shim_mode, record=True,
-                      homes_ned_m=None if spots is None else homes_ned_m(spots))
+                      homes_ned_m=None if spots is None else homes_ned_m(spots), wind=wind)
     sm = rep.dry.summary
     ok = rep.add_check("dry run converges", rep.dry.converged,
                        f"{sm['outcome']}; settling {_f(sm['settling_time_s'])} s, worst spacing error "
@@ -622,10 +639,19 @@ def _monte_carlo_text(se: PlanSettings) -> str:
             f"errors in ±{se.initial_velocity_error_m_s:g} m/s per axis{about}, its own seed, "
             + ("the planned densities in turn" if se.shim_mode is None else "no delay shim")
             + (f", {se.takeoff.describe()}" if se.takeoff is not None else "")
+            + (f"; in wind ({se.wind.describe()}, sitl_mock.wind)" if se.wind is not None else "")
+            + (f"; faults: {se.faults.describe()} (sitl_mock's, as the real autopilot shows them)"
+               if se.faults is not None else "")
             + f"; formation up to {horizon:g} s"
             + (f", ending {se.monte_carlo_hold_s:g} s after every error settled within tolerance"
                if se.monte_carlo_hold_s else "") + ". ")
     t = se.takeoff
+    if se.wind is not None and se.wind.direction_deg is None and (t is None or t.spot_sets > 0):
+        text += (f"The wind blows from the start: the runs of each of the {se.wind.direction_sets} wind directions"
+                 + (" and spot sets" if t is not None else "") + " share their take-off, assembly and run-up. ")
+        if t is None:
+            return text + ("Each run goes on from a copy taken where its initial conditions start to matter (bit "
+                           "for bit the run flown from the start).")
     if t is None:
         return text + ("The runs share one take-off, assembly and run-up, each going on from a copy taken where "
                        "its initial conditions start to matter (bit for bit the run flown from the start).")

@@ -148,9 +148,21 @@ def plan_data(plan_dir: str | Path) -> dict:
             summ[f"check: {c.get('check')}"] = ("pass" if c.get("passed") else "FAIL") + f" ({c.get('detail')})"
         elif isinstance(c, (list, tuple)) and len(c) == 3:
             summ[f"check: {c[0]}"] = ("pass" if c[1] else "FAIL") + f" ({c[2]})"
+    _weather_lines(summ, rep.get("settings") or {})
     data["summary"] = summ
     data["meta"]["title"] = f"mavswarm plan {d.resolve().name}: {rep.get('verdict')}"
     return data
+
+
+def _weather_lines(summ: dict, settings: dict) -> None:
+    """The plan's wind and faults (report.json's settings.wind / .faults) as summary lines."""
+    w, f = settings.get("wind"), settings.get("faults")
+    if isinstance(w, dict):
+        d = w.get("direction_deg")
+        summ["wind"] = (f"{w.get('mean_m_s')} m/s mean, {w.get('gust_m_s')} m/s gusts ({w.get('model')}), "
+                        + (f"from {d}°" if d is not None else f"random direction ({w.get('direction_sets')} sets)"))
+    if isinstance(f, dict):
+        summ["faults"] = ", ".join(f"{k} {v}" for k, v in f.items() if v not in (None, 0, 0.0))
 
 
 def write_dry_run(plan_report: Any, out_dir: str | Path) -> Path | None:

@@ -9,6 +9,8 @@ at every point of a grid (or a list) of parameters::
       gain_scale: [1.0]                  # every follower's gains times this
       delay_requirement_s: [0.0182]      # the requirement the stability bound and the links are checked at
       personality: [ardupilot]           # the mock vehicles' model: ardupilot | px4
+      wind_m_s: [0, 2, 4, 6, 8]          # the mean wind (plan.wind's mean_m_s; its gusts scaled in proportion,
+                                         # plan.wind's direction and model): the largest wind still GO
       mode: grid                         # grid: every combination; list: the i-th values together
       monte_carlo_runs: null             # runs per point (default: plan.monte_carlo_runs)
       convergence_target: 0.999          # the design rule: the largest spacing whose convergence rate meets it
@@ -40,9 +42,9 @@ from typing import Any, Callable
 from .config import Node, Scenario
 
 __all__ = ["SweepSettings", "parse_sweep_section", "sweep_points", "point_scenario", "run_sweep", "SweepReport",
-           "write_sweep", "design_rule", "run_sweep_cli"]
+           "write_sweep", "design_rule", "wind_rule", "point_wind", "run_sweep_cli"]
 
-AXES = ("spacing_m", "density_per_m2", "gain_scale", "delay_requirement_s", "personality")
+AXES = ("spacing_m", "density_per_m2", "gain_scale", "delay_requirement_s", "personality", "wind_m_s")
 MAX_POINTS = 10_000
 
 
@@ -55,6 +57,7 @@ class SweepSettings:
     gain_scale: tuple[float, ...] | None = None
     delay_requirement_s: tuple[float, ...] | None = None
     personality: tuple[str, ...] | None = None
+    wind_m_s: tuple[float, ...] | None = None
     mode: str = "grid"
     monte_carlo_runs: int | None = None
     convergence_target: float = 0.999
@@ -87,6 +90,7 @@ def parse_sweep_section(node: Node) -> SweepSettings:
         gain_scale=_axis(node, "gain_scale", 0.0, 100.0),
         delay_requirement_s=_axis(node, "delay_requirement_s", 0.0, 10.0),
         personality=personalities,
+        wind_m_s=_axis(node, "wind_m_s", 0.0, 30.0, strictly=False),
         mode=node.get_str("mode", "grid", choices=("grid", "list")),
         monte_carlo_runs=None if runs.value is None else runs.as_int(ge=0, le=10_000_000),
         convergence_target=node.get_float("convergence_target", 0.999, gt=0.0, le=1.0),
@@ -144,7 +148,20 @@ def point_scenario(scenario: Scenario, settings: Any, point: dict[str, Any]) -> 
         st = dataclasses.replace(st, density_per_m2=lam)
     if "personality" in point:
         st = dataclasses.replace(st, personality=point["personality"])
+    if "wind_m_s" in point:
+        st = dataclasses.replace(st, wind=point_wind(st.wind, float(point["wind_m_s"])))
     return sc, st
+
+
+def point_wind(wind: Any, mean_m_s: float) -> Any:
+    """The plan's wind at another mean speed: its gusts scaled in proportion (turbulence grows with the wind,
+    MIL-F-8785C's sigma = 0.1 W20), its direction and model kept; without a plan wind, steady air from a random
+    direction."""
+    from .config import PlanWind
+
+    w = wind if wind is not None else PlanWind()
+    gust = w.gust_m_s * mean_m_s / w.mean_m_s if w.mean_m_s > 0 else w.gust_m_s
+    return dataclasses.replace(w, mean_m_s=mean_m_s, gust_m_s=gust)
 
 
 @dataclass
@@ -169,7 +186,8 @@ class SweepReport:
     def to_dict(self) -> dict:
         return {"scenario": self.scenario.name, "source": self.scenario.source, "sweep": dataclasses.asdict(self.sweep),
                 "plan_settings": dataclasses.asdict(self.settings), "rows": self.rows,
-                "design_rule": design_rule(self), "throughput": self.throughput(), "executor": self.executor}
+                "design_rule": design_rule(self), "wind_rule": wind_rule(self), "throughput": self.throughput(),
+                "executor": self.executor}
 
 
 def _row(i: int, point: dict, rep: Any) -> dict:
@@ -198,6 +216,8 @@ def _row(i: int, point: dict, rep: Any) -> dict:
         worst_spacing_error_m_max=mc.get("worst_spacing_error_m_max"),
         min_separation_m_min=mc.get("min_separation_m_min"),
         worst_run=(mc.get("worst_runs") or [{}])[0].get("run"),
+        wind_m_s=rep.settings.wind.mean_m_s if rep.settings.wind is not None else 0.0,
+        wind_gust_m_s=rep.settings.wind.gust_m_s if rep.settings.wind is not None else 0.0,
     )
     if "density_per_m2" not in point:
         row["density_per_m2"] = rep.settings.density_per_m2
@@ -241,10 +261,10 @@ def design_rule(rep: SweepReport) -> list[dict]:
     target = rep.sweep.convergence_target
     groups: dict[tuple, list[dict]] = {}
     for r in rep.rows:
-        key = (r["density_per_m2"], r["gain_scale"], r["delay_requirement_s"], r["personality"])
+        key = (r["density_per_m2"], r["gain_scale"], r["delay_requirement_s"], r["personality"], r["wind_m_s"])
         groups.setdefault(key, []).append(r)
     out = []
-    for (lam, g, req, pers), rows in groups.items():
+    for (lam, g, req, pers, _wind), rows in groups.items():
         rows = sorted(rows, key=lambda r: r["spacing_m"])
         conv = [r["spacing_m"] for r in rows if r["convergence_rate"] is not None and r["convergence_rate"] >= target]
         go = [r["spacing_m"] for r in rows if r["verdict"] == "GO"]
@@ -256,8 +276,51 @@ def design_rule(rep: SweepReport) -> list[dict]:
     return out
 
 
-def _rule_lines(rep: SweepReport) -> list[str]:
+def wind_rule(rep: SweepReport) -> list[dict]:
+    """With a ``wind_m_s`` axis, per combination of the other axes: the largest mean wind for which the plan is GO
+    (and every lighter wind tried too), and the largest whose convergence rate meets the target."""
+    if rep.sweep.wind_m_s is None:
+        return []
+    target = rep.sweep.convergence_target
+    groups: dict[tuple, list[dict]] = {}
+    for r in rep.rows:
+        key = (r["spacing_m"], r["density_per_m2"], r["gain_scale"], r["delay_requirement_s"], r["personality"])
+        groups.setdefault(key, []).append(r)
+    out = []
+    for (spacing, lam, g, req, pers), rows in groups.items():
+        rows = sorted(rows, key=lambda r: r["wind_m_s"])
+        go = None
+        for r in rows:  # the GO region from calm up: a NO-GO ends it
+            if r["verdict"] != "GO":
+                break
+            go = r["wind_m_s"]
+        conv = [r["wind_m_s"] for r in rows if r["convergence_rate"] is not None and r["convergence_rate"] >= target]
+        out.append({"spacing_m": spacing, "density_per_m2": lam, "gain_scale": g, "delay_requirement_s": req,
+                    "personality": pers, "convergence_target": target, "largest_wind_m_s_go": go,
+                    "largest_wind_m_s_meeting_convergence": max(conv) if conv else None,
+                    "winds_tried_m_s": [r["wind_m_s"] for r in rows],
+                    "verdicts": [r["verdict"] for r in rows],
+                    "convergence_rates": [r["convergence_rate"] for r in rows]})
+    return out
+
+
+def _wind_lines(rep: SweepReport) -> list[str]:
     lines = []
+    for d in wind_rule(rep):
+        go = d["largest_wind_m_s_go"]
+        c = d["largest_wind_m_s_meeting_convergence"]
+        lines.append(f"at spacing {d['spacing_m']:.2f} m ({d['personality']}): largest wind still GO: "
+                     + ("none (NO-GO already at " + f"{d['winds_tried_m_s'][0]:g} m/s)" if go is None else f"{go:g} m/s")
+                     + f"; largest with ≥ {d['convergence_target']:.1%} convergence: "
+                     + ("none" if c is None else f"{c:g} m/s") + " (tried " + ", ".join(
+                         f"{w:g}: {v}" for w, v in zip(d["winds_tried_m_s"], d["verdicts"])) + ")")
+    return lines
+
+
+def _rule_lines(rep: SweepReport) -> list[str]:
+    lines = _wind_lines(rep)
+    if lines:
+        return lines  # with the wind swept, the spacing's rule is per wind: in sweep.json's design_rule
     for d in design_rule(rep):
         cond = f"λ = {d['density_per_m2']:g}" if d["density_per_m2"] is not None else "the planned densities"
         extra = [f"gains ×{d['gain_scale']:g}" if d["gain_scale"] != 1.0 else "",
@@ -275,7 +338,7 @@ CSV_COLUMNS = ("point", "spacing_m", "density_per_m2", "gain_scale", "delay_requ
                "failed_checks", "stability_bound_s", "stability_margin_s", "worst_follower_link_reliability",
                "reliability_target", "monte_carlo_runs", "convergence_rate", "convergence_rate_ci_low",
                "convergence_rate_ci_high", "settling_time_s_p50", "settling_time_s_p95", "settling_time_s_p99",
-               "worst_spacing_error_m_max", "min_separation_m_min", "worst_run")
+               "worst_spacing_error_m_max", "min_separation_m_min", "worst_run", "wind_m_s", "wind_gust_m_s")
 
 
 def _main_axes(rep: SweepReport) -> list[str]:
@@ -319,7 +382,11 @@ def sweep_figure(rep: SweepReport, path: Path) -> None:
             conv[i, j] = c if np.isnan(conv[i, j]) else min(conv[i, j], c)
             nogo[i, j] |= r["verdict"] != "GO"
         lim = float(np.nanmax(np.abs(marg))) if np.isfinite(marg).any() else 1.0
-        im = ax.imshow(marg, origin="lower", cmap="RdYlGn", vmin=-lim, vmax=lim, aspect="auto")
+        by_wind = "wind_m_s" in axes  # the links do not see the wind: colour by the convergence instead
+        if by_wind:
+            im = ax.imshow(conv, origin="lower", cmap="RdYlGn", vmin=0.0, vmax=1.0, aspect="auto")
+        else:
+            im = ax.imshow(marg, origin="lower", cmap="RdYlGn", vmin=-lim, vmax=lim, aspect="auto")
         for i in range(len(ys)):
             for j in range(len(xs)):
                 txt = "n/a" if np.isnan(conv[i, j]) else f"conv. {conv[i, j]:.1%}"
@@ -329,9 +396,14 @@ def sweep_figure(rep: SweepReport, path: Path) -> None:
         ax.set_yticks(range(len(ys)), [fmt(y) for y in ys])
         ax.set_xlabel(xa)
         ax.set_ylabel(ya)
-        fig.colorbar(im, ax=ax, label="worst follower-link reliability − target")
-        ax.set_title(f"{rep.scenario.name}: reliability margin (colour), Monte Carlo convergence "
-                     f"({runs} runs a point)", fontsize=10)
+        if by_wind:
+            fig.colorbar(im, ax=ax, label="Monte Carlo convergence rate")
+            ax.set_title(f"{rep.scenario.name}: Monte Carlo convergence (colour) and verdict in wind "
+                         f"({runs} runs a point)", fontsize=10)
+        else:
+            fig.colorbar(im, ax=ax, label="worst follower-link reliability − target")
+            ax.set_title(f"{rep.scenario.name}: reliability margin (colour), Monte Carlo convergence "
+                         f"({runs} runs a point)", fontsize=10)
     else:
         xa = axes[0] if axes else "spacing_m"
         rows = sorted(rep.rows, key=lambda r: r[xa])
@@ -341,6 +413,18 @@ def sweep_figure(rep: SweepReport, path: Path) -> None:
         hi = [np.nan if r["convergence_rate_ci_high"] is None else r["convergence_rate_ci_high"] for r in rows]
         ax.plot(x, ys, "o-", label="Monte Carlo convergence rate")
         ax.fill_between(x, lo, hi, alpha=0.25, label="95 % interval")
+        nogo = [i for i, r in enumerate(rows) if r["verdict"] != "GO"]
+        ax.plot([x[i] for i in nogo], [0.0 if np.isnan(ys[i]) else ys[i] for i in nogo], "X", color="tab:red",
+                ms=10, label="NO-GO")
+        ax.axhline(rep.settings.min_convergence_rate, color="0.5", lw=0.8, ls=":")
+        if xa == "wind_m_s":
+            for d in wind_rule(rep)[:1]:
+                go = d["largest_wind_m_s_go"]
+                if go is not None:
+                    j = [r[xa] for r in rows].index(go)
+                    ax.axvline(x[j], color="tab:green", lw=1.2)
+                    ax.text(x[j], 0.02, f" largest GO wind {go:g} m/s", color="tab:green", fontsize=9,
+                            transform=ax.get_xaxis_transform())
         ax2 = ax.twinx()
         ax2.plot(x, [margin(r) for r in rows], "s--", color="tab:red", label="reliability margin")
         ax2.axhline(0.0, color="tab:red", lw=0.8)
@@ -350,7 +434,10 @@ def sweep_figure(rep: SweepReport, path: Path) -> None:
         ax.set_ylabel("convergence rate")
         ax.legend(loc="lower left")
         ax2.legend(loc="lower right")
-        ax.set_title(f"{rep.scenario.name}: {runs} Monte Carlo runs a point", fontsize=10)
+        wind = rep.settings.wind
+        extra = (f", gusts {wind.gust_m_s / wind.mean_m_s:.0%} of the mean ({wind.model})"
+                 if xa == "wind_m_s" and wind is not None and wind.mean_m_s > 0 else "")
+        ax.set_title(f"{rep.scenario.name}: {runs} Monte Carlo runs a point{extra}", fontsize=10)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -378,8 +465,9 @@ def write_sweep(rep: SweepReport, out_dir: str | Path, figures: bool = True) -> 
         skipped.append("--no-figures")
     th = rep.throughput()
     lines = [f"# Sweep: {rep.scenario.name}", "", "## Design rule", ""] + [f"* {x}" for x in _rule_lines(rep)]
-    lines += ["", "## Points", "", "| # | spacing | λ /m² | gains × | requirement | vehicles | verdict | worst link "
-              "| convergence (95 % interval) | settling p50 / p95 / p99 |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", "## Points", "", "| # | spacing | λ /m² | gains × | requirement | vehicles | wind (gusts) | verdict "
+              "| worst link | convergence (95 % interval) | settling p50 / p95 / p99 |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f3(x: Any) -> str:
         return "n/a" if x is None else f"{x:.3f}"
@@ -388,7 +476,8 @@ def write_sweep(rep: SweepReport, out_dir: str | Path, figures: bool = True) -> 
                 f"{r['convergence_rate']:.1%} ({r['convergence_rate_ci_low']:.1%}–{r['convergence_rate_ci_high']:.1%})")
         lam = "planned" if r["density_per_m2"] is None else f"{r['density_per_m2']:g}"
         lines.append(f"| {r['point']} | {r['spacing_m']:.2f} m | {lam} | {r['gain_scale']:g} | "
-                     f"{r['delay_requirement_s'] * 1e3:.1f} ms | {r['personality']} | {r['verdict']}"
+                     f"{r['delay_requirement_s'] * 1e3:.1f} ms | {r['personality']} | "
+                     f"{r['wind_m_s']:g} ({r['wind_gust_m_s']:.2g}) m/s | {r['verdict']}"
                      f"{' (' + r['failed_checks'] + ')' if r['failed_checks'] else ''} | "
                      f"{f3(r['worst_follower_link_reliability'])} | {conv} | {f3(r['settling_time_s_p50'])} / "
                      f"{f3(r['settling_time_s_p95'])} / {f3(r['settling_time_s_p99'])} s |")

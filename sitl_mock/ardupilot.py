@@ -7,7 +7,10 @@ from typing import Any
 
 from .vehicle import TELEMETRY_MESSAGES, M, MockVehicle, _AP_STREAMS, _FORCE_MAGIC, _ival, _latlon_from_params, _wrap_pi
 
-__all__ = ["ArduPilotVehicle", "CALIBRATED"]
+__all__ = ["ArduPilotVehicle", "CALIBRATED", "READY_AFTER_BOOT_S"]
+
+#: ArduCopter SITL from boot to armable (its EKF3 using GPS): ≈ 41 s measured (docs/bridge.md), after a reboot too.
+READY_AFTER_BOOT_S = 41.0
 
 
 #: The response and noise this personality reproduces (ArduCopter SITL 4.7-dev: the step response and the
@@ -23,6 +26,15 @@ CALIBRATED = {
     "velocity_wobble": 0.0, "velocity_wobble_tau_s": 0.0, "velocity_wobble_onset_m_s": 0.0,
     "velocity_delay_s": 0.26,
     "velocity_bias_m_s": 0.0, "velocity_bias_tau_s": 0.0,
+    # wind: SITL's quad frame's drag (SIM_Frame: momentum drag 0.2, area drag from 45 deg at 15.08 m/s);
+    # AC_PosControl's velocity loop (PSC_VELXY_P 2, PSC_VELXY_I 1) behind the attitude loop
+    "wind_drag_linear_1_s": 0.25, "wind_drag_quadratic_1_m": 0.033,
+    "wind_reject_p_1_s": 2.0, "wind_reject_i_1_s2": 1.0, "wind_reject_lag_s": 0.15,
+    # EKF3: a rejected GPS is reset to after posRetryTimeUseVel_ms
+    "gps_glitch_reset_s": 10.0,
+    # the lean that holds the motion against the drag: ANGLE_MAX is 30 deg; 32.5 here gives the airspeed ceiling
+    # SITL flew into a 6 m/s wind (10.4-10.7 m/s, tests/data/wind-arducopter-formation-6*.csv) with this drag law
+    "tilt_max_deg": 32.5,
 }
 
 
@@ -70,6 +82,14 @@ class ArduPilotVehicle(MockVehicle):
         self._cfg_param("DISARM_DELAY", "disarm_delay_s", 1.0, M.MAV_PARAM_TYPE_INT8, lo=0, hi=127)
         self._cfg_param("MOCK_VEL_TAU", "velocity_tau_s", lo=0.01, hi=10)
         self._cfg_param("MOCK_ACCEL_MAX", "accel_max_m_s2", lo=0.1, hi=50)
+        # SITL's wind (SIM_WIND_SPD m/s, SIM_WIND_DIR deg from, SIM_WIND_TURB m/s; SIM_WIND_T 0 sqrt, 1 none)
+        self._cfg_param("SIM_WIND_SPD", "wind_speed_m_s", lo=0, hi=100)
+        self._cfg_param("SIM_WIND_DIR", "wind_direction_deg", lo=-360, hi=360)
+        self._cfg_param("SIM_WIND_TURB", "wind_turbulence_m_s", lo=0, hi=50)
+        self._cfg_param("SIM_WIND_T_ALT", "wind_full_alt_m", lo=1, hi=10000)
+        self._cfg_param("SIM_WIND_TC", "wind_change_tc_s", lo=0.1, hi=1000)
+        self._add_param("SIM_WIND_T", M.MAV_PARAM_TYPE_INT8, lambda: 0.0 if self.cfg.wind_profile == "sqrt" else 1.0,
+                        lambda v: setattr(self.cfg, "wind_profile", "sqrt" if int(v) == 0 else "none"), 0, 2)
         # SR0_* stream rates (Hz) of the one link: the same groups as REQUEST_DATA_STREAM
         for pname, stream in (("SR0_RAW_SENS", M.MAV_DATA_STREAM_RAW_SENSORS),
                               ("SR0_EXT_STAT", M.MAV_DATA_STREAM_EXTENDED_STATUS),

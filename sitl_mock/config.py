@@ -17,7 +17,9 @@ RESPONSE_FIELDS = ("velocity_tau_s", "velocity_tau_z_s", "accel_max_m_s2", "acce
                    "xy_fast_gain", "xy_creep_tau_s", "gps_noise_m", "gps_noise_tau_s", "velocity_noise_m_s",
                    "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s",
                    "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s", "velocity_wobble_onset_m_s",
-                   "xy_catchup_p_1_s", "xy_catchup_i_1_s2")
+                   "xy_catchup_p_1_s", "xy_catchup_i_1_s2", "wind_drag_linear_1_s", "wind_drag_quadratic_1_m",
+                   "wind_reject_p_1_s", "wind_reject_i_1_s2", "wind_reject_lag_s", "tilt_max_deg",
+                   "gps_glitch_reset_s")
 
 
 class ConfigError(ValueError):
@@ -136,14 +138,47 @@ class MockConfig:
         Disarm this long after touchdown (PX4 COM_DISARM_LAND; ArduPilot 0).
     instance_offset_ned_m : tuple of float
         Home of instance ``i`` is the fleet home moved by ``i`` times this.
-    gps_glitch_reset_s : float
+    gps_glitch_reset_s : float or None
         After a GPS jump (:meth:`MockVehicle.gps_jump`), how long the
-        estimator rejects the fix before it resets its position to it
-        (ArduPilot EKF3: about 10 s).
+        estimator rejects the fix before it resets its position to it.
+        None: the personality's (ArduPilot EKF3 ``posRetryTimeUseVel_ms``
+        10 s; PX4 EKF2 ``reset_timeout_max`` 7 s).
+    reboot_ready_delay_s : float or None
+        ``ekf_ready_delay_s`` of every boot after the first (a reboot): how
+        long a rebooted autopilot refuses to arm.  None: ``ekf_ready_delay_s``.
+        The real times are :data:`sitl_mock.ardupilot.READY_AFTER_BOOT_S`
+        (ArduCopter SITL ≈ 41 s) and :data:`sitl_mock.px4.READY_AFTER_BOOT_S`
+        (PX4 SIH ≈ 5.5 s); the dry runs of a plan use them.
+    wind_speed_m_s, wind_direction_deg, wind_turbulence_m_s : float
+        The wind as ArduPilot SITL takes it (``SIM_WIND_SPD``, ``SIM_WIND_DIR``:
+        where it blows *from*, degrees true, default 180; ``SIM_WIND_TURB``: the
+        gusts' sd); the ArduPilot personality takes PARAM_SET of all three.
+        See :mod:`sitl_mock.wind`.
+    wind_turbulence_model : str
+        ``"dryden"`` (MIL-F-8785C, default) or ``"sitl"`` (ArduPilot SITL's own
+        nearly white gusts).
+    wind_profile, wind_full_alt_m : str, float
+        ``"sqrt"`` (SITL's ``SIM_WIND_T`` default: the mean scaled by
+        sqrt(h / wind_full_alt_m) below it, 60 m) or ``"none"`` (the same
+        wind at every height).
+    wind_turbulence_alt_m : float
+        The height the Dryden scales are taken at (10 m).
+    wind_change_tc_s : float
+        ``SIM_WIND_TC``: a change of the mean slews in through a low-pass of
+        cut-off 1/tc Hz (5 s: a 0.8 s time constant).
     wind_ned_m_s : tuple of float
-        Constant wind.
-    wind_tracking_error : float
-        Fraction of the wind the velocity loop leaves uncorrected while airborne.
+        A constant wind (the air's velocity, NED) added to the mean; the
+        vertical component is ignored.
+    wind_drag_linear_1_s, wind_drag_quadratic_1_m : float or None
+        The airframe's drag per mass, ``(c1 + c2 |V|) V`` at airspeed V
+        (ArduPilot SITL's quad: 0.25 /s and 0.033 /m).
+    wind_reject_p_1_s, wind_reject_i_1_s2, wind_reject_lag_s : float or None
+        The velocity loop's P and I on the velocity error the wind leaves, and
+        the lag its correction takes (the attitude loop).  See
+        :class:`sitl_mock.dynamics.WindResponse`.
+    tilt_max_deg : float or None
+        The largest lean (ANGLE_MAX 30 degrees, MPC_TILTMAX_AIR 45): the thrust that
+        holds the motion against the drag passes no further (in wind only).
     battery_capacity_mah, hover_current_a : float
         Battery model: linear discharge at the hover current while armed.
     physics_dt_s : float
@@ -162,7 +197,9 @@ class MockConfig:
         reset_after_s: 0}``; ``{kind: burst_loss, vehicle: 2, mean_good_s: 10,
         mean_bad_s: 0.8, min_bad_s: 0.3, max_bad_s: 2, seed: 1, uplink: true}``
         (a Gilbert–Elliott channel); ``{kind: outage, vehicle: 2, at_s: 60,
-        duration_s: 1.5, period_s: 20, count: 3}``. See :mod:`sitl_mock.faults`.
+        duration_s: 1.5, period_s: 20, count: 3}``; ``{kind: reboot, vehicle: 1,
+        at_s: 60}`` (:meth:`Fleet.restart`, then ``reboot_ready_delay_s`` until
+        armable). See :mod:`sitl_mock.faults`.
     """
 
     velocity_tau_s: float | None = None
@@ -201,9 +238,23 @@ class MockConfig:
     disarm_delay_s: float = 10.0
     land_disarm_delay_s: float = 2.0
     instance_offset_ned_m: tuple = (0.0, 5.0, 0.0)
-    gps_glitch_reset_s: float = 10.0
+    gps_glitch_reset_s: float | None = None
+    reboot_ready_delay_s: float | None = None
+    wind_speed_m_s: float = 0.0
+    wind_direction_deg: float = 180.0
+    wind_turbulence_m_s: float = 0.0
+    wind_turbulence_model: str = "dryden"
+    wind_profile: str = "sqrt"
+    wind_full_alt_m: float = 60.0
+    wind_turbulence_alt_m: float = 10.0
+    wind_change_tc_s: float = 5.0
     wind_ned_m_s: tuple = (0.0, 0.0, 0.0)
-    wind_tracking_error: float = 0.1
+    wind_drag_linear_1_s: float | None = None
+    wind_drag_quadratic_1_m: float | None = None
+    wind_reject_p_1_s: float | None = None
+    wind_reject_i_1_s2: float | None = None
+    wind_reject_lag_s: float | None = None
+    tilt_max_deg: float | None = None
     battery_capacity_mah: float = 5000.0
     hover_current_a: float = 15.0
     physics_dt_s: float = 0.02
@@ -220,17 +271,24 @@ class MockConfig:
         positive = ("velocity_tau_s", "velocity_tau_z_s", "accel_max_m_s2", "accel_max_z_m_s2", "speed_max_m_s",
                     "climb_speed_m_s", "xy_fast_gain", "xy_creep_tau_s", "descent_speed_m_s", "land_speed_m_s", "position_gain_1_s",
                     "takeoff_alt_m", "guided_timeout_s", "offboard_loss_timeout_s",
-                    "offboard_min_rate_hz", "battery_capacity_mah", "physics_dt_s", "peer_timeout_s")
+                    "offboard_min_rate_hz", "battery_capacity_mah", "physics_dt_s", "peer_timeout_s",
+                    "wind_full_alt_m", "wind_turbulence_alt_m", "wind_change_tc_s")
         non_negative = ("land_slow_alt_m", "rtl_alt_m", "boot_delay_s", "ekf_ready_delay_s", "disarm_delay_s",
                         "land_disarm_delay_s", "gps_noise_m", "gps_noise_tau_s", "gps_glitch_reset_s",
                         "velocity_noise_m_s", "velocity_noise_tau_s", "velocity_wobble", "velocity_wobble_tau_s",
-                        "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s", "wind_tracking_error",
-                        "hover_current_a", "velocity_wobble_onset_m_s", "xy_catchup_p_1_s", "xy_catchup_i_1_s2")
+                        "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s",
+                        "hover_current_a", "velocity_wobble_onset_m_s", "xy_catchup_p_1_s", "xy_catchup_i_1_s2",
+                        "reboot_ready_delay_s", "wind_speed_m_s", "wind_turbulence_m_s", "wind_drag_linear_1_s",
+                        "wind_drag_quadratic_1_m", "wind_reject_p_1_s", "wind_reject_i_1_s2", "wind_reject_lag_s")
+        if self.tilt_max_deg is not None and (isinstance(self.tilt_max_deg, bool)
+                                              or not isinstance(self.tilt_max_deg, (int, float))
+                                              or not 5.0 <= self.tilt_max_deg <= 80.0):
+            raise ConfigError(f"tilt_max_deg: expected a lean of 5..80 degrees, got {self.tilt_max_deg!r}")
         if not isinstance(self.ideal, bool):
             raise ConfigError(f"ideal: expected true or false, got {self.ideal!r}")
         for name in positive + non_negative:
             v = getattr(self, name)
-            if v is None and name in RESPONSE_FIELDS:
+            if v is None and (name in RESPONSE_FIELDS or name == "reboot_ready_delay_s"):
                 continue  # the personality's calibrated value (or the ideal one)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"{name}: expected a finite number, got {v!r}")
@@ -241,6 +299,19 @@ class MockConfig:
             setattr(self, name, float(v))
         if self.xy_fast_gain is not None and self.xy_fast_gain > 1.5:
             raise ConfigError(f"xy_fast_gain: expected a gain in (0, 1.5], got {self.xy_fast_gain!r}")
+        from .wind import PROFILES, TURBULENCE_MODELS
+        d = self.wind_direction_deg
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d):
+            raise ConfigError(f"wind_direction_deg: expected a finite number of degrees, got {d!r}")
+        self.wind_direction_deg = float(d) % 360.0
+        if self.wind_speed_m_s > 100.0 or self.wind_turbulence_m_s > 50.0:
+            raise ConfigError(f"wind_speed_m_s / wind_turbulence_m_s: expected at most 100 / 50 m/s, got "
+                              f"{self.wind_speed_m_s!r} / {self.wind_turbulence_m_s!r}")
+        if self.wind_turbulence_model not in TURBULENCE_MODELS:
+            raise ConfigError(f"wind_turbulence_model: expected one of {', '.join(TURBULENCE_MODELS)}, "
+                              f"got {self.wind_turbulence_model!r}")
+        if self.wind_profile not in PROFILES:
+            raise ConfigError(f"wind_profile: expected one of {', '.join(PROFILES)}, got {self.wind_profile!r}")
         if self.physics_dt_s > 0.1:
             raise ConfigError(f"physics_dt_s: expected <= 0.1, got {self.physics_dt_s!r}")
         if isinstance(self.offboard_loss_action, bool) or self.offboard_loss_action not in range(8):

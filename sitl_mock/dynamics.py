@@ -20,6 +20,16 @@ Horizontal, two shapes:
 Vertical: the same rate-limited lag (``velocity_tau_z_s``, ``accel_max_z_m_s2``)
 on the command clamped to the climb / descent limits.
 
+Wind (:class:`WindResponse`): the air moving at ``w`` changes the airframe's drag from what it was in the calm
+air the response above was fitted in, by ``a = -(f(v - w) - f(v))`` with ``f(V) = (c1 + c2 |V|) V``
+(``wind_drag_linear_1_s``, ``wind_drag_quadratic_1_m``: ArduPilot SITL's quad frame, its momentum and its
+area drag).  That acceleration is a disturbance the vehicle's velocity loop rejects with its own P and I
+(``wind_reject_p_1_s``, ``wind_reject_i_1_s2``, through the attitude loop's lag ``wind_reject_lag_s``): the
+velocity error ``u`` it leaves is added to the response's velocity, and (ArduCopter) the position controller
+sees the position it loses, which the catch-up's P and I then win back.  The thrust that holds the motion
+against the drag cannot pass ``g tan(tilt_max_deg)`` (ANGLE_MAX, MPC_TILTMAX_AIR): into a strong enough
+wind the vehicle falls short, an airspeed ceiling (ArduCopter SITL's 30 degrees: about 10.4 m/s).
+
 Plain floats, one call per physics sub-step: the dry runs step it millions of
 times.
 """
@@ -28,7 +38,9 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["IDEAL", "VelocityResponse"]
+__all__ = ["IDEAL", "VelocityResponse", "WindResponse"]
+
+G_M_S2 = 9.80665
 
 #: The ideal vehicle (``MockConfig(ideal=True)``): the first-order lag and
 #: limits the mock had before it was calibrated, no shortfall, no noise.
@@ -39,6 +51,10 @@ IDEAL = {
     "velocity_wobble": 0.0, "velocity_wobble_tau_s": 0.0, "velocity_delay_s": 0.0,
     "velocity_bias_m_s": 0.0, "velocity_bias_tau_s": 0.0, "velocity_wobble_onset_m_s": 0.0,
     "xy_catchup_p_1_s": 0.0, "xy_catchup_i_1_s2": 0.0,
+    # wind: ArduPilot SITL's quad frame's drag, its velocity loop (PSC_VELXY_P 2, _I 1), no attitude lag
+    "wind_drag_linear_1_s": 0.25, "wind_drag_quadratic_1_m": 0.033, "wind_reject_p_1_s": 2.0,
+    "wind_reject_i_1_s2": 1.0, "wind_reject_lag_s": 0.0, "tilt_max_deg": 45.0,
+    "gps_glitch_reset_s": 10.0,
 }
 
 
@@ -67,10 +83,11 @@ class VelocityResponse:
         self.en = self.ee = 0.0  # catch-up: the position error against the target's track
 
     def step(self, cn: float, ce: float, cd: float, vn: float, ve: float, vd: float,
-             dt: float) -> tuple[float, float, float]:
+             dt: float, un: float = 0.0, ue: float = 0.0) -> tuple[float, float, float]:
         """Velocity changes (dvn, dve, dvd) over ``dt`` towards the command (cn, ce, cd).
 
-        ``cd`` is already clamped to the climb / descent limits.
+        ``cd`` is already clamped to the climb / descent limits.  ``(un, ue)``: the velocity error the wind
+        adds to the one returned (:class:`WindResponse`); the catch-up's position error includes it.
         """
         cfg = self.cfg
         tau, tau_z = cfg.velocity_tau_s, cfg.velocity_tau_z_s
@@ -96,8 +113,8 @@ class VelocityResponse:
             self.tn, self.te = tn, te
             wn = k * tn + kp * self.en + self.sn
             we = k * te + kp * self.ee + self.se
-            self.en += (tn - wn) * dt
-            self.ee += (te - we) * dt
+            self.en += (tn - wn - un) * dt
+            self.ee += (te - we - ue) * dt
             self.sn += ki * self.en * dt
             self.se += ki * self.ee * dt
             dvn = wn - vn
@@ -129,3 +146,72 @@ class VelocityResponse:
         elif dvd < -limz:
             dvd = -limz
         return dvn, dve, dvd
+
+
+class WindResponse:
+    """The velocity error the wind leaves on one vehicle (horizontal), and its velocity loop's rejection of it.
+
+    Parameters
+    ----------
+    cfg : MockConfig
+        A resolved config: ``wind_drag_*``, ``wind_reject_*`` (read at every step).
+    """
+
+    __slots__ = ("cfg", "un", "ue", "zn", "ze", "cn", "ce")
+
+    def __init__(self, cfg: object) -> None:
+        self.cfg = cfg
+        self.reset()
+
+    def reset(self) -> None:
+        """No error, empty integrator (on the ground)."""
+        self.un = self.ue = 0.0  # the velocity error the wind leaves
+        self.zn = self.ze = 0.0  # the velocity loop's integrator (what it has learnt of the wind's force)
+        self.cn = self.ce = 0.0  # its correction, through the attitude loop's lag
+
+    def step(self, wn: float, we: float, vn: float, ve: float, dt: float) -> tuple[float, float]:
+        """Advance ``dt`` with the air at (wn, we) and the vehicle at (vn, ve) over ground; the new error."""
+        cfg = self.cfg
+        c1, c2 = cfg.wind_drag_linear_1_s, cfg.wind_drag_quadratic_1_m
+        an, ae = vn - wn, ve - we  # airspeed
+        s_air = math.hypot(an, ae)
+        s_gnd = math.hypot(vn, ve)
+        k_air = c1 + c2 * s_air
+        k_gnd = c1 + c2 * s_gnd
+        # the drag now, minus the drag of the same motion in calm air (which the fitted response has)
+        dn = -(k_air * an - k_gnd * vn)
+        de = -(k_air * ae - k_gnd * ve)
+        kp, ki, lag = cfg.wind_reject_p_1_s, cfg.wind_reject_i_1_s2, cfg.wind_reject_lag_s
+        want_n = -kp * self.un - self.zn
+        want_e = -kp * self.ue - self.ze
+        if lag > 0.0:
+            f = 1.0 - math.exp(-dt / lag)
+            self.cn += (want_n - self.cn) * f
+            self.ce += (want_e - self.ce) * f
+        else:
+            self.cn, self.ce = want_n, want_e
+        self.un += (dn + self.cn) * dt
+        self.ue += (de + self.ce) * dt
+        self.zn += ki * self.un * dt
+        self.ze += ki * self.ue * dt
+        return self.un, self.ue
+
+    def airspeed_max_m_s(self) -> float:
+        """The airspeed at which the drag takes all the lean there is: f(V) = g tan(tilt_max_deg)."""
+        cfg = self.cfg
+        c1, c2 = cfg.wind_drag_linear_1_s, cfg.wind_drag_quadratic_1_m
+        a = G_M_S2 * math.tan(math.radians(cfg.tilt_max_deg))
+        if c2 <= 0.0:
+            return a / c1 if c1 > 0.0 else math.inf
+        return (-c1 + math.sqrt(c1 * c1 + 4.0 * c2 * a)) / (2.0 * c2)
+
+    def ceiling(self, cn: float, ce: float, wn: float, we: float) -> tuple[float, float]:
+        """A velocity set-point (cn, ce) over ground held to the airspeed ceiling in the air at (wn, we): the
+        vehicle flies what it can (into a strong wind it falls short of the set-point)."""
+        an, ae = cn - wn, ce - we
+        s = math.hypot(an, ae)
+        vmax = self.airspeed_max_m_s()
+        if s <= vmax:
+            return cn, ce
+        k = vmax / s
+        return wn + an * k, we + ae * k

@@ -136,6 +136,7 @@ FAULT_KEYS = {
     "gps_jump": (("vehicle", "at_s", "offset_ned_m"), ("reset_after_s",)),
     "burst_loss": (("vehicle", "mean_good_s", "mean_bad_s"), ("min_bad_s", "max_bad_s", "seed", "uplink")),
     "outage": (("vehicle", "at_s", "duration_s"), ("period_s", "count", "uplink")),
+    "reboot": (("vehicle", "at_s"), ()),
 }
 
 

@@ -234,7 +234,10 @@ class Fleet:
         now = self.clock.now()
         while self._scheduled and self._scheduled[0][0] <= now:
             _, i, f = self._scheduled.pop(0)
-            self.gps_jump(i, f["offset_ned_m"], f.get("reset_after_s"))
+            if f["kind"] == "reboot":
+                self.restart(i)
+            else:
+                self.gps_jump(i, f["offset_ned_m"], f.get("reset_after_s"))
         self._pump()
         for v in self.vehicles:
             v.advance_to(now)
@@ -315,7 +318,7 @@ class Fleet:
         i = f["vehicle"]
         if not 0 <= i < self.count:
             raise ValueError(f"faults[{k}].vehicle: expected 0..{self.count - 1}, got {i}")
-        if f["kind"] == "gps_jump":
+        if f["kind"] in ("gps_jump", "reboot"):
             self._scheduled.append((t0 + f["at_s"], i, f))
             self._scheduled.sort(key=lambda x: x[0])
         elif f["kind"] == "burst_loss":
@@ -327,8 +330,20 @@ class Fleet:
             self.set_link_loss(i, Outages.periodic(t0 + f["at_s"], f["duration_s"], f.get("period_s", math.inf),
                                                    f.get("count", 1)), f.get("uplink", True))
 
+    def add_fault(self, fault: dict) -> None:
+        """Schedule one ``faults:`` entry (as in :class:`MockConfig`) with its ``at_s`` counted from now.
+
+        Raises ValueError (naming the key) for a bad entry.
+        """
+        from .faults import check_fault
+
+        f = check_fault(0, fault)
+        self._schedule(0, f, self.clock.now())
+
     def restart(self, i: int) -> None:
-        """Reboot vehicle ``i``: same sysid, new boot (time_boot_ms from 0), on the ground, disarmed."""
+        """Reboot vehicle ``i``: same sysid, new boot (time_boot_ms from 0), on the ground at its home, disarmed
+        (as a SITL instance restarts).  After the first boot the estimator takes ``reboot_ready_delay_s``
+        (when set) to be ready: the real autopilot's time to be armable again."""
         self._check(i)
         v = self.vehicles[i]
         v.alive = True

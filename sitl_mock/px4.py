@@ -8,7 +8,10 @@ from typing import Any
 from .vehicle import (M, MockVehicle, _EPS_S, _FORCE_MAGIC, _Param, _f32_from_i32, _i32_from_f32, _ival,
                       _latlon_from_params)
 
-__all__ = ["PX4Vehicle", "CALIBRATED", "px4_custom_mode", "px4_mode_name"]
+__all__ = ["PX4Vehicle", "CALIBRATED", "READY_AFTER_BOOT_S", "px4_custom_mode", "px4_mode_name"]
+
+#: PX4 SIH from boot to armable (EKF2 with a GPS position): ≈ 5-6 s measured (docs/bridge.md).
+READY_AFTER_BOOT_S = 5.5
 
 
 PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
@@ -49,6 +52,13 @@ CALIBRATED = {
     "velocity_wobble": 0.12, "velocity_wobble_tau_s": 0.45, "velocity_wobble_onset_m_s": 4.4,
     "velocity_delay_s": 0.22, "xy_catchup_p_1_s": 0.0, "xy_catchup_i_1_s2": 0.0,
     "velocity_bias_m_s": 0.18, "velocity_bias_tau_s": 3.0,
+    # wind: SIH has none (nothing to calibrate against): the same quad airframe's drag, PX4's velocity loop
+    # (MPC_XY_VEL_P_ACC 1.8, MPC_XY_VEL_I_ACC 0.4) behind its attitude loop
+    "wind_drag_linear_1_s": 0.25, "wind_drag_quadratic_1_m": 0.033,
+    "wind_reject_p_1_s": 1.8, "wind_reject_i_1_s2": 0.4, "wind_reject_lag_s": 0.15,
+    # EKF2: a rejected GNSS position is reset to after reset_timeout_max
+    "gps_glitch_reset_s": 7.0,
+    "tilt_max_deg": 45.0,  # MPC_TILTMAX_AIR 45: the lean that holds the motion against the drag
 }
 
 

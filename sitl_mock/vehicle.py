@@ -28,9 +28,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 import mavwire
 
-from .dynamics import IDEAL, VelocityResponse
+from .dynamics import IDEAL, VelocityResponse, WindResponse
 from .geo import LocalFrame
 from .noise import GaussMarkov3
+from .wind import Wind
 
 __all__ = ["MockVehicle", "TELEMETRY_MESSAGES"]
 
@@ -196,6 +197,9 @@ class MockVehicle:
         self.t_s = float(t_s)
         self.t_boot_s = float(t_s)
         self.ready_seen = False
+        rb = self.cfg.reboot_ready_delay_s
+        # a reboot (not the first boot) may take the real autopilot's time to be armable again
+        self._ready_delay_s = self.cfg.ekf_ready_delay_s if rb is None or not self.counters["boots"] else rb
         self.mav = mavwire.MAVLink(None, self.sysid, self.compid)
         self.mav.robust_parsing = True
         if self.signing_key is not None:
@@ -205,6 +209,7 @@ class MockVehicle:
             self.mav.signing.timestamp = self._signing_timestamp()
         self._parsers.clear()
         self.response = VelocityResponse(self.cfg)
+        self.wind_response = WindResponse(self.cfg)
         self.reseed(self.seed)
         self.pn = self.pe = self.pd = 0.0
         self.vn = self.ve = self.vd = 0.0
@@ -286,8 +291,9 @@ class MockVehicle:
 
     @property
     def ready(self) -> bool:
-        """True once the estimator has a GPS position (``ekf_ready_delay_s`` after boot)."""
-        return self.t_s - self.t_boot_s >= self.cfg.ekf_ready_delay_s - _EPS_S
+        """True once the estimator has a GPS position (``ekf_ready_delay_s`` after boot, ``reboot_ready_delay_s``
+        after a reboot)."""
+        return self.t_s - self.t_boot_s >= self._ready_delay_s - _EPS_S
 
     @property
     def time_boot_ms(self) -> int:
@@ -503,12 +509,7 @@ class MockVehicle:
         cfg = self.cfg
         cd = 0.0
         if not self.armed:
-            if self.pd < 0.0:  # unpowered in the air: fall
-                self.vn *= 0.99
-                self.ve *= 0.99
-                self.vd += G_M_S2 * dt
-            else:
-                self.vn = self.ve = self.vd = 0.0
+            self._unpowered(dt)
         else:
             cn, ce, cd = self._commanded_velocity()
             # horizontal: speed limit, first-order lag, acceleration limit
@@ -518,13 +519,6 @@ class MockVehicle:
                 cn *= k
                 ce *= k
             cd = _clamp(cd, -cfg.climb_speed_m_s, cfg.descent_speed_m_s)
-            if not self.landed and cfg.wind_tracking_error > 0.0:
-                # the velocity loop leaves a steady error of a fraction of the wind (ground velocity)
-                w = cfg.wind_ned_m_s
-                k = cfg.wind_tracking_error
-                cn += w[0] * k
-                ce += w[1] * k
-                cd += w[2] * k
             if not self.landed and cfg.velocity_wobble > 0.0:
                 # the airframe's own wobble in cruise (true motion): along the track, growing with the speed
                 # above an onset
@@ -540,14 +534,20 @@ class MockVehicle:
                 cn -= bn
                 ce -= be
             if cfg.velocity_delay_s > 0.0:
-                # the dead time of the inner loops: the velocity loop acts on the set-point of delay ago
-                line = self._cmd_line
-                line.append((self.t_s, cn, ce))
-                cut = self.t_s - cfg.velocity_delay_s + 1e-9
-                while len(line) > 1 and line[1][0] <= cut:
-                    line.popleft()
-                _, cn, ce = line[0]
-            dvn, dve, dvd = self.response.step(cn, ce, cd, self.vn, self.ve, self.vd, dt)
+                cn, ce = self._delayed(cn, ce)
+            wr = self.wind_response
+            un, ue = wr.un, wr.ue  # the wind's part of the velocity (0 in calm air)
+            windy = not self.landed and self.wind.active
+            if windy:
+                wn, we = self.wind.step(dt, -self.pd)
+                # the airspeed ceiling (the drag takes all the lean there is): no faster through the air
+                cn, ce = wr.ceiling(cn, ce, wn, we)
+            dvn, dve, dvd = self.response.step(cn, ce, cd, self.vn - un, self.ve - ue, self.vd, dt, un, ue)
+            if windy:
+                # the wind's drag, rejected by the velocity loop: its error rides on the response
+                un2, ue2 = wr.step(wn, we, self.vn, self.ve, dt)
+                dvn += un2 - un
+                dve += ue2 - ue
             self.an, self.ae, self.ad = dvn / dt, dve / dt, dvd / dt
             self.vn += dvn
             self.ve += dve
@@ -556,6 +556,7 @@ class MockVehicle:
                 self.vn = self.ve = self.vd = 0.0
                 self.an = self.ae = self.ad = 0.0
                 self.response.reset()
+                wr.reset()
                 self._cmd_line.clear()
         self.pn += self.vn * dt
         self.pe += self.ve * dt
@@ -582,6 +583,28 @@ class MockVehicle:
             self.yaw_rad = _wrap_pi(self.yaw_rad + self.yaw_rate_rad_s * dt)
         if self.armed:
             self.consumed_mah += cfg.hover_current_a * dt / 3.6
+
+    def _unpowered(self, dt: float) -> None:
+        """Disarmed: fall when in the air, else stand still; the wind's loop state is gone."""
+        if self.pd < 0.0:  # unpowered in the air: fall
+            self.vn *= 0.99
+            self.ve *= 0.99
+            self.vd += G_M_S2 * dt
+        else:
+            self.vn = self.ve = self.vd = 0.0
+        wr = self.wind_response
+        if wr.un or wr.ue or wr.zn or wr.ze:
+            wr.reset()
+
+    def _delayed(self, cn: float, ce: float) -> tuple[float, float]:
+        """The dead time of the inner loops: the velocity loop acts on the set-point of ``velocity_delay_s`` ago."""
+        line = self._cmd_line
+        line.append((self.t_s, cn, ce))
+        cut = self.t_s - self.cfg.velocity_delay_s + 1e-9
+        while len(line) > 1 and line[1][0] <= cut:
+            line.popleft()
+        _, cn, ce = line[0]
+        return cn, ce
 
     def _hold_velocity(self, n: float, e: float, d: float) -> tuple[float, float, float]:
         k = self.cfg.position_gain_1_s
@@ -700,6 +723,11 @@ class MockVehicle:
                                           cfg.velocity_bias_m_s * gain, tau, sd_d_factor=0.0)
         self._bias_gain = gain
         self._bias_lp: tuple[float, float, float] | None = None  # (t, n, e) of the smoothed bias
+        wind_rng = random.Random(self.seed * 1000003 + self.index + 0x3111D)
+        if getattr(self, "wind", None) is None:
+            self.wind = Wind(cfg, wind_rng)
+        else:  # the weather goes on (through a reboot, or a Monte Carlo's branch): only the gusts are redrawn
+            self.wind.reseed(wind_rng)
 
     def _velocity_bias_now(self) -> tuple[float, float]:
         """The velocity estimate's error (n, e) now (velocity_bias_m_s): the same at one instant for the
@@ -849,7 +877,7 @@ class MockVehicle:
         hdg = int(math.degrees(self.yaw_rad) % 360.0 * 100)
         cfg = self.cfg
         since_boot_s = self.t_s - self.t_boot_s
-        if since_boot_s < cfg.ekf_ready_delay_s - _EPS_S:
+        if since_boot_s < self._ready_delay_s - _EPS_S:
             return self.global_position_not_ready(hdg)
         if cfg.gps_noise_m > 0.0 or cfg.velocity_noise_m_s > 0.0 or cfg.velocity_bias_m_s > 0.0:
             n, e, d = self._noisy_position()

@@ -114,3 +114,66 @@ def test_faults_in_the_config_are_validated_and_scheduled():
             MockConfig(faults=[bad])
     with pytest.raises(ValueError, match=r"faults\[0\].vehicle"):
         Fleet(1, config=MockConfig(faults=[{"kind": "outage", "vehicle": 3, "at_s": 1, "duration_s": 1}]))
+
+
+# ------------------------------------------------------------------ reboots with the real re-arm time
+
+def _arm(c):
+    c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    return c.ack(M.MAV_CMD_COMPONENT_ARM_DISARM)
+
+
+@pytest.mark.parametrize("personality", ["ardupilot", "px4"])
+def test_a_rebooted_autopilot_is_armable_only_after_its_real_re_arm_time(personality):
+    """ArduCopter SITL needs ≈ 41 s from boot to armable (EKF3 on GPS), PX4 SIH ≈ 5.5 s: with
+    reboot_ready_delay_s set to the personality's READY_AFTER_BOOT_S a reboot takes that long; the first boot
+    keeps ekf_ready_delay_s (small for tests)."""
+    from sitl_mock import ardupilot, px4
+    from mockutil import ap_set_mode, px4_set_mode
+
+    ready_s = (ardupilot if personality == "ardupilot" else px4).READY_AFTER_BOOT_S
+    assert ready_s == (41.0 if personality == "ardupilot" else 5.5)
+    fleet, c = ready_vehicle(personality, reboot_ready_delay_s=ready_s)
+    v = fleet.vehicles[0]
+    assert v.ready  # the first boot: ekf_ready_delay_s (2 s)
+    fleet.add_fault({"kind": "reboot", "vehicle": 0, "at_s": 1.0})
+    c.step(0.1, 15)
+    assert v.counters["boots"] == 2 and not v.ready
+    set_mode = ap_set_mode if personality == "ardupilot" else px4_set_mode
+    mode = "GUIDED" if personality == "ardupilot" else "AUTO.LOITER"
+    if personality == "ardupilot":
+        assert set_mode(c, "STABILIZE") == M.MAV_RESULT_ACCEPTED
+    assert _arm(c) != M.MAV_RESULT_ACCEPTED  # not yet
+    t_boot = v.t_boot_s
+    c.run_until(lambda: v.ready, ready_s + 1.0, dt_s=0.1)
+    assert fleet.clock.now() - t_boot == pytest.approx(ready_s, abs=0.11)
+    if personality == "ardupilot":
+        assert set_mode(c, mode) == M.MAV_RESULT_ACCEPTED
+    assert _arm(c) == M.MAV_RESULT_ACCEPTED
+
+
+def test_the_ekfs_reset_to_a_rejected_gps_after_their_own_timeouts():
+    """ArduPilot EKF3 resets to the GPS after posRetryTimeUseVel_ms (10 s), PX4 EKF2 after reset_timeout_max
+    (7 s): the personalities' defaults of gps_glitch_reset_s."""
+    for personality, wait_s in (("ardupilot", 10.0), ("px4", 7.0)):
+        fleet, c = streaming(personality)
+        v = fleet.vehicles[0]
+        assert v.cfg.gps_glitch_reset_s == wait_s
+        fleet.gps_jump(0, (0.0, 4.0, 0.0))
+        t0 = fleet.clock.now()
+        c.run_until(lambda: not v.gps_glitching, wait_s + 1.0, dt_s=0.05)
+        assert fleet.clock.now() - t0 == pytest.approx(wait_s, abs=0.06)
+        assert v.ekf_offset_ned_m == (0.0, 4.0, 0.0)
+
+
+def test_a_reboot_fault_in_the_config_and_a_bad_one():
+    cfg = MockConfig(faults=[{"kind": "reboot", "vehicle": 1, "at_s": 2.0}])
+    fleet = Fleet(2, clock=VirtualClock(), config=cfg)
+    fleet.step(1.9)
+    assert fleet.vehicles[1].counters["boots"] == 1
+    fleet.step(0.2)
+    assert fleet.vehicles[1].counters["boots"] == 2 and fleet.vehicles[0].counters["boots"] == 1
+    with pytest.raises(ConfigError, match=r"faults\[0\]\.at_s: required for reboot"):
+        MockConfig(faults=[{"kind": "reboot", "vehicle": 1}])
+    with pytest.raises(ValueError, match=r"faults\[0\]\.size_m: unknown key for reboot"):
+        fleet.add_fault({"kind": "reboot", "vehicle": 1, "at_s": 1, "size_m": 3})

@@ -118,21 +118,26 @@ def test_seeded_noise_is_reproducible_and_sized():
     assert 0.3 < sd < 0.7
 
 
-def test_wind_leaves_a_tracking_error():
-    # ideal vehicle: exact kinematics, no overshoot or telemetry noise (the calibrated response is tested in test_mock_response.py)
+def test_a_constant_wind_is_pushed_against_and_taken_up():
+    # ideal vehicle: exact kinematics, no overshoot or telemetry noise; the wind model is sitl_mock.wind's
+    # (tests/test_mock_wind.py): its drag is a disturbance the velocity loop's integrator learns
     fleet, c = ready_vehicle("ardupilot", wind_ned_m_s=(0.0, 5.0, 0.0), ideal=True)
     from mockutil import ap_set_mode
     ap_set_mode(c, "GUIDED")
     c.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     c.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5)
-    c.step(0.1, 100)
+    east = []
+    for _ in range(300):
+        c.step(0.1)
+        east.append(fleet.vehicles[0].pe)
     v = fleet.vehicles[0]
-    # 10 % of the wind is left as a velocity error: holding position, the P loop settles 0.5/0.5 = 1 m downwind
-    assert v.pe == pytest.approx(1.0, abs=0.1) and abs(v.ve) < 0.05
-    for _ in range(30):
+    # blown downwind (east) on the climb, then the integrator holds the drag and the hold loop brings it back
+    assert max(east) > 0.2 and abs(v.pe) < 0.05 and abs(v.ve) < 0.02
+    assert v.wind_response.ze == pytest.approx((0.25 + 0.033 * 5.0) * 5.0, rel=0.02)  # the drag of 5 m/s of air
+    for _ in range(100):
         c.velocity(2.0, 0.0, 0.0)
         c.step(0.1)
-    assert v.vn == pytest.approx(2.0, abs=0.02) and v.ve == pytest.approx(0.5, abs=0.02)
+    assert v.vn == pytest.approx(2.0, abs=0.02) and abs(v.ve) < 0.02  # no steady error left
 
 
 def test_geo_matches_pymap3d():
