@@ -1,11 +1,13 @@
 """Benchmark of the formation bridge against sitl_mock; prints JSON figures.
 
     python bench/bridge.py [--seconds S] [--gcs] [--view] [--only N]
+    python bench/bridge.py --memory [--count 100] [--shape grid] [--seconds S] [--profile]
 
 * control-tick latency — from the moment a tick has read the telemetry to the
   moment its last set-point is written to the socket — p50/p99, for 3 and 30
-  vehicles flown over real UDP on 127.0.0.1 against sitl-mock processes
-  (targets p99 <= 2 ms at 3, <= 5 ms at 30);
+  vehicles (``--only 100``: 100) flown over real UDP on 127.0.0.1 against sitl-mock processes
+  (targets p99 <= 2 ms at 3, <= 5 ms at 30, <= 10 ms at 100), and the same span in the bridge thread's
+  CPU time (``tick_cpu_ms_*``: what a tick costs, whatever else the machine runs);
 * the bridge's CPU share (process CPU time / wall time) at 20 Hz;
 * with ``--gcs`` and/or ``--view``, each case is flown ``--repeat`` times
   without and with the watchers, alternately, latencies pooled
@@ -19,7 +21,23 @@
   (target <= 10 %).
 
 For 30 vehicles the formation is the paper's law generalised: 29 followers
-in a line behind the leader, each listening to its neighbours.
+in a line behind the leader, each listening to its neighbours (``--only 100``
+flies 100 the same way).
+
+With ``--memory`` the fleet is in-process (:class:`sitl_mock.Fleet`, the
+same MAVLink encode/decode through in-memory byte links, as ``mavswarm plan``
+dry-runs) on a virtual clock, for ``--count`` vehicles (default 100) in a
+formation from a shape (``--shape``, default ``grid``, 6 m spacing; each
+vehicle takes off at its slot, so the assembly is a climb and a descent), the
+formation flown for ``--seconds`` simulated seconds:
+
+* the bridge's tick latency p50/p99 (as above: from the moment a tick has
+  read the telemetry to its last set-point written; target p99 <= 10 ms at
+  100 vehicles);
+* the speed: simulated seconds per wall second of the whole flight (setup,
+  assembly, run-up and formation; the mock's physics included) and of the
+  loop alone (target >= 50x at 100 vehicles);
+* with ``--profile``, the loop's top functions by own time (cProfile) on stderr.
 """
 
 from __future__ import annotations
@@ -141,6 +159,7 @@ def run(count: int, seconds: float, gcs: bool = False, view: bool = False) -> di
         summary = b.run(seconds)
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         lat = np.array(b.tick_latency_s) * 1e3
+        tick_cpu = np.array(b.tick_cpu_s) * 1e3  # the same span in the bridge thread's CPU time
         cost = np.array(b.taps.cost_s) * 1e3
         extra = {}
         for t in taps:
@@ -161,10 +180,12 @@ def run(count: int, seconds: float, gcs: bool = False, view: bool = False) -> di
             "tick_latency_ms_p50": float(np.percentile(lat, 50)),
             "tick_latency_ms_p99": float(np.percentile(lat, 99)),
             "tick_latency_ms_max": float(lat.max()),
+            "tick_cpu_ms_p50": float(np.percentile(tick_cpu, 50)),
+            "tick_cpu_ms_p99": float(np.percentile(tick_cpu, 99)),
             "bridge_cpu_share": cpu / wall,
             "outcome": summary.outcome,
             "cores_pinned": pinned,
-            "target_p99_ms": 2.0 if count <= 3 else 5.0,
+            "target_p99_ms": 2.0 if count <= 3 else 5.0 if count <= 30 else 10.0,
             **({"taps_cost_ms_p50": float(np.percentile(cost, 50)), "taps_cost_ms_p99": float(np.percentile(cost, 99)),
                 "taps_cost_ms_max": float(cost.max())} if cost.size else {}),
             **extra,
@@ -174,6 +195,80 @@ def run(count: int, seconds: float, gcs: bool = False, view: bool = False) -> di
         mock.stop()
         if pinned:
             os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+
+
+def shape_scenario(count: int, shape: str, spacing_m: float = 6.0) -> dict:
+    """``count`` vehicles in a formation by shape (mavswarm.formations) on the mock's calibrated profile."""
+    d = yaml.safe_load((REPO / "configs" / "paper-triangle.yaml").read_text())
+    d["formation"].pop("followers", None)
+    d["formation"].pop("pair_targets_m", None)
+    d["formation"].update(shape=shape, count=count, spacing_m=spacing_m,
+                          gains={"a": 1.0, "b": 1.0, "a_hat": 1.5, "b_hat": 1.5})
+    d["simulation"]["initial_conditions"] = []
+    d["vehicles"] = {"leader": {"connection": "udpout:127.0.0.1:5760", "system_id": 1},
+                     "followers": [{"id": k, "connection": f"udpout:127.0.0.1:{5750 + 10 * k}", "system_id": k}
+                                   for k in range(2, count + 1)]}
+    # telemetry at the tick rate, as the plan's dry runs fly the mock (mavswarm.dryrun)
+    d["bridge"] = {"rate_hz": 20, "telemetry_rate_hz": 20, "velocity_time_constant_s": 0.6, "accel_max_m_s2": 1.6,
+                   "runup_s": 20.0, "min_separation_m": 1.0, "geofence_radius_m": 5000}
+    return d
+
+
+def run_memory(count: int, shape: str, seconds: float, profile: bool = False) -> dict:
+    """Fly ``count`` in-process mock vehicles in ``shape`` on a virtual clock; the bridge's figures."""
+    import cProfile
+    import io
+    import pstats
+    import sys
+
+    from sitl_mock import Fleet, MockConfig
+    from sitl_mock import VirtualClock as MockClock
+
+    from mavswarm.bridge import Bridge
+    from mavswarm.clock import VirtualClock
+    from mavswarm.config import load_scenario_text
+    from mavswarm.vehicle import MemoryTransport, Vehicle
+
+    sc = load_scenario_text(yaml.safe_dump(shape_scenario(count, shape)), f"bench-{shape}-{count}")
+    homes = [(0.0, 0.0, 0.0)] + [(-f.offset_m[0], -f.offset_m[1], 0.0) for f in sc.formation.followers]
+    fleet = Fleet(count=count, personality="ardupilot", clock=MockClock(), seed=1,
+                  config=MockConfig(physics_dt_s=min(0.5 / sc.bridge.rate_hz, MockConfig().physics_dt_s * 1.25)),
+                  homes_ned_m=homes)
+    clock = VirtualClock()
+    clock.on_advance(fleet.step)
+    names = ["leader"] + [f"follower{f.id}" for f in sc.formation.followers]
+    vs = [Vehicle(names[i], MemoryTransport(fleet.memory_link(i), f"mem{i}"), clock, i + 1) for i in range(count)]
+    b = Bridge(sc, vs, clock)
+    w0, s0, c0 = time.perf_counter(), clock.now(), time.process_time()
+    b.setup()
+    w1, s1, c1 = time.perf_counter(), clock.now(), time.process_time()
+    prof = cProfile.Profile() if profile else None
+    if prof:
+        prof.enable()
+    summary = b.run(seconds)
+    if prof:
+        prof.disable()
+        out = io.StringIO()
+        pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(30)
+        print(out.getvalue(), file=sys.stderr)
+    w2, s2, c2 = time.perf_counter(), clock.now(), time.process_time()
+    lat = np.array(b.tick_latency_s) * 1e3
+    cpu = np.array(b.tick_cpu_s) * 1e3
+    return {
+        "vehicles": count, "shape": shape, "fleet": "in-memory sitl_mock, virtual clock",
+        "outcome": summary.outcome, "ticks": int(lat.size),
+        "tick_latency_ms_p50": float(np.percentile(lat, 50)), "tick_latency_ms_p99": float(np.percentile(lat, 99)),
+        "tick_latency_ms_max": float(lat.max()), "target_p99_ms": 10.0,
+        # the same span in the bridge thread's CPU time: what a tick costs whatever else the machine runs
+        "tick_cpu_ms_p50": float(np.percentile(cpu, 50)), "tick_cpu_ms_p99": float(np.percentile(cpu, 99)),
+        "setup_sim_s": s1 - s0, "setup_wall_s": w1 - w0, "setup_cpu_s": c1 - c0,
+        "loop_sim_s": s2 - s1, "loop_wall_s": w2 - w1, "loop_cpu_s": c2 - c1,
+        "loop_speed_x": (s2 - s1) / (w2 - w1), "loop_speed_x_cpu": (s2 - s1) / (c2 - c1),
+        "flight_speed_x": (s2 - s0) / (w2 - w0), "flight_speed_x_cpu": (s2 - s0) / (c2 - c0),
+        "target_speed_x": 50.0,
+        "formation_s": summary.formation_duration_s, "min_separation_m": summary.min_separation_m,
+        "profiled": profile,
+    }
 
 
 def _free_udp_port() -> int:
@@ -189,9 +284,22 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0, help="formation seconds per case (real time)")
     ap.add_argument("--gcs", action="store_true", help="also fly each case forwarding to a ground station")
     ap.add_argument("--view", action="store_true", help="also fly each case serving the live view to a poller")
-    ap.add_argument("--only", type=int, choices=(3, 30), default=None, help="only this vehicle count")
+    ap.add_argument("--only", type=int, choices=(3, 30, 100), default=None, help="only this vehicle count")
+    ap.add_argument("--memory", action="store_true", help="the in-memory fleet on a virtual clock (see above)")
+    ap.add_argument("--count", type=int, default=100, help="with --memory: vehicles, the leader included")
+    ap.add_argument("--shape", default="grid", choices=("triangle", "line", "v", "grid", "ring"),
+                    help="with --memory: the formation's shape (default grid)")
+    ap.add_argument("--profile", action="store_true", help="with --memory: cProfile the loop (stderr)")
     ap.add_argument("--repeat", type=int, default=3, help="with --gcs/--view: off/on pairs flown, pooled (default 3)")
     args = ap.parse_args()
+    machine = {"python": platform.python_version(), "cpu": platform.machine(), "cores": os.cpu_count(),
+               "load_average_1min": os.getloadavg()[0]}
+    if args.memory:
+        if not 3 <= args.count <= 250:
+            ap.error(f"--count: expected 3..250 vehicles (the mock's fleet), got {args.count}")
+        case = run_memory(args.count, args.shape, args.seconds, args.profile)
+        print(json.dumps({"machine": machine, "rate_hz": 20, "cases": [case]}, indent=2))
+        return
     counts = [args.only] if args.only else [3, 30]
     cases, watch = [], []
     for n in counts:
@@ -217,8 +325,7 @@ def main() -> None:
                           "p99_increase": p99_on / p99_off - 1.0,
                           "taps_cost_ms_p99": c99, "taps_cost_share_of_p99_off": c99 / p99_off,
                           "target_share": 0.10})
-    out = {"machine": {"python": platform.python_version(), "cpu": platform.machine(), "cores": os.cpu_count()},
-           "rate_hz": 20, "cases": cases}
+    out = {"machine": machine, "rate_hz": 20, "cases": cases}
     if watch:
         out["watchers"] = watch
     print(json.dumps(out, indent=2))

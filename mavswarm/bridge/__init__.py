@@ -10,15 +10,23 @@ A fixed-rate loop on an injected clock. Each tick:
    :func:`mavswarm.control.control_accel`;
 4. turn it into a velocity set-point and send it.
 
-The package, one phase a module: :mod:`.assembly` (conflict-free assembly
-from any take-off spots, the run-up's moving slots), :mod:`.formation` (the
-:class:`Bridge` and its tick), :mod:`.guards` (separation, position jumps,
-stale information), :mod:`.setpoint` (from wanted velocity to the
-set-point sent, with the shortfall compensation), :mod:`.links` (what a
-follower knows of the others, through the delay shim or not),
-:mod:`.records` (``ticks.csv``, ``summary.json``), :mod:`.estimate` (each
-vehicle's velocity made consistent with its own position track, for an
-estimator whose velocity drifts: PX4 SIH's EKF2).
+The package, one phase or step a module: :mod:`.assembly` (conflict-free
+assembly from any take-off spots, the run-up's moving slots), :mod:`.launch`
+(setup: readiness, origin, assignment, arm, climb), :mod:`.formation` (the
+:class:`Bridge`: it only sequences the tick's steps), :mod:`.loop_state`
+(what the loop carries from tick to tick, one tick's data), :mod:`.guards`
+(reboots, modes, lost link, position jumps, separation, geofence, stale
+information), :mod:`.rejoin` (a rebooted follower flown back),
+:mod:`.estimate` (each vehicle's state at the tick, its velocity made
+consistent with its own position track, for an estimator whose velocity
+drifts: PX4 SIH's EKF2), :mod:`.links` (what a follower knows of the others,
+through the delay shim or not), :mod:`.phase` (assembly, run-up, formation),
+:mod:`.law` (each follower's u, the stale holds), :mod:`.targets` (what each
+vehicle is to fly), :mod:`.setpoint` (from wanted velocity to the set-point
+sent, with the shortfall compensation), :mod:`.settle` (the settle rule),
+:mod:`.records` (``ticks.csv``, ``summary.json``, the tick's record),
+:mod:`.hold` (ending safe). docs/bridge.md, "The loop, step by step", says
+where each step lives.
 
 **From acceleration to a velocity set-point.** Autopilots take velocity
 set-points and track them with a lag. Modelling that lag as first order with

@@ -1,4 +1,5 @@
-"""Each vehicle's velocity, made consistent with its own position track.
+"""The estimate step (:func:`estimate_tick`): each vehicle's state at the tick, its velocity made
+consistent with its own position track.
 
 The law sums spacing terms (from positions) and velocity terms (from velocities). When a
 vehicle's velocity estimate drifts from its position track, the two disagree and the law
@@ -25,10 +26,14 @@ reported state. Numpy, vectorised over the vehicles.
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import numpy as np
 
-__all__ = ["VelocityFusion"]
+from .guards import MAX_EXTRAPOLATION_S
+from .loop_state import Tick
+
+__all__ = ["VelocityFusion", "estimate_tick"]
 
 
 class VelocityFusion:
@@ -88,3 +93,30 @@ class VelocityFusion:
         self.bias = np.where(bad[:, None], 0.0, self.bias + beta_dt * e)
         self.pos_hat = np.where(bad[:, None], np.nan, ph)
         return np.where(bad[:, None], vel, vel + self.bias)
+
+
+def estimate_tick(vehicles: Sequence, now_s: float, fusion: VelocityFusion | None,
+                  jumping: Sequence[int] = ()) -> Tick:
+    """The estimate step: each vehicle's state at ``now_s`` (a :class:`~.loop_state.Tick`).
+
+    Positions are extrapolated to the tick time with the reported velocity: telemetry from different
+    vehicles arrives at different instants, and at 7 m/s a 25 ms difference is 0.18 m of apparent
+    spacing error. Bounded by ``MAX_EXTRAPOLATION_S`` (older data is a lost link anyway). The age is
+    from the message's receive time, which is only true if the message is read when it arrives:
+    between ticks the loop waits on the sockets (``vehicle.wait_reading``), not in a sleep. With
+    ``fusion``, the velocity the law uses is the one the position track confirms (:class:`VelocityFusion`);
+    a vehicle whose position is ``jumping`` restarts its filter on the new track.
+    """
+    states = [v.state for v in vehicles]
+    p3 = [st.pos_ned_m for st in states]
+    p3a = np.array(p3, float)  # (n+1, 3)
+    v3 = np.array([st.vel_ned_m_s for st in states], float)
+    age = np.array([st.t_rx_s for st in states], float)
+    age = np.minimum(np.maximum(now_s - age, 0.0), MAX_EXTRAPOLATION_S)
+    vel = v3[:, :2]
+    pos = p3a[:, :2] + age[:, None] * vel  # (n+1, 2)
+    if fusion is not None:
+        if jumping:  # a jumped position is no track: restart on the new one
+            fusion.reset(jumping)
+        vel = fusion.update(now_s, pos, vel)
+    return Tick(now_s, states, p3, v3, pos, vel)

@@ -1,11 +1,15 @@
-"""The guards, the last line of defence: separation, position jumps, stale information.
+"""The guards, the last line of defence: separation, geofence, lost link, modes, position jumps, stale information.
 
 Each is a small collaborator of the :class:`~mavswarm.bridge.Bridge` that the
 tick asks once; a guard that trips raises :class:`FormationAborted` (the
 bridge then holds every vehicle and writes its records), one that changes
-what a follower may do says so through ``event``. The lost-link, geofence and
-reboot guards live in the tick itself (they change its flow). See
-docs/bridge.md, "Guards".
+what a follower may do says so through ``event``. The tick asks them in this
+order: reboots (the bridge flies the rebooted follower back, :mod:`.rejoin`),
+modes (:class:`ModeGuard`), lost link (:class:`LostLinkGuard`: the others
+hold this tick), position jumps (:class:`PositionJumpGuard`), then, on the
+tick's estimate, separation (:class:`SeparationGuard`) and the geofence
+(:func:`check_geofence`); stale information (:class:`StaleMonitor`) inside
+the law's step (:mod:`.law`). See docs/bridge.md, "Guards".
 """
 
 from __future__ import annotations
@@ -14,9 +18,10 @@ import math
 from typing import Callable, Sequence
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 __all__ = ["FormationAborted", "phase_of", "SeparationGuard", "ModeGuard", "PositionJumpGuard", "StaleMonitor",
-           "MAX_EXTRAPOLATION_S"]
+           "LostLinkGuard", "check_geofence", "rebooted", "MAX_EXTRAPOLATION_S"]
 
 MAX_EXTRAPOLATION_S = 0.25  # telemetry older than this is too old to extrapolate to the tick
 
@@ -24,12 +29,6 @@ MAX_EXTRAPOLATION_S = 0.25  # telemetry older than this is too old to extrapolat
 class FormationAborted(Exception):
     """The run stopped on a guard (the reason is in the message and the summary)."""
 
-
-MAX_EXTRAPOLATION_S = 0.25
-ASSEMBLE_TIMEOUT_S = 120.0
-SPACING_TOL_M = 0.2
-HOLD_CONFIRM_S = 3.0  # how long hold_all waits for every vehicle's heartbeat to report the hold/land mode
-VELOCITY_TOL_M_S = 0.1
 
 
 def phase_of(now_s: float, t_engage_s: float) -> str:
@@ -54,26 +53,44 @@ class SeparationGuard:
         self.min_separation_m = float(min_separation_m)
         n = len(self.names)
         self._pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
+        self._iu = np.triu_indices(n, 1)  # the same pairs as index arrays (numpy's path)
         self.min_seen_m = math.inf
+
+    #: From this many vehicles on the distances are computed with numpy (below, plain Python is faster)
+    NUMPY_FROM = 16
 
     def check(self, p3: list, phase: str) -> float:
         """The smallest distance now; raises :class:`FormationAborted` below the guard.
 
         ``p3``: each vehicle's NED position (NaN without one yet, e.g. rebooting: such pairs never count).
-        Plain Python: for a handful of vehicles numpy's per-call overhead costs more than the arithmetic.
+        Plain Python for a handful of vehicles (numpy's per-call overhead costs more than the arithmetic),
+        numpy over every pair at once from :attr:`NUMPY_FROM` vehicles on (100 vehicles: 4950 pairs).
         """
-
-        dmin, pair = math.inf, (0, 0)
-        for a, b in self._pairs:
-            d = math.dist(p3[a], p3[b])
-            if d < dmin:  # False for NaN
-                dmin, pair = d, (a, b)
+        if len(self.names) >= self.NUMPY_FROM:
+            dmin, pair = self._closest_numpy(p3)
+        else:
+            dmin, pair = math.inf, (0, 0)
+            for a, b in self._pairs:
+                d = math.dist(p3[a], p3[b])
+                if d < dmin:  # False for NaN
+                    dmin, pair = d, (a, b)
         self.min_seen_m = min(self.min_seen_m, dmin)
         if dmin < self.min_separation_m:
             a, b = self.names[pair[0]], self.names[pair[1]]
             raise FormationAborted(f"minimum separation {dmin:.2f} m < {self.min_separation_m:g} m "
                                    f"({a}-{b}, {phase})")
         return dmin
+
+    def _closest_numpy(self, p3: list) -> tuple[float, tuple[int, int]]:
+        """The closest pair (first in the order of the plain loop on ties), every pair at once."""
+        p = np.asarray(p3, float)
+        ia, ib = self._iu
+        d = np.sqrt((np.square(p[ia] - p[ib])).sum(axis=1))
+        d[np.isnan(d)] = math.inf
+        j = int(np.argmin(d))
+        if not d[j] < math.inf:
+            return math.inf, (0, 0)
+        return float(d[j]), (int(ia[j]), int(ib[j]))
 
 
 class ModeGuard:
@@ -205,12 +222,24 @@ class StaleMonitor:
         self.holds = 0  # times a follower started holding
 
     def report(self, stale_rows: np.ndarray, delays: np.ndarray, tele_age: np.ndarray) -> None:
+        """One formation tick: an event for each follower that starts or stops holding (in follower order).
 
-        for i in range(len(self.names) - 1):
+        ``stale_rows``: (n,) the followers whose information through the links is stale; ``delays``: (n, 2)
+        its ages; ``tele_age``: (n, n + 1) the age of the telemetry of each vehicle a follower uses (0 where
+        it does not). Vectorised over the followers; only those whose state changed are looked at one by one.
+        """
+        n = len(self.names) - 1
+        if n <= 0:
+            return
+        k_old = np.argmax(tele_age, axis=1)
+        tele_stale = tele_age[np.arange(n), k_old] > MAX_EXTRAPOLATION_S
+        now_stale = np.asarray(stale_rows, bool) | tele_stale
+        was = np.zeros(n, bool)
+        if self.stale:
+            was[list(self.stale)] = True
+        for i in np.flatnonzero(now_stale != was).tolist():
             name = self.names[i + 1]
-            k_old = int(np.argmax(tele_age[i]))
-            tele_stale = tele_age[i, k_old] > MAX_EXTRAPOLATION_S
-            if (stale_rows[i] or tele_stale) and i not in self.stale:
+            if now_stale[i]:
                 self.stale.add(i)
                 self.holds += 1
                 if stale_rows[i]:
@@ -218,9 +247,69 @@ class StaleMonitor:
                     why = (f"information {'never received' if math.isinf(age) else f'{age:.2f} s old'}"
                            f" (> {self.stale_info_s:g} s)")
                 else:
-                    why = (f"telemetry of {self.names[k_old]} {tele_age[i, k_old]:.2f} s old"
+                    k = int(k_old[i])
+                    why = (f"telemetry of {self.names[k]} {tele_age[i, k]:.2f} s old"
                            f" (> {MAX_EXTRAPOLATION_S:g} s, too old to extrapolate)")
                 self.event(f"{name}: {why}: holding its velocity")
-            elif not (stale_rows[i] or tele_stale) and i in self.stale:
+            else:
                 self.stale.discard(i)
                 self.event(f"{name}: information fresh again")
+
+
+def rebooted(vehicles: Sequence, seen: Sequence[int]) -> list[int]:
+    """The reboot guard: indices of the vehicles that restarted (time_boot_ms went back) since ``seen``.
+
+    A vehicle that restarted is on the ground, disarmed, in its boot mode: the bridge aborts or flies
+    it back (``on_reboot``, :mod:`.rejoin`)."""
+    return [k for k, v in enumerate(vehicles) if v.reboots > seen[k]]
+
+
+def check_geofence(pos_m: np.ndarray, radius_m: float) -> None:
+    """The geofence: abort when any vehicle (horizontal positions, (n+1, 2)) is farther than ``radius_m``
+    from the common origin."""
+    far = np.hypot(pos_m[:, 0], pos_m[:, 1]).max()
+    if far > radius_m:
+        raise FormationAborted(f"geofence: {far:.0f} m from the origin > {radius_m:g} m")
+
+
+class LostLinkGuard:
+    """A vehicle without a position report for ``lost_link_timeout_s``: the others hold, it is asked again.
+
+    :meth:`check` says which vehicles are lost this tick (the bridge then holds the others and skips the
+    law); the run aborts at once with ``lost_link_action: abort``, else once the oldest loss is
+    ``lost_link_abort_s`` old. A vehicle that still beats but sends no position may have rebooted
+    (ArduPilot then streams nothing until asked): GLOBAL_POSITION_INT is asked for again, at most once a
+    second. The times the links went missing are the loop's (:class:`~.loop_state.LoopState`).
+    """
+
+    def __init__(self, vehicles: Sequence, cfg, event: Callable[[str], None]):
+        self.vehicles = list(vehicles)
+        self.cfg = cfg
+        self.event = event
+        self._rerequested_s: dict[int, float] = {}  # vehicle index -> when its position was last asked for
+
+    def check(self, now: float, lost_since: dict[int, float]) -> list[int]:
+        """The indices of the vehicles lost now (events as links go and come back); raises to abort."""
+        cfg = self.cfg
+        stale = [i for i, v in enumerate(self.vehicles) if v.seconds_since_position() > cfg.lost_link_timeout_s]
+        for i in list(lost_since):
+            if i not in stale:
+                self.event(f"{self.vehicles[i].name}: telemetry back after {now - lost_since.pop(i):.2f} s")
+        for i in stale:
+            if i not in lost_since:
+                lost_since[i] = now
+                self.event(f"{self.vehicles[i].name}: no telemetry for {cfg.lost_link_timeout_s:g} s")
+            self._rerequest_position(i, now)
+        if stale:
+            oldest = min(lost_since[i] for i in stale)
+            if cfg.lost_link_action == "abort" or now - oldest >= cfg.lost_link_abort_s:
+                raise FormationAborted(f"lost link to {', '.join(self.vehicles[i].name for i in stale)}")
+        return stale
+
+    def _rerequest_position(self, k: int, now: float) -> None:
+        v = self.vehicles[k]
+        if v.seconds_since_heartbeat() < 2.0 and now - self._rerequested_s.get(k, -math.inf) >= 1.0:
+            self._rerequested_s[k] = now
+            rate = self.cfg.telemetry_rate_hz or max(2.0 * self.cfg.rate_hz, 10.0)
+            v.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                           int(1e6 / rate), wait=False)

@@ -1,5 +1,8 @@
 """The run's records: ``ticks.csv`` (one row per control tick) and ``summary.json`` (:class:`RunSummary`).
 
+The records step of the tick (:func:`record_tick`): the row of ``ticks.csv``, the taps' record (issue 16),
+``on_tick`` and ``on_second``.
+
 The ``.tlog`` is each vehicle link's own (:class:`mavswarm.vehicle.Vehicle`). Records are flushed on every
 way out of a run: normal end, abort, Ctrl-C and SIGTERM (see :meth:`Bridge._guarded`).
 """
@@ -13,7 +16,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-__all__ = ["RunSummary", "TickRecorder"]
+import numpy as np
+
+from ..taps import TickRecord  # taps (issue 16)
+from .loop_state import LoopState, Tick
+
+__all__ = ["RunSummary", "TickRecorder", "record_tick", "tick_row"]
 
 
 @dataclass
@@ -110,3 +118,39 @@ class TickRecorder:
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             (self.log_dir / "summary.json").write_text(json.dumps(summary.to_dict(), indent=2))
+
+
+def tick_row(tick: Tick, vehicles: Sequence, e_spacing: np.ndarray, e_vel: np.ndarray) -> list:
+    """One row of ``ticks.csv`` (the columns of :meth:`TickRecorder.open`)."""
+    pos, vel, us, cmds, delays = tick.pos, tick.vel, tick.us, tick.cmds, tick.delays
+    row: list[Any] = [f"{tick.now_s:.4f}", tick.phase]
+    for i, v in enumerate(vehicles):
+        row += [f"{pos[i, 0]:.4f}", f"{pos[i, 1]:.4f}", f"{v.state.relative_alt_m:.3f}",
+                f"{vel[i, 0]:.4f}", f"{vel[i, 1]:.4f}", f"{v.seconds_since_position():.4f}"]
+    for i in range(len(vehicles) - 1):
+        row += [f"{e_spacing[i, 0]:.4f}", f"{e_spacing[i, 1]:.4f}", f"{e_vel[i, 0]:.4f}",
+                f"{e_vel[i, 1]:.4f}", f"{us[i, 0]:.4f}", f"{us[i, 1]:.4f}",
+                f"{cmds[i, 0]:.4f}", f"{cmds[i, 1]:.4f}", f"{delays[i, 0]:.5f}", f"{delays[i, 1]:.5f}"]
+    row.append(f"{tick.dmin_m:.3f}")
+    return row
+
+
+def record_tick(bridge, st: LoopState, tick: Tick) -> None:
+    """The records step: ``on_tick`` (formation ticks), the taps, the row of ``ticks.csv``, ``on_second``
+    (once per formation second: a one-line status)."""
+    now, phase, t_engage = tick.now_s, tick.phase, bridge.t_engage_s
+    e_s, e_v = st.e_spacing_m, st.e_vel_m_s
+    if bridge.on_tick is not None and phase == "formation":
+        bridge.on_tick(now - t_engage, tick.pos.copy(), np.concatenate([e_s, e_v], axis=1))
+    if bridge.taps:  # taps (issue 16)
+        bridge.taps.tick(TickRecord(now, phase, t_engage, tick.pos.tolist(), tick.vel.tolist(), e_s.tolist(),
+                                    e_v.tolist(), tick.delays.tolist(), tick.dmin_m))  # taps (issue 16)
+    if bridge.records.active:
+        bridge.records.row(tick_row(tick, bridge.vehicles, e_s, e_v))
+    sec = int(now - t_engage) if phase == "formation" else -1
+    if bridge.on_second and phase == "formation" and sec != st.last_second:
+        st.last_second = sec
+        bridge.on_second(
+            f"t={now - t_engage:5.1f} s  spacing err max {float(np.abs(e_s).max()):.3f} m  "
+            f"velocity err max {float(np.abs(e_v).max()):.3f} m/s  min sep {tick.dmin_m:.2f} m"
+        )

@@ -1,4 +1,10 @@
-"""From what the bridge wants a vehicle to fly to the velocity set-point it sends.
+"""The set-point step: from what the bridge wants a vehicle to fly to the velocity set-point it sends.
+
+:class:`SetpointWriter` is the step (``Bridge`` calls it once per vehicle and
+tick, the wanted velocities from :mod:`.targets`): the speed limit, the
+shortfall bias, the estimate's drift feed-forward, the fast loop's gain, the
+altitude; then the MAVLink set-point. :class:`VelocityBase` is the velocity a
+follower's formation set-point adds the law's step to.
 
 Two parts, both from the vehicle's identified response (``mavswarm identify``):
 the *gain* K (``bridge.velocity_gain``, :class:`FastLoopGain`): the fraction
@@ -43,8 +49,21 @@ Plain floats: it runs for every vehicle on every tick.
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
-__all__ = ["ShortfallCompensator", "FastLoopGain"]
+import numpy as np
+
+from .assembly import CLIMB_RATE_MAX_M_S  # the bridge's climb and descent rate limit (the plan assumes it)
+
+__all__ = ["ShortfallCompensator", "FastLoopGain", "SetpointWriter", "VelocityBase", "climb_rate_m_s"]
+
+
+def climb_rate_m_s(relative_alt_m: float, target_m: float, gain_1_s: float) -> float:
+    """Down velocity that holds ``target_m`` (altitude above home): proportional, at most CLIMB_RATE_MAX_M_S."""
+    err = relative_alt_m - target_m
+    if math.isnan(err):
+        return 0.0
+    return min(max(gain_1_s * err, -CLIMB_RATE_MAX_M_S), CLIMB_RATE_MAX_M_S)
 
 
 class FastLoopGain:
@@ -150,3 +169,108 @@ class ShortfallCompensator:
         if a > self.accel_max_m_s2:
             ax, ay = ax * (self.accel_max_m_s2 / a), ay * (self.accel_max_m_s2 / a)
         return nx + ax * dt_s, ny + ay * dt_s
+
+
+class VelocityBase:
+    """The velocity each follower's formation set-point adds the law's step to (docs/bridge.md).
+
+    With ``tau_s = 0`` the measured velocity: ``v_cmd = v + T·u``. Otherwise a reference velocity that
+    integrates the acceleration the law asked for and follows the measured velocity only over ``tau_s``
+    (``bridge.velocity_base_s``): the autopilot's own velocity loop then rejects what disturbs the vehicle
+    faster than that (on PX4 SIH ±0.2 m/s at 0.5-0.7 Hz, which ``v + T·u`` passes straight back into the
+    set-point), while a vehicle that flies the nominal lag sees the same set-points. Restarts from the
+    measurement after a gap (a hold, a rejoin) longer than ``GAP_S``.
+    """
+
+    GAP_S = 0.5
+
+    def __init__(self, tau_s: float):
+        self.tau_s = float(tau_s)
+        self.base: np.ndarray | None = None
+        self.t_s = -math.inf
+        self.accel: np.ndarray | None = None  # the acceleration asked for at t_s
+
+    def update(self, now: float, fvel: np.ndarray, accel: np.ndarray, held_rows: Sequence[int] = ()) -> np.ndarray:
+        """The base velocities (n, 2) at ``now``; ``held_rows``: followers flown on their measured velocity."""
+        tau = self.tau_s
+        if tau <= 0.0:
+            return fvel
+        dt = now - self.t_s
+        if self.base is None or not 0.0 <= dt <= self.GAP_S:
+            base = fvel.copy()
+        else:
+            base = self.base + self.accel * dt
+            base += (fvel - base) * (1.0 - math.exp(-dt / tau))
+        if held_rows:
+            base[list(held_rows)] = fvel[list(held_rows)]
+        self.base, self.t_s, self.accel = base, now, np.array(accel, dtype=float)
+        return base
+
+
+class SetpointWriter:
+    """The set-point step for every vehicle (leader first): from a wanted velocity to the MAVLink set-point.
+
+    Parameters
+    ----------
+    cfg : BridgeConfig
+    count : int
+        Vehicles (the leader included): one compensator and one gain filter each.
+    altitudes_m : sequence of float
+        Each vehicle's formation altitude (leader first; ``bridge.formation_layer_m``).
+    """
+
+    def __init__(self, cfg, count: int, altitudes_m: Sequence[float]):
+        self.cfg = cfg
+        self.altitudes_m = list(altitudes_m)
+        self.compensators = [ShortfallCompensator(cfg.velocity_time_constant_s, cfg.accel_max_m_s2,
+                                                  cfg.shortfall_gain_1_s, cfg.shortfall_max_m_s)
+                             for _ in range(count)]
+        self.gain_filters = [FastLoopGain(cfg.velocity_gain, cfg.velocity_gain_tau_s) for _ in range(count)]
+
+    def climb(self, v, k: int, altitude_m: float | None = None) -> float:
+        """Down velocity that holds vehicle ``k`` at ``altitude_m`` (default: its formation altitude)."""
+        target = self.altitudes_m[k] if altitude_m is None else altitude_m
+        return climb_rate_m_s(v.state.relative_alt_m, target, self.cfg.altitude_gain_1_s)
+
+    def send(self, now: float, v, k: int, vel_xy: Sequence[float], altitude_m: float | None = None,
+             measured: Sequence[float] | None = None, drift: bool = True, held: set[int] | frozenset = frozenset()
+             ) -> None:
+        """Send ``vel_xy`` as the set-point that makes vehicle ``k`` (``v``) fly it.
+
+        ``measured``: its velocity as this tick's law uses it (position-consistent with
+        ``velocity_fusion_s``), else as reported (outside the tick); ``drift``: subtract the estimate's
+        drift that ``measured`` reveals (``drift_feedforward``); ``held``: vehicle indices acting on a
+        jumped position (they keep their velocity, no climb or descent).
+        """
+        cfg = self.cfg
+        if held and k in held:
+            vn, ve = v.state.vel_ned_m_s[:2]
+            v.send_velocity_ned(float(vn), float(ve), 0.0)
+            return
+        vn, ve = float(vel_xy[0]), float(vel_xy[1])
+        # (a per-vehicle velocity feed-forward — e.g. a wind-disturbance estimate — is added to (vn, ve)
+        # here, before the speed limit: the wanted velocity is then what the vehicle should fly over ground)
+        # what the vehicle may fly: within the speed limit
+        sp, top = math.hypot(vn, ve), cfg.speed_max_m_s
+        if sp > top:
+            vn, ve = vn * (top / sp), ve * (top / sp)
+        # the set-point that makes it fly that: plus the shortfall bias, over the loop's gain
+        comp = self.compensators[k]
+        if comp.gain_1_s > 0.0:
+            vel = v.state.vel_ned_m_s if measured is None else measured
+            vn, ve = comp.command(now, vn, ve, float(vel[0]), float(vel[1]), clamped=sp > top)
+        g = cfg.drift_feedforward
+        if g > 0.0 and drift and measured is not None:
+            # the autopilot holds its *estimate* on the set-point; what the position track says it truly
+            # flies differs by the estimate's drift (fused - reported): ask for that much less
+            rep = v.state.vel_ned_m_s
+            vn -= g * (float(measured[0]) - float(rep[0]))
+            ve -= g * (float(measured[1]) - float(rep[1]))
+        if cfg.velocity_gain != 1.0:
+            vn, ve = self.gain_filters[k].command(now, vn, ve)
+        target = self.altitudes_m[k] if altitude_m is None else altitude_m
+        if cfg.altitude_hold == "autopilot" and v.dialect == "px4":
+            # PX4 holds the altitude itself: z in its local frame, whose origin is (about) its home
+            v.send_velocity_xy_z(vn, ve, -target)
+        else:
+            v.send_velocity_ned(vn, ve, climb_rate_m_s(v.state.relative_alt_m, target, cfg.altitude_gain_1_s))
