@@ -4,9 +4,11 @@
                          [--arducopter PATH] [--px4 PATH] [--speedup N] [--out DIR] [--netns NAME]
                          [--workers N | --scheduler tcp://HOST:PORT | --scheduler local]
 
-Per autopilot, ``--draws`` draws of three take-off spots at random in a 16 m x 16 m square, at
-least 2.5 m apart (crossing joins included, and counted); per draw three SITL instances start at
-those homes, ``mavswarm fly`` flies the config (configs/ardupilot-sitl.yaml, configs/px4-sitl.yaml)
+Per autopilot, ``--draws`` draws of N take-off spots at random in a 16 m x 16 m square, at
+least 2.5 m apart (crossing joins included, and counted), N the vehicles of the flown config (three
+in the autopilot configs; ``--override`` with a ``formation: {shape, count}`` flies a swarm); per
+draw N SITL instances start at those homes (their command lines, instance numbers, system ids,
+ports and defaults from :mod:`mavswarm.sitl_instances`, as ``mavswarm sitl`` starts them), ``mavswarm fly`` flies the config (configs/ardupilot-sitl.yaml, configs/px4-sitl.yaml)
 for ``--duration`` s of formation, and the draw reports its outcome, settling time, worst spacing
 error, minimum separation (3-D, from the vehicles' own position estimates, every tick), the
 minimum separation during the assembly, and the RMS deviation of the logged errors from the
@@ -26,11 +28,13 @@ is the same in content on every executor (but for wall times, run directories, `
 
 Concurrent draws on one machine do not collide: a draw takes the first free *slot* of its
 machine (a lock file ``mavswarm-sitl-AUTOPILOT-slot-S.lock`` in the temporary directory, held
-while it flies, whose instances no other SITL holds) and flies instances 3S, 3S+1, 3S+2 (system
-ids 3S+1..3S+3; ArduCopter on TCP 5760 + 10 i, PX4 on UDP 14540 + i), its config's vehicles
-rewritten to match. ArduCopter has 8 slots per machine, PX4 3 (PX4 ends at instance 9); a draw
-waits for a slot (bounded), and the local executors never run more draws at once than there are
-slots. Slot 0 is today's instances 0..2, the config's own ports.
+while it flies, whose instances no other SITL holds) and flies instances NS .. NS+N-1 (system
+ids NS+1..NS+N; ArduCopter on TCP 5760 + 10 i, PX4 on UDP 14540 + i), its config's vehicles
+rewritten to match. For three vehicles ArduCopter has 8 slots per machine, PX4 3 (PX4 ends at
+instance 9; 2 slots of 5, 1 of 10: :func:`slots`); a draw waits for a slot (bounded), and the local
+executors never run more draws at once than there are slots. Slot 0 is instances 0..N-1, the
+autopilot config's own ports. Each draw's row also has ``assembly_s``, take-off to the formation
+assembled at hover, and the totals its maximum, the settling time's median and 90th percentile.
 
 The builds are not part of this project: give the binaries (``--arducopter`` / env
 ``MAVSWARM_ARDUCOPTER``: ``build/sitl/bin/arducopter`` of an ArduPilot tree, whose
@@ -79,13 +83,12 @@ sys.path.insert(0, str(REPO))
 from mavswarm.config import load_scenario, load_scenario_text  # noqa: E402
 from mavswarm.control import simulate_formation  # noqa: E402
 from mavswarm.bridge.formation import SPACING_TOL_M, VELOCITY_TOL_M_S  # noqa: E402
+from mavswarm.sitl_launcher import only_loopback  # noqa: E402
+from mavswarm.sitl_instances import (BINARY_ENV, block_busy, block_endpoints,  # noqa: E402
+                                     max_instances, plan_swarm)
 
 SQUARE_M = 16.0
 MIN_APART_M = 2.5
-HOMES = {  # the autopilots' own default homes
-    "ardupilot": (-35.363261, 149.165230, 584.0),
-    "px4": (47.397742, 8.545594, 489.4),
-}
 #: Each autopilot's velocity response for the reference simulator (first-order lag, pure delay,
 #: acceleration limit) as `mavswarm identify` fitted it on these SITL builds (tests/data/identify-*.fit.json):
 #: ArduCopter lag 0.50 s, delay 0.29 s, 2.47 m/s^2; PX4 SIH's fast loop lag 0.35 s, delay 0.22 s (its
@@ -93,18 +96,23 @@ HOMES = {  # the autopilots' own default homes
 RESPONSE = {"ardupilot": {"lag_s": 0.50, "delay_s": 0.29, "accel_m_s2": 2.47},
             "px4": {"lag_s": 0.35, "delay_s": 0.22, "accel_m_s2": 6.8}}
 CONFIGS = {"ardupilot": REPO / "configs" / "ardupilot-sitl.yaml", "px4": REPO / "configs" / "px4-sitl.yaml"}
-BINARY_ENV = {"ardupilot": "MAVSWARM_ARDUCOPTER", "px4": "MAVSWARM_PX4"}
-DRAW_VEHICLES = 3  # SITL instances per draw: the leader and two followers
-#: concurrent draws per machine: slot s flies instances 3s..3s+2. PX4 ends at instance 9 (above it every
-#: instance pushes its API link to 14549); ArduCopter's ports (TCP 5760 + 10 i, UDP 5501 + 10 i) have room
-SLOTS = {"ardupilot": 8, "px4": 3}
+DRAW_VEHICLES = 3  # SITL instances per draw of the autopilot configs: the leader and two followers
+ARDUPILOT_SLOT_INSTANCES = 24  # ArduCopter instances one machine gives its concurrent draws (8 of 3)
+
+
+def slots(autopilot: str, count: int = DRAW_VEHICLES) -> int:
+    """Concurrent draws of ``count`` vehicles per machine: slot s flies instances ``count s .. count s + count - 1``.
+    PX4 ends at instance 9 (above it every instance pushes its API link to 14549: 3 slots of 3, 2 of 5, 1 of
+    10); ArduCopter's ports (TCP 5760 + 10 i, UDP 5501 + 10 i) have room for 24 instances (8 slots of 3)."""
+    cap = max_instances(autopilot) if autopilot == "px4" else ARDUPILOT_SLOT_INSTANCES
+    return max(1, cap // max(1, count))
+
+
+#: concurrent draws of the autopilot configs' three vehicles per machine
+SLOTS = {a: slots(a) for a in ("ardupilot", "px4")}
 
 
 # ---------------------------------------------------------------------------- isolation
-def only_loopback() -> bool:
-    return sorted(os.listdir("/sys/class/net")) == ["lo"]
-
-
 def make_netns(name: str) -> str:
     """Make network namespace ``name`` (if new) with its loopback up; '' when done, else why not."""
     subprocess.run(["ip", "netns", "add", name], capture_output=True)
@@ -198,103 +206,54 @@ def joins_cross(spots, offsets) -> bool:
     return any(_segments_cross(*paths[i], *paths[j]) for i in range(len(paths)) for j in range(i + 1, len(paths)))
 
 
-def offset_home(home, north_m: float, east_m: float) -> tuple[float, float, float]:
-    lat, lon, alt = home
-    r = 6378137.0
-    return (lat + math.degrees(north_m / r), lon + math.degrees(east_m / (r * math.cos(math.radians(lat)))), alt)
-
-
 # ---------------------------------------------------------------------------- SITL instances
-def connection(autopilot: str, instance: int) -> str:
-    """Where the bridge reaches SITL instance ``instance``."""
-    return f"tcp:127.0.0.1:{5760 + 10 * instance}" if autopilot == "ardupilot" else f"udpin:127.0.0.1:{14540 + instance}"
-
-
-def start_ardupilot(binary: Path, homes, run_dir: Path, speedup: float, first_instance: int = 0,
-                    prefix: list[str] = ()) -> list[subprocess.Popen]:
-    tree = binary.resolve().parents[3]
-    copter_parm = tree / "Tools" / "autotest" / "default_params" / "copter.parm"
+def start_instances(plan, prefix: list[str] = ()) -> list[subprocess.Popen]:
+    """Start the instances of ``plan`` (:func:`mavswarm.sitl_instances.plan_swarm`: their command lines,
+    environments, files and directories), each in its own session, ``prefix`` before every command line."""
     procs = []
-    for i, (lat, lon, alt) in enumerate(homes):
-        n = first_instance + i
-        d = run_dir / f"arducopter-{i}"
-        d.mkdir(parents=True, exist_ok=True)
-        (d / "instance.parm").write_text(f"MAV_SYSID {n + 1}\n")
-        args = [*prefix, str(binary), "-I", str(n), "--model", "+", "--speedup", f"{speedup:g}",
-                "--home", f"{lat:.8f},{lon:.8f},{alt:.2f},0", "--defaults", f"{copter_parm},{d / 'instance.parm'}",
-                "--sysid", str(n + 1), "--serial0", "tcp:0", "-w"]  # tcp:0: boot without waiting for a client
-        procs.append(subprocess.Popen(args, cwd=d, stdout=open(d / "sitl.log", "w"), stderr=subprocess.STDOUT,
-                                      stdin=subprocess.DEVNULL, start_new_session=True,
-                                      preexec_fn=_die_with_parent()))
-    return procs
-
-
-def start_px4(binary: Path, homes, run_dir: Path, speedup: float, first_instance: int = 0,
-              prefix: list[str] = ()) -> list[subprocess.Popen]:
-    etc = binary.resolve().parents[1] / "etc"
-    procs = []
-    for i, (lat, lon, alt) in enumerate(homes):
-        d = run_dir / f"px4-{i}"
-        d.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ, PX4_SYS_AUTOSTART="10040", PX4_SIMULATOR="sihsim", PX4_SIM_MODEL="sihsim_quadx",
-                   PX4_HOME_LAT=f"{lat:.8f}", PX4_HOME_LON=f"{lon:.8f}", PX4_HOME_ALT=f"{alt:.2f}",
-                   PX4_PARAM_SDLOG_MODE="-1")
-        if speedup != 1.0:
-            env["PX4_SIM_SPEED_FACTOR"] = f"{speedup:g}"
-        # PX4 sets MAV_SYS_ID = instance + 1 and its API port 14540 + instance itself
-        procs.append(subprocess.Popen([*prefix, str(binary), "-i", str(first_instance + i), "-d", "-w", str(d),
-                                       str(etc)], cwd=d, env=env,
-                                      stdout=open(d / "px4.log", "w"), stderr=subprocess.STDOUT,
-                                      stdin=subprocess.DEVNULL, start_new_session=True,
-                                      preexec_fn=_die_with_parent()))
+    try:
+        for inst in plan.instances:
+            inst.directory.mkdir(parents=True, exist_ok=True)
+            for name, text in inst.files.items():
+                (inst.directory / name).write_text(text)
+            with open(inst.log_path, "w") as log:
+                procs.append(subprocess.Popen([*prefix, *inst.argv], cwd=inst.directory,
+                                              env={**os.environ, **inst.env}, stdout=log, stderr=subprocess.STDOUT,
+                                              stdin=subprocess.DEVNULL, start_new_session=True,
+                                              preexec_fn=_die_with_parent()))
+    except BaseException:
+        stop_all(procs)
+        raise
     return procs
 
 
 def instances_free(autopilot: str, count: int = DRAW_VEHICLES, first: int = 0) -> str:
     """'' when SITL instances first..first+count-1 can start here, else what holds them (another SITL run)."""
-    import fcntl
-    import socket
-
-    for i in range(first, first + count):
-        if autopilot == "px4":
-            path = f"/tmp/px4_lock-{i}"  # PX4 holds a flock on it while instance i runs (any namespace)
-            if os.path.exists(path):
-                with open(path) as fh:
-                    try:
-                        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                        fcntl.flock(fh, fcntl.LOCK_UN)
-                    except OSError:
-                        return f"PX4 instance {i} is already running (lock {path})"
-        else:
-            with socket.socket() as sk:
-                sk.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a closed run's TIME_WAIT is no user
-                try:
-                    sk.bind(("127.0.0.1", 5760 + 10 * i))
-                except OSError:
-                    return f"TCP 127.0.0.1:{5760 + 10 * i} (ArduCopter instance {i}) is in use"
-    return ""
+    return block_busy(autopilot, first, count)
 
 
 @contextlib.contextmanager
 def draw_slot(autopilot: str, wait_s: float = 0.0, slot_dir: str | None = None, busy=instances_free,
-              poll_s: float = 0.5, name: str = "mavswarm-sitl"):
-    """This machine's first free slot for one draw, held for the block: yields ``s`` (the draw flies
-    instances ``3 s .. 3 s + 2``), or None when none came free within ``wait_s``.
+              poll_s: float = 0.5, name: str = "mavswarm-sitl", count: int = DRAW_VEHICLES):
+    """This machine's first free slot for one draw of ``count`` vehicles, held for the block: yields ``s``
+    (the draw flies instances ``count s .. count s + count - 1``), or None when none came free within ``wait_s``.
 
     A slot is free when its lock file (``mavswarm-sitl-AUTOPILOT-slot-S.lock`` in ``slot_dir``, default
     the temporary directory: one per machine, whatever the network namespace) can be locked and
-    ``busy(autopilot, 3, 3 s)`` finds its instances free (no other SITL run holds them). The lock is the
+    ``busy(autopilot, count, count s)`` finds its instances free (no other SITL run holds them). The lock is the
     kernel's (flock): it goes with the process that held it, however that ends. ``name``: the lock files'
-    prefix (stand-in draws have their own and never take a real draw's slot)."""
+    prefix (stand-in draws have their own and never take a real draw's slot). A slot's lock file names
+    ``count`` when it is not 3 (``...-slot-S-of-COUNT.lock``): draws of other sizes have other slots."""
     import fcntl
     import tempfile
 
     d = Path(slot_dir or tempfile.gettempdir())
     deadline = time.monotonic() + wait_s
     while True:
-        for s in range(SLOTS[autopilot]):
+        for s in range(slots(autopilot, count)):
+            size = "" if count == DRAW_VEHICLES else f"-of-{count}"
             try:
-                fh = open(d / f"{name}-{autopilot}-slot-{s}.lock", "a")
+                fh = open(d / f"{name}-{autopilot}-slot-{s}{size}.lock", "a")
             except OSError:  # another user's
                 continue
             try:
@@ -302,7 +261,7 @@ def draw_slot(autopilot: str, wait_s: float = 0.0, slot_dir: str | None = None, 
             except OSError:
                 fh.close()
                 continue
-            if busy(autopilot, DRAW_VEHICLES, DRAW_VEHICLES * s):
+            if busy(autopilot, count, count * s):
                 fh.close()
                 continue
             try:
@@ -348,7 +307,8 @@ def _reference(sc, P0, V0, duration_s: float, response: dict | None):
                      setpoint_time_constant_s=sc.bridge.velocity_time_constant_s)
     return simulate_formation([(f.gains_x, f.gains_y) for f in sc.formation.followers], offs,
                               np.array(sc.formation.leader_velocity_m_s), P0[1:], V0[1:], duration_s, 1e-3,
-                              leader_pos0_m=P0[0], accel_max_m_s2=accel, **extra)
+                              neighbours=sc.formation.neighbour_indices(), leader_pos0_m=P0[0],
+                              accel_max_m_s2=accel, **extra)
 
 
 def _moving_mean(t: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:
@@ -364,10 +324,15 @@ def reference_rms(sc, rows, response: dict | None = None, window_s: float = 0.0)
     started from the logged state at engagement), relative to the initial error norm. ``window_s`` > 0:
     both trajectories as the settle rule sees them, each error's moving mean over that window (the
     airframe's wobble and the telemetry noise, which no simulator run reproduces sample by sample, out)."""
+    return reference_rms_both(sc, rows, response, window_s)[1 if window_s > 0.0 else 0]
+
+
+def reference_rms_both(sc, rows, response: dict | None = None, window_s: float = 0.0) -> tuple[float, float]:
+    """:func:`reference_rms` raw and on ``window_s`` means, from one run of the reference simulator."""
     names = [f"follower{f.id}" for f in sc.formation.followers]
     f_rows = [r for r in rows if r["phase"] == "formation"]
     if len(f_rows) < 2:
-        return math.nan
+        return math.nan, math.nan
     t = np.array([float(r["t_s"]) for r in f_rows])
     t -= t[0]
     P = np.array([[[float(r[f"{nm}_n_m"]), float(r[f"{nm}_e_m"])] for nm in ["leader", *names]] for r in f_rows])
@@ -379,9 +344,11 @@ def reference_rms(sc, rows, response: dict | None = None, window_s: float = 0.0)
     idx = np.clip(np.round(t / 1e-3).astype(int), 0, len(ft.t_s) - 1)
     ref = np.concatenate([ft.spacing_error_m[idx], ft.velocity_error_m_s[idx]], axis=2)
     norm = max(np.linalg.norm(E[0]), 1e-9)
-    if window_s > 0.0:
-        E, ref = _moving_mean(t, E, window_s), _moving_mean(t, ref, window_s)
-    return float(np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / norm)
+    raw = float(np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / norm)
+    if not window_s > 0.0:
+        return raw, raw
+    E, ref = _moving_mean(t, E, window_s), _moving_mean(t, ref, window_s)
+    return raw, float(np.sqrt(((E - ref) ** 2).sum(axis=(1, 2)).mean()) / norm)
 
 
 def reference_settling_s(sc, rows, response: dict | None = None, tol_m: float = SPACING_TOL_M,
@@ -411,9 +378,9 @@ def draw_config(autopilot: str, run_dir: Path, overrides: list[str], override_fi
     """The draw's config, ``run_dir/config.yaml``: the autopilot's config extended with the sections of
     ``--override FILE`` (e.g. a formation: with other gains; ``override_doc``: that file already read),
     the ``--bridge KEY=VALUE`` overrides, and the vehicles of the draw's SITL instances (from
-    ``first_instance``; system id = instance + 1). ``config_text``: the autopilot's config as the campaign
-    read it, written beside as ``autopilot.yaml`` (a worker needs no copy of configs/); else it is
-    extended from configs/."""
+    ``first_instance``: :func:`mavswarm.sitl_instances.block_endpoints`). ``config_text``: the autopilot's
+    config as the campaign read it, written beside as ``autopilot.yaml`` (a worker needs no copy of
+    configs/); else it is extended from configs/."""
     import yaml
 
     if override_doc is None:
@@ -430,11 +397,14 @@ def draw_config(autopilot: str, run_dir: Path, overrides: list[str], override_fi
         base = str(CONFIGS[autopilot])
     out = {"extends": base, **doc, "bridge": bridge}
     path = run_dir / "config.yaml"
-    ids = [f.id for f in load_scenario_text(yaml.safe_dump(out), str(path), base_dir=run_dir).formation.followers]
+    # the formation's followers, whatever the endpoints the config has (a shape may have more than its vehicles:)
+    ids = [f.id for f in load_scenario_text(yaml.safe_dump({**out, "vehicles": None}), str(path),
+                                            base_dir=run_dir).formation.followers]
+    (_, lead_id, _, lead_conn), *rest = block_endpoints(autopilot, first_instance, 1 + len(ids))
     out["vehicles"] = {**(doc.get("vehicles") or {}),
-                       "leader": {"connection": connection(autopilot, first_instance), "system_id": first_instance + 1},
-                       "followers": [{"id": fid, "connection": connection(autopilot, first_instance + 1 + j),
-                                      "system_id": first_instance + 2 + j} for j, fid in enumerate(ids)]}
+                       "leader": {"connection": lead_conn, "system_id": lead_id},
+                       "followers": [{"id": fid, "connection": conn, "system_id": sysid}
+                                     for fid, (_, sysid, _, conn) in zip(ids, rest)]}
     path.write_text(yaml.safe_dump(out))
     return path
 
@@ -452,19 +422,22 @@ def _mavswarm_root() -> Path:
 
 def fly_draw(autopilot: str, binary: Path, spots, run_dir: Path, args, first_instance: int = 0,
              prefix: list[str] = ()) -> dict:
-    """Fly one draw: SITL instances ``first_instance..+2`` at the spots, ``mavswarm fly`` on them, the row.
+    """Fly one draw: SITL instances ``first_instance..`` (one per vehicle of the draw's config) at the spots
+    (:func:`mavswarm.sitl_instances.plan_swarm`, in ``run_dir/sitl``), ``mavswarm fly`` on them, the row.
     ``args``: ``duration``, ``speedup``, ``bridge`` (and optionally ``override``, ``override_doc``,
     ``config_text``: see :func:`draw_config`); ``prefix`` goes before every command (``ip netns exec NAME``)."""
     config = draw_config(autopilot, run_dir, getattr(args, "bridge", None) or [], getattr(args, "override", None),
                          override_doc=getattr(args, "override_doc", None),
                          config_text=getattr(args, "config_text", None), first_instance=first_instance)
     sc = load_scenario(config)
-    homes = [offset_home(HOMES[autopilot], n, e) for n, e in spots]
-    starter = start_ardupilot if autopilot == "ardupilot" else start_px4
-    busy = instances_free(autopilot, len(homes), first_instance)
-    if busy:
-        return {**_spots_row(spots), "outcome": f"not flown: {busy}"}
-    procs = starter(binary, homes, run_dir, args.speedup, first_instance, prefix)
+    from mavswarm.sitl_instances import SitlError
+
+    try:
+        plan = plan_swarm(sc, autopilot, binary, run_dir / "sitl", speedup=args.speedup,
+                          first_instance=first_instance, spots_ne_m=spots)
+    except SitlError as exc:  # an instance or port another run holds, a build without its defaults
+        return {**_spots_row(spots), "outcome": f"not flown: {exc}"}
+    procs = start_instances(plan, prefix)
     t0 = time.monotonic()
     try:
         cmd = [*prefix, sys.executable, "-m", "mavswarm.cli", "fly", str(config), "--duration",
@@ -567,13 +540,13 @@ def _run_draw(autopilot: str, binary: str | None, k: int, spots, settings: dict)
                 return {**_spots_row(spots), "outcome": f"not flown: {why}"}
     busy = (lambda *_a: "") if stand_in else instances_free
     with draw_slot(autopilot, 30.0 if stand_in else opts.slot_wait_s, getattr(opts, "slot_dir", None), busy,
-                   name="mavswarm-stand-in" if stand_in else "mavswarm-sitl") as slot:
+                   name="mavswarm-stand-in" if stand_in else "mavswarm-sitl", count=len(spots)) as slot:
         if slot is None:
             return {**_spots_row(spots), "outcome": f"not flown: every {autopilot} slot on {platform.node()} "
                                                     "stayed busy (other SITL runs hold their instances)"}
-        first = DRAW_VEHICLES * slot
+        first = len(spots) * slot
         (run_dir / "draw.json").write_text(json.dumps(
-            {"autopilot": autopilot, "draw": k, "slot": slot, "instances": list(range(first, first + DRAW_VEHICLES)),
+            {"autopilot": autopilot, "draw": k, "slot": slot, "instances": list(range(first, first + len(spots))),
              "host": platform.node(), "pid": os.getpid(), "netns_prefix": prefix}))
         if stand_in:
             opts.first_instance = first
@@ -581,9 +554,22 @@ def _run_draw(autopilot: str, binary: str | None, k: int, spots, settings: dict)
         return fly_draw(autopilot, exe, spots, run_dir, opts, first, prefix)
 
 
+def assembly_s(summary: dict) -> float | None:
+    """Seconds from take-off (the bridge's "armed; climbing" event) to the formation assembled at hover;
+    None when the flight never got there."""
+    t = {}
+    for ev in summary.get("events") or []:
+        text = str(ev.get("event", ""))
+        for key, start in (("armed", "armed; climbing"), ("assembled", "assembled at hover")):
+            if text.startswith(start) and key not in t:
+                t[key] = float(ev["t_s"])
+    return t["assembled"] - t["armed"] if len(t) == 2 else None
+
+
 def analyse_run(autopilot: str, sc, run: Path, row: dict) -> dict:
     """``row`` with one flight's figures: its summary, and its ticks against the reference simulator."""
     s = json.loads((run / "summary.json").read_text())
+    row["assembly_s"] = assembly_s(s)
     if not (run / "ticks.csv").exists():  # ended before the loop (setup failed)
         row.update(outcome=s["outcome"], min_separation_m=s["min_separation_m"], run_dir=str(run))
         return row
@@ -593,13 +579,13 @@ def analyse_run(autopilot: str, sc, run: Path, row: dict) -> dict:
                    assembly_min_separation_m=assembly_min_separation(ticks))
         return row
     tol = dict(tol_m=s.get("settle_tolerance_m") or SPACING_TOL_M, tol_m_s=s.get("settle_tolerance_m_s") or VELOCITY_TOL_M_S)
+    rms, rms_smoothed = reference_rms_both(sc, ticks, RESPONSE[autopilot], sc.bridge.settle_window_s)
     row.update(outcome=s["outcome"], settling_time_s=s["settling_time_s"],
                settle_tolerance_m=tol["tol_m"], settle_tolerance_m_s=tol["tol_m_s"],
                noise_floor_m_s=s.get("noise_floor_m_s"),
                worst_spacing_error_m=s["worst_spacing_error_m"], min_separation_m=s["min_separation_m"],
                assembly_min_separation_m=assembly_min_separation(ticks),
-               reference_rms=reference_rms(sc, ticks, RESPONSE[autopilot]),
-               reference_rms_smoothed=reference_rms(sc, ticks, RESPONSE[autopilot], sc.bridge.settle_window_s),
+               reference_rms=rms, reference_rms_smoothed=rms_smoothed,
                reference_settling_s=reference_settling_s(sc, ticks, RESPONSE[autopilot], **tol),
                ideal_settling_s=reference_settling_s(sc, ticks, **tol),
                run_dir=str(run))
@@ -662,10 +648,13 @@ def campaign(autopilot: str, binary: Path | str, args, executor=None, settings: 
     """One autopilot's draws on ``executor`` (default: this process), their rows in draw order, and the totals."""
     from mavswarm.executors import InProcess, executor_for
 
-    rng = np.random.default_rng(args.seed)
-    draws = [draw_spots(rng) for _ in range(args.draws)]  # here, in draw order: the same spots on any executor
-    guard = load_scenario(CONFIGS[autopilot]).bridge.min_separation_m
     settings = settings or draw_settings(args)
+    sc = campaign_scenario(autopilot, settings)
+    count = 1 + len(sc.formation.followers)
+    rng = np.random.default_rng(args.seed)
+    # here, in draw order: the same spots on any executor
+    draws = [draw_spots(rng, count) for _ in range(args.draws)]
+    guard = sc.bridge.min_separation_m
     if progress is None:
         def progress(k: int, row: dict) -> None:
             print(json.dumps({"autopilot": autopilot, "draw": k, **row}), file=sys.stderr, flush=True)
@@ -673,12 +662,23 @@ def campaign(autopilot: str, binary: Path | str, args, executor=None, settings: 
     tasks = ((k, run_draw, (autopilot, str(binary), k, spots, settings)) for k, spots in enumerate(draws))
     with executor_for(executor, InProcess) as ex:
         # one draw per worker; on this machine, no more at once than it has slots (a cluster's are per machine)
-        window = ex.workers if remote_scheduler(args) else min(ex.workers, SLOTS[autopilot])
+        window = ex.workers if remote_scheduler(args) else min(ex.workers, slots(autopilot, count))
         for k, row in ex.run_unordered(tasks, max(1, window)):
             if rows[k] is None:  # once, whatever a cluster re-sends
                 rows[k] = row
                 progress(k, row)
     return summarise(rows, str(binary), guard)
+
+
+def campaign_scenario(autopilot: str, settings: dict):
+    """The scenario every draw of ``autopilot`` flies (its config with ``--override`` and ``--bridge``): how
+    many vehicles, which guard."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        text = settings["config_text"][autopilot]
+        return load_scenario(draw_config(autopilot, Path(d), settings["bridge"], override_doc=settings["override_doc"],
+                                         config_text=text))
 
 
 def run_campaign(args, executor=None, progress=None) -> dict:
@@ -710,6 +710,9 @@ def run_campaign(args, executor=None, progress=None) -> dict:
 def summarise(rows: list[dict], binary: str, guard: float) -> dict:
     """One autopilot's campaign figures from its rows."""
     seps = [r["min_separation_m"] for r in rows if isinstance(r.get("min_separation_m"), (int, float))]
+    asm = [r["assembly_s"] for r in rows if isinstance(r.get("assembly_s"), (int, float))]
+    settle = [r["settling_time_s"] for r in rows
+              if r.get("outcome") == "converged" and isinstance(r.get("settling_time_s"), (int, float))]
     return {
         "binary": binary,
         "draws": len(rows),
@@ -730,6 +733,12 @@ def summarise(rows: list[dict], binary: str, guard: float) -> dict:
                                               and r["reference_rms_smoothed"] <= 0.25 for r in rows),
         "min_separation_m": min(seps) if seps else None,
         "guard_m": guard,
+        "vehicles": max((len(r.get("spots_ne_m") or ()) for r in rows), default=0),
+        # issue 21's bar: the assembly done within 60 s of take-off, in every draw
+        "assembly_s_max": max(asm) if asm else None,
+        "assembled_within_60_s": sum(a <= 60.0 for a in asm),
+        "settling_s_median": float(np.median(settle)) if settle else None,
+        "settling_s_p90": float(np.percentile(settle, 90)) if settle else None,
         "rows": rows,
     }
 

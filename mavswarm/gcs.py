@@ -26,6 +26,13 @@ udpout:127.0.0.1:14550`` (or the config's ``bridge.gcs``):
   component: it would stand in for the vehicle's own in a ground station's
   per-system cache.
 
+Which vehicle a value is about. The bridge assigns the slots at setup (least total path from the take-off
+spots, :func:`mavswarm.bridge.assembly.optimal_assignment`): the vehicle that flies follower ``i``'s slot
+may be another than the config's ``vehicles.followers[i]``. The bridge then reorders its vehicles and
+each *name* stays with its slot (the vehicle that flies follower 3's slot is named ``follower3``), so the
+forwarder labels by name, not by the position in the list it was given: ``f3dx`` goes out under the
+system id of the vehicle now named ``follower3``, whichever that is (vehicles without names: by position).
+
 On the bridge's thread the forwarder only appends the vehicles' frames, the
 records it publishes and the events to a bounded deque (no system call; when
 full the oldest go, counted as ``to_gcs_dropped``). The ground-station socket is
@@ -118,6 +125,9 @@ class GcsForwarder:
         self.connection = connection
         self.exposed = exposed_address(connection)
         self.vehicles = list(vehicles)
+        #: the slots' names (leader, then formation order), which the bridge keeps with the slots whatever
+        #: vehicle it assigns to them
+        self._slot_names = [getattr(v, "name", None) for v in self.vehicles]
         self.follower_ids = list(follower_ids)
         self.counters: dict[str, int] = {"to_vehicles": 0, "unroutable": 0}
         self._in: collections.deque = collections.deque(maxlen=1024)  # (target system, frame) from the GCS
@@ -155,10 +165,22 @@ class GcsForwarder:
         self._feed.put(("E", text))
 
     def _check_sysids(self) -> None:
-        ids = [v.target_system for v in self.vehicles]
+        ids = [v.target_system for v in self.slot_vehicles()]
         if ids != self._sysids:
             self._sysids = ids
             self._feed.put(("S", ids))
+
+    def slot_vehicles(self) -> list:
+        """The vehicles by slot (leader first, then formation order): the one named as each slot is, since the
+        bridge's slot assignment renames the vehicle it assigns to a slot after the slot; by position when a
+        name is missing or not unique."""
+        names = [getattr(v, "name", None) for v in self.vehicles]
+        if names == self._slot_names:
+            return self.vehicles
+        by_name = {nm: v for nm, v in zip(names, self.vehicles)}
+        if None in by_name or len(by_name) != len(names) or set(by_name) != set(self._slot_names):
+            return self.vehicles
+        return [by_name[nm] for nm in self._slot_names]
 
     def _deliver(self) -> None:
         """Hand the ground station's frames to the vehicles they are for (on the bridge's thread)."""

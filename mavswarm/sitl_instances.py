@@ -21,8 +21,7 @@ PX4 SITL, SIH quadrotor (``build/px4_sitl_default/bin/px4``)
     fixes its system id (``MAV_SYS_ID = i + 1``) and its ports by the instance number: the API
     (offboard) link is pushed to UDP ``14540 + i``, which the bridge opens with
     ``udpin:127.0.0.1:14540+i``; instances above 9 share 14549, so a swarm ends at instance 9.
-    Instance ``i`` holds a lock file ``px4_lock-i`` in the temporary directory while it runs, in
-    every network namespace.
+    Instance ``i`` holds a POSIX lock on ``/tmp/px4_lock-i`` while it runs, in every network namespace.
 
 Instance numbers and system ids
 -------------------------------
@@ -50,11 +49,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .config import Endpoint, Scenario, VehiclesConfig
+from .config import ConfigError, Endpoint, Scenario, VehiclesConfig, load_scenario, load_scenario_text
 
 __all__ = ["SitlError", "Instance", "SwarmPlan", "plan_swarm", "takeoff_grid_ne_m", "offset_home",
-           "instance_busy", "vehicles_yaml", "with_instances", "binary_from_env", "AUTOPILOTS", "BINARY_ENV",
-           "DEFAULT_HOMES"]
+           "instance_busy", "block_busy", "swarm_scenario", "block_endpoints", "instance_ports", "connection_for",
+           "max_instances", "vehicles_yaml",
+           "with_instances", "binary_from_env", "AUTOPILOTS", "BINARY_ENV", "DEFAULT_HOMES"]
 
 AUTOPILOTS = ("ardupilot", "px4")
 NAMES = {"ardupilot": "ArduCopter", "px4": "PX4"}
@@ -151,18 +151,23 @@ def _port_free(port: int, kind: int) -> bool:
     return True
 
 
-def _px4_lock_held(number: int) -> str:
-    import fcntl
-    import tempfile
+#: PX4's lock file prefix (LOCK_FILE_PATH in platforms/posix/src/px4/common/main.cpp): /tmp, whatever TMPDIR says
+PX4_LOCK_PREFIX = "/tmp/px4_lock"
 
-    path = Path(tempfile.gettempdir()) / f"px4_lock-{number}"
+
+def _px4_lock_held(number: int) -> str:
+    """The lock file instance ``number`` of PX4 holds while it runs ('' when none does). PX4 takes a POSIX
+    record lock on it (``fcntl(F_SETLK)``), which a ``flock`` does not see: tested with ``lockf``."""
+    import fcntl
+
+    path = Path(f"{PX4_LOCK_PREFIX}-{number}")
     if not path.exists():
         return ""
     try:
-        with open(path) as fh:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            fcntl.flock(fh, fcntl.LOCK_UN)
-    except OSError:
+        with open(path, "a") as fh:
+            fcntl.lockf(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.lockf(fh, fcntl.LOCK_UN)
+    except OSError:  # held by a running instance (or another user's, which we may not start over either)
         return str(path)
     return ""
 
@@ -184,11 +189,46 @@ def instance_busy(autopilot: str, number: int, port: int | None) -> str:
     return ""
 
 
-def _ports(autopilot: str, first: int, count: int, base_port: int | None) -> list[int]:
+def instance_ports(autopilot: str, first: int, count: int, base_port: int | None = None) -> list[int]:
+    """The bridge's port on 127.0.0.1 of each of instances ``first .. first + count - 1``: ArduCopter's
+    SERIAL0 (TCP ``base_port`` + 10 k, default 5760 + 10 i), PX4's API link (UDP 14540 + i)."""
     if autopilot == "px4":
         return [PX4_API_PORT + first + k for k in range(count)]
     base = ARDUPILOT_BASE_PORT + 10 * first if base_port is None else base_port
     return [base + 10 * k for k in range(count)]
+
+
+_ports = instance_ports
+
+
+def connection_for(autopilot: str, port: int) -> str:
+    """The pymavlink connection string the bridge opens for an instance on ``port``."""
+    return f"{'udpin' if autopilot == 'px4' else 'tcp'}:127.0.0.1:{port}"
+
+
+def block_endpoints(autopilot: str, first: int, count: int, base_port: int | None = None
+                    ) -> list[tuple[int, int, int, str]]:
+    """Vehicle k of a swarm from instance ``first``: ``(instance number, system id, port, connection)``,
+    the leader first: instance ``first + k``, system id ``first + k + 1`` (as PX4 forces it)."""
+    ports = instance_ports(autopilot, first, count, base_port)
+    return [(first + k, first + k + 1, ports[k], connection_for(autopilot, ports[k])) for k in range(count)]
+
+
+def max_instances(autopilot: str) -> int:
+    """How many instances of ``autopilot`` one machine can run from instance 0 (PX4: 10, to instance 9;
+    ArduCopter: its system ids, 1..255)."""
+    return PX4_LAST_INSTANCE + 1 if autopilot == "px4" else 255
+
+
+def block_busy(autopilot: str, first: int, count: int) -> str:
+    """What keeps instances ``first .. first + count - 1`` (on their default ports) from starting here;
+    '' when all are free. Out of range is an answer too (:class:`SitlError`'s line)."""
+    try:
+        _check_range(autopilot, first, count, None)
+    except SitlError as exc:
+        return str(exc)
+    ports = instance_ports(autopilot, first, count)
+    return next((b for b in (instance_busy(autopilot, first + k, ports[k]) for k in range(count)) if b), "")
 
 
 def _check_range(autopilot: str, first: int, count: int, base_port: int | None) -> None:
@@ -290,7 +330,8 @@ def _argv_env(autopilot: str, binary: Path, defaults: Path, number: int, sysid: 
 def plan_swarm(scenario: Scenario, autopilot: str, binary: str | Path | None, workdir: str | Path, *,
                speedup: float = 1.0, first_instance: int | None = None, base_port: int | None = None,
                home: tuple[float, float, float] | None = None, spacing_m: float = 3.0,
-               defaults: str | Path | None = None) -> SwarmPlan:
+               defaults: str | Path | None = None,
+               spots_ne_m: list[tuple[float, float]] | None = None) -> SwarmPlan:
     """The SITL instances that fly ``scenario``: one per vehicle (the leader, then its followers).
 
     Parameters
@@ -310,6 +351,8 @@ def plan_swarm(scenario: Scenario, autopilot: str, binary: str | Path | None, wo
         The leader's take-off spot (None: the autopilot's default home); the others on a grid.
     spacing_m : float
         Distance between neighbouring take-off spots.
+    spots_ne_m : list of (north_m, east_m) or None
+        Each vehicle's take-off spot relative to ``home`` (the leader's first), instead of the grid.
     defaults : path or None
         ArduPilot: the defaults file (copter.parm); PX4: its ``etc`` directory. None: the build's own.
 
@@ -341,19 +384,44 @@ def plan_swarm(scenario: Scenario, autopilot: str, binary: str | Path | None, wo
     roles = [("leader", None)] + [(f"follower{f.id}", f.id) for f in scenario.formation.followers]
     count = len(roles)
     first = _choose_first(autopilot, count, first_instance, base_port)
-    ports = _ports(autopilot, first, count, base_port)
-    spots = takeoff_grid_ne_m(count, spacing_m)
+    ends = block_endpoints(autopilot, first, count, base_port)
+    if spots_ne_m is None:
+        spots = takeoff_grid_ne_m(count, spacing_m)
+    elif len(spots_ne_m) != count:
+        raise SitlError(f"{len(spots_ne_m)} take-off spots for {count} vehicles")
+    else:
+        spots = [(float(n), float(e)) for n, e in spots_ne_m]
     work = Path(workdir).resolve()
-    scheme = "udpin" if autopilot == "px4" else "tcp"
     instances = []
-    for k, ((role, fid), port, (n, e)) in enumerate(zip(roles, ports, spots)):
-        number, sysid = first + k, first + k + 1
+    for (role, fid), (number, sysid, port, conn), (n, e) in zip(roles, ends, spots):
         spot = offset_home(home, n, e)
         d = work / role
         argv, env, files = _argv_env(autopilot, exe, deflt, number, sysid, port, spot, speedup, d)
-        instances.append(Instance(role, fid, number, sysid, spot, port, f"{scheme}:127.0.0.1:{port}", argv, env,
+        instances.append(Instance(role, fid, number, sysid, spot, port, conn, argv, env,
                                   d, work / f"{role}.log", files))
     return SwarmPlan(autopilot, exe, work, float(speedup), tuple(instances), TIMEOUTS_S[autopilot])
+
+
+def swarm_scenario(path: str | Path) -> Scenario:
+    """The scenario of ``path`` for a swarm of SITL instances, whose endpoints the swarm replaces: a config
+    whose ``vehicles:`` names fewer followers than its formation has (a ``shape:`` with a ``count`` extending
+    configs/ardupilot-sitl.yaml, say) is taken with stand-in endpoints for the formation's followers (the
+    ``vehicles:`` section's other keys, the dialect and the timeouts, kept). Any other config error stands."""
+    import yaml
+
+    try:
+        return load_scenario(path)
+    except ConfigError as exc:
+        if "no endpoint for follower" not in str(exc):
+            raise
+    src = Path(path).resolve()
+    over = {"extends": str(src), "vehicles": None}
+    ids = load_scenario_text(yaml.safe_dump(over), str(src), base_dir=src.parent).formation.follower_ids
+    (_, lead_id, _, lead_conn), *rest = block_endpoints("ardupilot", 0, 1 + len(ids))
+    over["vehicles"] = {"leader": {"connection": lead_conn, "system_id": lead_id},
+                        "followers": [{"id": fid, "connection": conn, "system_id": sysid}
+                                      for fid, (_, sysid, _, conn) in zip(ids, rest)]}
+    return load_scenario_text(yaml.safe_dump(over), str(src), base_dir=src.parent)
 
 
 def vehicles_yaml(plan: SwarmPlan, scenario: Scenario | None = None) -> str:

@@ -35,9 +35,9 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from .clock import WallClock
-from .config import ConfigError, Scenario, load_scenario
-from .sitl_instances import (AUTOPILOTS, Instance, SitlError, SwarmPlan, plan_swarm, vehicles_yaml,
-                             with_instances)
+from .config import ConfigError, Scenario
+from .sitl_instances import (AUTOPILOTS, Instance, SitlError, SwarmPlan, plan_swarm, swarm_scenario,
+                             vehicles_yaml, with_instances)
 
 __all__ = ["Supervisor", "SitlFailed", "SitlError", "SitlOptions", "run_sitl", "start_swarm", "plan_for_fly",
            "with_instances", "only_loopback", "ANY_INTERFACE_ENV", "READY_TIMEOUT_S"]
@@ -513,7 +513,7 @@ def run_sitl(opts: SitlOptions, out: Any = None, err: Any = None) -> int:
         raise SitlError(f"--ready-timeout must be > 0, got {opts.ready_timeout_s:g}")
     if opts.duration_s is not None and not opts.duration_s > 0:
         raise SitlError(f"--duration must be > 0, got {opts.duration_s:g}")
-    sc = load_scenario(opts.config)
+    sc = swarm_scenario(opts.config)  # its vehicles: are the swarm's to print (a shape may have more)
     if opts.netns is not None:
         _enter_netns(opts.netns, opts.argv())  # does not return
     _check_isolated(opts.any_interface)

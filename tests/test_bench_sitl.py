@@ -269,3 +269,55 @@ def test_bad_dispatch_options_are_one_line_and_exit_2(tmp_path):
         r = subprocess.run([sys.executable, str(SCRIPT), "--stand-in", "0", *opts], capture_output=True, text=True,
                            timeout=60, cwd=tmp_path)
         assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_swarm_override_draws_its_vehicles_spots_and_instances(tmp_path, bench, monkeypatch):
+    """--override with a shape of 10 (configs/v-10.yaml): every draw has 10 take-off spots, flies instances
+    10 s .. 10 s + 9 of its slot (ArduCopter has 2 such slots, PX4 1), and its config's endpoints are
+    mavswarm.sitl_instances' (one rule with `mavswarm sitl`)."""
+    import tempfile
+
+    from mavswarm.executors import InProcess
+    from mavswarm.sitl_instances import block_endpoints
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # the slot locks
+    args = bench.parse_args(["--stand-in", "0", "--draws", "2", "--autopilot", "ardupilot", "--out",
+                             str(tmp_path / "out"), "--override", str(REPO / "configs" / "v-10.yaml"),
+                             "--bridge", "formation_layer_m=0"])
+    with InProcess() as ex:
+        doc = bench.run_campaign(args, executor=ex, progress=lambda *_a: None)
+    rows = doc["ardupilot"]["rows"]
+    assert [len(r["spots_ne_m"]) for r in rows] == [10, 10] and doc["ardupilot"]["vehicles"] == 10
+    rng = np.random.default_rng(1)
+    assert rows[0]["spots_ne_m"] == [[round(a, 2), round(b, 2)] for a, b in bench.draw_spots(rng, 10)]
+    assert bench.slots("ardupilot", 10) == 2 and bench.slots("px4", 10) == 1 and bench.slots("px4", 5) == 2
+    assert bench.SLOTS == {"ardupilot": 8, "px4": 3}  # three vehicles, as before
+    draw = tmp_path / "out" / "ardupilot" / "draw-00"
+    assert json.loads((draw / "draw.json").read_text())["instances"] == list(range(10))
+    sc = load_scenario(draw / "config.yaml")
+    assert len(sc.formation.followers) == 9 and sc.formation.shape.name == "v" and sc.bridge.formation_layer_m == 0
+    ends = [sc.vehicles.leader, *sc.vehicles.followers]
+    assert [(e.system_id, e.connection) for e in ends] == [(s, c) for _n, s, _p, c in block_endpoints("ardupilot", 0, 10)]
+    assert sc.vehicles.dialect == "ardupilot"
+    gains = {"a": 1.0, "b": 1.0, "a_hat": 1.5, "b_hat": 1.5}
+    cfg = bench.draw_config("px4", tmp_path, [],
+                            override_doc={"formation": {"shape": "v", "count": 5, "spacing_m": 6.0, "gains": gains}},
+                            config_text=bench.CONFIGS["px4"].read_text(), first_instance=5)
+    px4 = load_scenario(cfg)  # px4-sitl.yaml names two followers: the draw's endpoints are the formation's four
+    assert [e.connection for e in px4.vehicles.followers] == [f"udpin:127.0.0.1:{14546 + k}" for k in range(4)]
+    assert [e.system_id for e in px4.vehicles.followers] == [7, 8, 9, 10]
+
+
+def test_assembly_time_is_take_off_to_assembled_and_the_totals_carry_it(bench):
+    events = [{"t_s": 100.0, "event": "assignment (least total path...)"}, {"t_s": 110.0, "event": "armed; climbing to 10 m"},
+              {"t_s": 134.5, "event": "assembled at hover (separation kept: climb 2.9 m); running up for 25 s"}]
+    assert bench.assembly_s({"events": events}) == pytest.approx(24.5)
+    assert bench.assembly_s({"events": events[:2]}) is None  # never assembled
+    rows = [{"outcome": "converged", "settling_time_s": t, "assembly_s": a, "min_separation_m": 2.0,
+             "spots_ne_m": [[0, 0]] * 10} for t, a in ((12.0, 24.0), (13.0, 61.0), (11.0, 25.0))]
+    rows.append({"outcome": "aborted: minimum separation", "assembly_s": None, "min_separation_m": 0.9,
+                 "spots_ne_m": [[0, 0]] * 10})
+    tot = bench.summarise(rows, "x", 1.0)
+    assert tot["assembly_s_max"] == 61.0 and tot["assembled_within_60_s"] == 2 and tot["vehicles"] == 10
+    assert tot["settling_s_median"] == 12.0 and tot["settling_s_p90"] == pytest.approx(12.8)
+    assert tot["converged"] == 3 and tot["aborted"] == 1 and tot["min_separation_m"] == 0.9

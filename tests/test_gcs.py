@@ -193,3 +193,121 @@ def test_the_bridge_publishes_its_values_and_events_as_mavlink():
     assert seen["f2age"] == (2, 191, pytest.approx(0.01))
     assert seen["min_sep"] == (1, 191, pytest.approx(1.41))
     assert seen["mavswarm: phase: formation"][:2] == (1, 191)
+
+
+class NamedVehicle(FakeVehicle):
+    def __init__(self, sysid, name):
+        super().__init__(sysid)
+        self.name = name
+
+
+def _published_sources(gcs, fwd, rec, names):
+    """The (system, component, value) each of ``names`` (NAMED_VALUE_FLOAT) reaches the ground station from;
+    ``rec``: a one-item list, the record published (advanced a second each time)."""
+    seen: dict = {}
+
+    def got_all():
+        fwd.on_tick(rec[0])
+        rec[0] = dataclasses.replace(rec[0], t_s=rec[0].t_s + 1.0)
+        while (m := gcs.recv_match(type="NAMED_VALUE_FLOAT", blocking=False)) is not None:
+            seen.setdefault(m.name, (m.get_srcSystem(), m.get_srcComponent(), m.value))
+        return set(names) <= set(seen)
+    wait_for(got_all, 10, f"{', '.join(names)} at the ground station")
+    return seen
+
+
+def test_values_are_labelled_by_the_vehicle_that_flies_the_slot_after_the_assignment():
+    """The bridge's slot assignment reorders its vehicles and renames them after their slots; the forwarder keeps
+    the list it was given in the config's order: follower 2's values must come from the vehicle now named
+    follower2 (sysid 3 here), not from the config's second vehicle."""
+    from pymavlink import mavutil
+
+    from mavswarm.taps import TickRecord
+
+    port = free_udp_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+    given = [NamedVehicle(1, "leader"), NamedVehicle(2, "follower2"), NamedVehicle(3, "follower3")]
+    fwd = GcsForwarder(f"udpout:127.0.0.1:{port}", given, [2, 3], publish_rate_hz=50)
+    rec = [TickRecord(1.0, "formation", 0.0, [[0, 0]] * 3, [[0, 0]] * 3, [[0.25, 0.0], [-0.75, 0.0]], [[0, 0]] * 2,
+                      [[0, 0]] * 2, 2.0)]
+    try:
+        before = _published_sources(gcs, fwd, rec, ["f2dx", "f3dx"])
+        assert before["f2dx"][:2] == (2, 191) and before["f3dx"][:2] == (3, 191)
+        given[1].name, given[2].name = "follower3", "follower2"  # what Bridge._assign_and_plan does on a swap
+        after = {}
+        while not after or after["f2dx"][0] != 3:  # the frames already under way drain
+            after = _published_sources(gcs, fwd, rec, ["f2dx", "f3dx"])
+            assert rec[0].t_s < 200, after
+    finally:
+        fwd.close()
+        gcs.close()
+    assert after["f2dx"] == (3, 191, pytest.approx(0.25)) and after["f3dx"] == (2, 191, pytest.approx(-0.75))
+
+
+def test_a_bridge_whose_assignment_swaps_two_followers_publishes_each_under_its_flier(tmp_path):
+    """End to end on the mock: the crossing take-off spots make the bridge swap followers 2 and 3 (vehicle sysid 3
+    flies follower 2's slot); at the ground station f2dx comes from system 3 and f3dx from system 2, equal to the
+    bridge's own ticks, while every vehicle's own frames keep their system ids."""
+    import csv
+    import threading
+
+    import math as _math
+
+    from pymavlink import mavutil
+
+    from mavswarm.bridge import Bridge
+    from mavswarm.clock import VirtualClock
+    from mavswarm.vehicle import MemoryTransport, TlogWriter, Vehicle
+    from test_bridge import NAMES, mock_scenario
+    from test_bridge_assembly import CROSSING_SPOTS_NE_M, fleet_at
+
+    port = free_udp_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+    got: dict = {"values": [], "heartbeats": set()}
+    done = threading.Event()
+
+    def listen():
+        while not done.is_set():
+            m = gcs.recv_match(blocking=True, timeout=0.1)
+            if m is None:
+                continue
+            if m.get_type() == "NAMED_VALUE_FLOAT" and m.name in ("f2dx", "f3dx"):
+                got["values"].append((m.name, m.get_srcSystem(), m.time_boot_ms, m.value))
+            elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                got["heartbeats"].add(m.get_srcSystem())
+
+    reader = threading.Thread(target=listen, daemon=True)
+    reader.start()
+    sc = mock_scenario(formation_layer_m=1.5)
+    fleet = fleet_at("ardupilot", CROSSING_SPOTS_NE_M)
+    clock = VirtualClock()
+    clock.on_advance(fleet.step)
+    tlog = TlogWriter(str(tmp_path / "flight.tlog"))
+    vs = [Vehicle(NAMES[i], MemoryTransport(fleet.memory_link(i), f"mem{i}"), clock, i + 1, tlog=tlog)
+          for i in range(3)]
+    fwd = GcsForwarder(f"udpout:127.0.0.1:{port}", vs, [f.id for f in sc.formation.followers], publish_rate_hz=2)
+    try:
+        bridge = Bridge(sc, vs, clock, log_dir=tmp_path, taps=[fwd])
+        bridge.setup()
+        assert [v.target_system for v in bridge.vehicles] == [1, 3, 2]  # the swap
+        summary = bridge.run(10.0)
+        tlog.close()
+    finally:
+        fwd.close()
+        wait_for(lambda: {"f2dx", "f3dx"} <= {n for n, *_ in got["values"]}, 10, "the published values")
+        done.set()
+        reader.join(5)
+        gcs.close()
+    assert not summary.outcome.startswith("aborted"), summary.outcome
+    assert got["heartbeats"] == {1, 2, 3}
+    sources = {(n, s) for n, s, *_ in got["values"]}
+    assert sources == {("f2dx", 3), ("f3dx", 2)}, sources
+    # the values are the bridge's own for that slot (the ticks' follower2_dx_m at the same time)
+    ticks = {round(float(r["t_s"]) * 1e3): r for r in csv.DictReader(open(next(tmp_path.glob("**/ticks.csv"))))}
+    matched = 0
+    for name, _s, t_ms, value in got["values"]:
+        row = ticks.get(t_ms) or ticks.get(t_ms + 1) or ticks.get(t_ms - 1)
+        if row is not None and _math.isfinite(value):
+            assert value == pytest.approx(float(row[f"follower{name[1]}_dx_m"]), abs=1e-3)
+            matched += 1
+    assert matched >= 2

@@ -64,3 +64,136 @@ def test_crossing_take_off_spots_assemble_and_fly_without_tripping_a_guard(autop
         assert row["reference_rms"] < 0.25, row
     else:
         assert row["reference_rms_smoothed"] < 0.25, row
+
+
+# ------------------------------------------------------------------------------------------ swarms (issue 21)
+SWARM = """\
+extends: {config}
+formation:
+  shape: v
+  count: 5
+  spacing_m: 6.0
+  heading_deg: 0
+  gains: {{a: 1.0, b: 1.0, a_hat: 1.5, b_hat: 1.5}}
+bridge:
+  formation_layer_m: 0   # 6 m between slots: no height stagger needed
+"""
+
+
+def swarm_config(autopilot: str, tmp_path: Path, endpoints: bool = False) -> Path:
+    """configs/ARDUPILOT-sitl.yaml (or px4-sitl.yaml) with a 5-vehicle V (6 m) instead of the paper's triangle.
+    ``endpoints``: with a vehicles: section naming all five (placeholders: `fly --sitl` rewrites them; its config
+    loader wants an endpoint per follower, while `mavswarm sitl` prints them)."""
+    p = tmp_path / f"{autopilot}-v5{'-endpoints' if endpoints else ''}.yaml"
+    text = SWARM.format(config=REPO / "configs" / f"{autopilot}-sitl.yaml")
+    if endpoints:
+        text += "vehicles:\n  leader: {connection: 'tcp:127.0.0.1:5760', system_id: 1}\n  followers:\n" + "".join(
+            f"    - {{id: {i}, connection: 'tcp:127.0.0.1:{5750 + 10 * i}', system_id: {i}}}\n" for i in range(2, 6))
+    p.write_text(text)
+    return p
+
+
+def swarm_build(autopilot: str) -> Path:
+    """The build, in a loopback-only namespace with five free instances (else the test says why it is skipped)."""
+    path = os.environ.get(ENV[autopilot])
+    if not path or not Path(path).is_file():
+        pytest.skip(f"not run: no SITL build ({ENV[autopilot]} names none)")
+    from mavswarm.sitl_instances import block_busy
+    from mavswarm.sitl_launcher import only_loopback
+
+    if not only_loopback():
+        pytest.skip("not run: SITL must run in a loopback-only network namespace (ip netns exec NAME ...)")
+    from mavswarm.sitl_instances import max_instances
+
+    # the launcher takes the lowest free block of five (other SITL runs on this machine may hold some)
+    reasons = [block_busy(autopilot, k0, 5) for k0 in range(0, min(max_instances(autopilot), 60) - 4)]
+    if all(reasons):
+        pytest.skip(f"not run: no free block of five instances ({reasons[0]})")
+    return Path(path)
+
+
+def _sitl_processes(binary: Path, under: Path) -> list[int]:
+    """Processes running ``binary`` in a directory under ``under``: the test's instances that are still running."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if Path(os.readlink(d / "exe")) == binary.resolve() and \
+                        Path(os.readlink(d / "cwd")).is_relative_to(under.resolve()):
+                    out.append(int(d.name))
+            except OSError:
+                pass
+    return out
+
+
+def _flown(run_dir: Path, guard_m: float) -> dict:
+    import json
+
+    summary = json.loads(next(run_dir.glob("*/summary.json")).read_text())
+    assert summary["outcome"] == "converged", summary["outcome"]
+    assert summary["min_separation_m"] >= guard_m, summary["min_separation_m"]
+    events = [e["event"] for e in summary["events"]]
+    assert any(e.startswith("assembled at hover") for e in events)
+    assert not any("guard" in e and "abort" in e for e in events), events
+    return summary
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_five_vehicles_fly_through_fly_sitl(autopilot, tmp_path):
+    """`mavswarm fly CONFIG --sitl BUILD` starts five instances, assembles a V from the launcher's take-off grid,
+    converges without the guard, and stops every instance."""
+    import subprocess
+    import sys
+
+    binary = swarm_build(autopilot)
+    cfg = swarm_config(autopilot, tmp_path, endpoints=True)
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(cfg), "--sitl", str(binary), "--duration",
+                        "40", "--log-dir", str(tmp_path / "runs")], capture_output=True, text=True, timeout=600,
+                       cwd=REPO)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    name = "ArduCopter" if autopilot == "ardupilot" else "PX4"
+    assert f"stopped 5 {name} instances" in r.stderr, r.stderr[-2000:]
+    _flown(tmp_path / "runs", 1.0)
+    assert not _sitl_processes(binary, tmp_path)  # none left running
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_five_vehicles_fly_on_the_swarm_mavswarm_sitl_starts(autopilot, tmp_path):
+    """`mavswarm sitl` starts five instances and prints the vehicles: section; `mavswarm fly` with it converges;
+    SIGTERM stops the supervisor and every instance."""
+    import signal
+    import subprocess
+    import sys
+
+    import yaml
+
+    from mockutil import OutputLines, stop_process
+
+    binary = swarm_build(autopilot)
+    cfg = swarm_config(autopilot, tmp_path)
+    sup = subprocess.Popen([sys.executable, "-m", "mavswarm.cli", "sitl", str(cfg), "--autopilot", autopilot,
+                            "--binary", str(binary), "--workdir", str(tmp_path / "sitl"), "--ready-timeout", "120"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        lines, got = OutputLines(sup.stdout), []
+        for line in lines.new_lines(180):
+            got.append(line)
+            if len(got) == 5 + 5:  # vehicles:, dialect, 2 timeouts, leader, followers:, 4 followers
+                break
+        vehicles = yaml.safe_load("".join(got))
+        assert len(vehicles["vehicles"]["followers"]) == 4, got
+        flown = tmp_path / "flown.yaml"
+        flown.write_text(cfg.read_text() + "".join(got))
+        r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(flown), "--duration", "40",
+                            "--log-dir", str(tmp_path / "runs")], capture_output=True, text=True, timeout=600,
+                           cwd=REPO)
+        assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+        _flown(tmp_path / "runs", 1.0)
+        assert sup.poll() is None  # the swarm is still supervised after the flight
+        assert len(_sitl_processes(binary, tmp_path)) >= 5
+        sup.send_signal(signal.SIGTERM)
+        assert sup.wait(60) == 0
+    finally:
+        if sup.poll() is None:
+            stop_process(sup, 30)
+    assert not _sitl_processes(binary, tmp_path)

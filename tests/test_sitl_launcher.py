@@ -262,12 +262,12 @@ def test_px4_plan_environment_ports_and_limits(tmp_path, five):
 
 
 def test_a_running_px4_instance_is_skipped_or_refused_by_its_lock(tmp_path, five, monkeypatch):
-    """PX4 instance i holds a flock on px4_lock-i in the temporary directory (in every namespace): the automatic
-    block starts after it, and a --first-instance that includes it is one clear error."""
-    import fcntl
-    import tempfile
+    """PX4 instance i holds a POSIX lock (fcntl F_SETLK, not flock) on /tmp/px4_lock-i while it runs (in every
+    namespace): the automatic block starts after it, and a --first-instance that includes it is one clear error.
+    The lock is held by another process, as PX4's is (a process never conflicts with its own POSIX locks)."""
+    from mavswarm import sitl_instances
 
-    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.setattr(sitl_instances, "PX4_LOCK_PREFIX", str(tmp_path / "px4_lock"))
     tree = tmp_path / "px4" / "build" / "px4_sitl_default"
     (tree / "bin").mkdir(parents=True)
     (tree / "etc").mkdir()
@@ -276,12 +276,18 @@ def test_a_running_px4_instance_is_skipped_or_refused_by_its_lock(tmp_path, five
     exe.chmod(0o755)
     sc = load_scenario(REPO / "configs" / "px4-sitl.yaml")
     (tmp_path / "px4_lock-0").write_text("")  # a stale lock (no process holds it) does not count
-    with open(tmp_path / "px4_lock-1", "w") as held:
-        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time\n"
+                               f"f = open({str(tmp_path / 'px4_lock-1')!r}, 'a')\n"
+                               "fcntl.lockf(f, fcntl.LOCK_EX)  # what PX4's set_server_running does\n"
+                               "print('held', flush=True)\ntime.sleep(120)\n"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
         with pytest.raises(SitlError, match="PX4 instance 1 is already running"):
             plan_swarm(sc, "px4", exe, tmp_path / "w", first_instance=0)
         auto = plan_swarm(sc, "px4", exe, tmp_path / "w")
         assert auto.instances[0].number >= 2
+    finally:
+        stop_process(holder)
     assert plan_swarm(sc, "px4", exe, tmp_path / "w", first_instance=0).instances[1].number == 1
 
 
@@ -484,7 +490,8 @@ def _fly_config(tmp_path) -> Path:
     text = text.replace("extends: paper-triangle.yaml", f"extends: {REPO / 'configs' / 'paper-triangle.yaml'}")
     # the followers' heights staggered as the real profiles fly them: at --speedup 5 on a loaded machine the
     # run-up came within 0.85 m of the leader on the paper's 1.41-m slots (what is tested here is the launcher)
-    text = text.replace("  min_separation_m: 1.0\n", "  min_separation_m: 1.0\n  formation_layer_m: 1.5\n")
+    if "formation_layer_m" not in text:  # (configs/mock.yaml has it now)
+        text = text.replace("  min_separation_m: 1.0\n", "  min_separation_m: 1.0\n  formation_layer_m: 1.5\n")
     assert "formation_layer_m" in text
     cfg = tmp_path / "fly.yaml"
     cfg.write_text(text)
@@ -541,6 +548,140 @@ def test_fly_sitl_needs_an_autopilot_dialect_and_a_loopback_only_namespace(stand
                            timeout=60, env=env)
         assert r.returncode == 2 and "SITL listens on every interface" in r.stderr
     assert not (tmp_path / "runs").exists()  # bad input: no run folder either
+
+
+# ------------------------------------------------------------------------------------------ swarms by shape (issue 21)
+SHAPE_V = """\
+extends: {config}
+formation: {{shape: v, count: {count}, spacing_m: 6.0, gains: {{a: 1.0, b: 1.0, a_hat: 1.5, b_hat: 1.5}}}}
+"""
+
+
+def shape_config(tmp_path: Path, autopilot: str, count: int) -> Path:
+    """A V of ``count`` extending configs/AUTOPILOT-sitl.yaml, whose vehicles: has only the triangle's two followers."""
+    p = tmp_path / f"v{count}-{autopilot}.yaml"
+    p.write_text(SHAPE_V.format(config=REPO / "configs" / f"{autopilot}-sitl.yaml", count=count))
+    return p
+
+
+def px4_standin(tmp_path: Path) -> Path:
+    """A PX4 build's layout (bin/px4 beside etc/) whose px4 leaves a mark if it is ever run."""
+    tree = tmp_path / "px4" / "build" / "px4_sitl_default"
+    exe = tree / "bin" / "px4"
+    exe.parent.mkdir(parents=True)
+    exe.write_text(f"#!/bin/sh\ntouch {tmp_path / 'px4-ran'}\nsleep 600\n")
+    exe.chmod(0o755)
+    (tree / "etc").mkdir()
+    return exe
+
+
+def test_a_plan_takes_the_take_off_spots_it_is_given_and_one_rule_for_the_endpoints(standin, five, tmp_path):
+    from mavswarm.sitl_instances import block_busy, block_endpoints, instance_ports, max_instances
+
+    sc = load_scenario(five)
+    spots = [(0.0, 0.0), (-6.0, -2.0), (-2.0, -7.0), (4.5, 1.0), (-9.0, 3.0)]
+    plan = plan_swarm(sc, "ardupilot", standin, tmp_path / "w", first_instance=10, spots_ne_m=spots)
+    import math
+    lat0, lon0, _ = plan.instances[0].home
+    for inst, (n, e) in zip(plan.instances, spots):
+        dn = math.radians(inst.home[0] - lat0) * 6378137.0
+        de = math.radians(inst.home[1] - lon0) * 6378137.0 * math.cos(math.radians(lat0))
+        assert (dn, de) == pytest.approx((n, e), abs=1e-3)
+    # the instance rule, one place: vehicle k is instance K + k, system id K + k + 1, on the default ports
+    ends = block_endpoints("ardupilot", 10, 5)
+    assert [(i.number, i.system_id, i.port, i.connection) for i in plan.instances] == ends
+    assert ends[1] == (11, 12, 5870, "tcp:127.0.0.1:5870")
+    assert block_endpoints("px4", 3, 2) == [(3, 4, 14543, "udpin:127.0.0.1:14543"), (4, 5, 14544, "udpin:127.0.0.1:14544")]
+    assert instance_ports("px4", 0, 10)[-1] == 14549 and max_instances("px4") == 10
+    assert "at most 2 from instance 8" in block_busy("px4", 8, 5)  # out of range is an answer too
+    with pytest.raises(SitlError, match="2 take-off spots for 5 vehicles"):
+        plan_swarm(sc, "ardupilot", standin, tmp_path / "w", first_instance=10, spots_ne_m=spots[:2])
+
+
+def test_sitl_prints_the_endpoints_of_a_shape_whose_config_has_fewer(standin, tmp_path):
+    """`mavswarm sitl` on a 5-vehicle V extending configs/ardupilot-sitl.yaml (whose vehicles: name two followers):
+    the swarm's endpoints are what it prints, so the config's own are not needed; its dialect and timeouts stay."""
+    base = free_port_block(5, tcp=True)
+    proc = spawn(sitl_args(shape_config(tmp_path, "ardupilot", 5), standin, tmp_path / "w", base))
+    try:
+        doc = yaml.safe_load(read_vehicles(proc, 5))["vehicles"]
+        assert [f["id"] for f in doc["followers"]] == [2, 3, 4, 5]
+        assert doc["ready_timeout_s"] == 120 and doc["dialect"] == "ardupilot"  # configs/ardupilot-sitl.yaml's
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0
+    finally:
+        if proc.poll() is None:
+            stop_process(proc)
+    assert not any(alive(p) for p in standin_pids(tmp_path / "w"))
+
+
+def test_a_swarm_scenario_fills_in_only_missing_endpoints(tmp_path):
+    from mavswarm.config import ConfigError
+    from mavswarm.sitl_instances import swarm_scenario
+
+    sc = swarm_scenario(shape_config(tmp_path, "px4", 5))
+    assert sc.vehicles.dialect == "px4" and sc.vehicles.ready_timeout_s == 60  # configs/px4-sitl.yaml's
+    assert [e.role for e in sc.vehicles.followers] == ["follower2", "follower3", "follower4", "follower5"]
+    assert swarm_scenario(REPO / "configs" / "px4-sitl.yaml") == load_scenario(REPO / "configs" / "px4-sitl.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(shape_config(tmp_path, "px4", 5).read_text().replace("spacing_m: 6.0", "spacing_m: -1"))
+    with pytest.raises(ConfigError, match="spacing_m"):  # any other error stands
+        swarm_scenario(bad)
+
+
+def test_more_px4_instances_than_its_ports_allow_is_exit_2_and_nothing_starts(tmp_path):
+    """Eleven PX4 vehicles: PX4 pushes every instance above 9 to one API port. One line, exit 2, no instance run,
+    from `mavswarm sitl` and from `fly --sitl` alike (TMPDIR: PX4's lock files are this test's)."""
+    exe = px4_standin(tmp_path)
+    cfg = shape_config(tmp_path, "px4", 11)
+    env = {**os.environ, "TMPDIR": str(tmp_path), "MAVSWARM_SITL_ANY_INTERFACE": "1"}
+    eleven = tmp_path / "v11-endpoints.yaml"  # fly needs every vehicle's endpoint in the config
+    eleven.write_text(cfg.read_text() + "vehicles:\n  leader: {connection: 'udpin:127.0.0.1:14540', system_id: 1}\n"
+                      "  followers:\n" + "".join(f"    - {{id: {i}, connection: 'udpin:127.0.0.1:{14539 + i}', "
+                                                 f"system_id: {i}}}\n" for i in range(2, 12)))
+    for args in (["sitl", str(cfg), "--autopilot", "px4", "--binary", str(exe), "--workdir", str(tmp_path / "w")],
+                 ["fly", str(eleven), "--sitl", str(exe), "--log-dir", str(tmp_path / "runs")]):
+        r = subprocess.run([sys.executable, "-m", "mavswarm.cli", *args], capture_output=True, text=True, timeout=60,
+                           env=env)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().count("\n") == 0 and "Traceback" not in r.stderr, r.stderr
+        assert "11 PX4 instances" in r.stderr and "at most 10 from instance 0" in r.stderr, r.stderr
+    assert not (tmp_path / "px4-ran").exists() and not (tmp_path / "runs").exists()
+
+
+def test_a_px4_port_in_use_is_exit_2_and_nothing_starts(tmp_path):
+    exe = px4_standin(tmp_path)
+    env = {**os.environ, "TMPDIR": str(tmp_path), "MAVSWARM_SITL_ANY_INTERFACE": "1"}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as squatter:
+        from mavswarm.sitl_instances import block_busy
+
+        first = next(k for k in range(8) if not block_busy("px4", k, 3))  # no other PX4 run holds them
+        squatter.bind(("127.0.0.1", 14541 + first))
+        r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "sitl", str(REPO / "configs" / "px4-sitl.yaml"),
+                            "--autopilot", "px4", "--binary", str(exe), "--first-instance", str(first), "--workdir",
+                            str(tmp_path / "w")], capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "Traceback" not in r.stderr
+    assert f"UDP 127.0.0.1:{14541 + first} (PX4 instance {first + 1}'s API link) is in use" in r.stderr, r.stderr
+    assert not (tmp_path / "px4-ran").exists()
+
+
+def _udp_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def test_fly_sitl_with_a_missing_binary_is_one_line_and_exit_2(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(_fly_config(tmp_path)), "--sitl",
+                        str(tmp_path / "no-arducopter"), "--log-dir", str(tmp_path / "runs")], capture_output=True,
+                       text=True, timeout=60, env={**os.environ, "MAVSWARM_SITL_ANY_INTERFACE": "1"})
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "Traceback" not in r.stderr, r.stderr
+    assert f"ArduCopter SITL binary {tmp_path / 'no-arducopter'}: no such file" in r.stderr
+    assert not (tmp_path / "runs").exists()
 
 
 # ------------------------------------------------------------------------------------------ real SITL (-m sitl)
