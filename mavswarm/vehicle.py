@@ -628,6 +628,10 @@ class Vehicle:
         self.ekf_gps_glitching = False
         self.sensors_present = self.sensors_enabled = self.sensors_health = 0
         self.extended_landed_state = 0
+        # nor does the old boot's set-point: resent by keep_setpoint_alive while a rejoin waits for GUIDED and
+        # the arming, it cancels ArduCopter's GUIDED takeoff (the vehicle stays down, disarms 10 s later)
+        self.last_setpoint = None
+        self.last_setpoint_z_m = None
 
     # ------------------------------------------------------------ waits
     def wait_for(self, predicate: Callable[[], bool], timeout_s: float, step_s: float = 0.02) -> bool:
