@@ -530,6 +530,7 @@ def _pair_key(node: Node, key: str) -> tuple[int, int]:
 
 SHIM_MODES = ("model", "constant", "uniform", "trace")
 SHIM_POLICIES = ("deliver_late", "drop_late", "drop_below_sinr_floor")
+SHIM_OVERTAKEN = ("drop", "hold")  # preserve_order: an overtaken message is dropped (superseded) or holds the newer
 
 
 @dataclass(frozen=True)
@@ -557,6 +558,7 @@ class ShimSection:
     trace_csv: Path | None
     distance_m: float
     link: LinkParams
+    overtaken: str = "drop"  # with preserve_order: "drop" the overtaken (superseded) message, or "hold" the newer
 
 
 def parse_shim_section(node: Node, scenario: "Scenario", base_dir: str | Path | None = None) -> ShimSection:
@@ -602,6 +604,10 @@ def parse_shim_section(node: Node, scenario: "Scenario", base_dir: str | Path | 
     elif floor is not None:
         raise node.error("sinr_floor_db is only used with policy: drop_below_sinr_floor", "sinr_floor_db")
     preserve = node.get_bool("preserve_order", True)
+    over_node = node.child("overtaken", None)
+    overtaken = "drop" if over_node.value is None else node.get_str("overtaken", "drop", choices=SHIM_OVERTAKEN)
+    if over_node.value is not None and not preserve:
+        raise node.error("overtaken is only used with preserve_order: true", "overtaken")
     seed_node = node.child("seed", None)
     seed = None if seed_node.value is None else seed_node.as_int(ge=0)
     const_node = node.child("constant_delay_s", None)
@@ -630,7 +636,7 @@ def parse_shim_section(node: Node, scenario: "Scenario", base_dir: str | Path | 
     if mode == "trace" and not trace_path.is_file():
         raise node.error(f"no such file {trace_path}", "trace_csv")
     return ShimSection(mode, tau_max, dens, redraw, ct, policy, floor, preserve, seed, const, uni,
-                       trace_path, dist, scenario.wireless.link)
+                       trace_path, dist, scenario.wireless.link, overtaken)
 
 
 def _explicit_followers(fm: Node) -> list[Follower]:

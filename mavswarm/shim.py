@@ -22,7 +22,11 @@ The delay of each message is drawn when it is pushed, from a
 A deadline policy decides what happens to a late message (``deliver_late``,
 ``drop_late`` beyond :math:`\\tau_{\\max}`, ``drop_below_sinr_floor``), and
 each line can preserve the order of its messages (a message is never
-delivered before the one pushed before it) or not. Time is injected: the
+delivered after one pushed later) or not. Order is kept by dropping a message
+that a newer one overtook (``overtaken="drop"``, the default: a state message
+is superseded by the newer state, and one deep fade does not hold the newer
+ones back) or by holding the newer ones behind it (``overtaken="hold"``: an
+ordered link's head-of-line blocking). Time is injected: the
 line reads time from the caller (``now_s``) or a clock object with
 ``.now()``; nothing here sleeps. Random draws come from a seeded
 :class:`numpy.random.Generator`, so a run can be reproduced.
@@ -54,7 +58,8 @@ import numpy as np
 from .clock import Clock as _Clock
 from .clock import VirtualClock as _VirtualClock
 from .clock import WallClock as _WallClock
-from .config import SHIM_MODES, SHIM_POLICIES, ConfigError, Node, Scenario, ShimSection, load_scenario, parse_yaml
+from .config import (SHIM_MODES, SHIM_OVERTAKEN, SHIM_POLICIES, ConfigError, Node, Scenario, ShimSection, load_scenario,
+                     parse_yaml)
 from .config import parse_shim_section as _parse_shim_section
 from .reliability import LinkParams, reliability_approx, reliability_exact, sample_sinr
 
@@ -73,6 +78,7 @@ __all__ = [
     "make_delay_model",
     "POLICIES",
     "MODES",
+    "OVERTAKEN",
     "DelayLine",
     "LinkStats",
     "ShimConfig",
@@ -84,6 +90,7 @@ __all__ = [
     "formation_delay_lines",
 ]
 
+OVERTAKEN = SHIM_OVERTAKEN
 MODES = SHIM_MODES  # the config module validates the section; the names stay here for the shim's users
 POLICIES = SHIM_POLICIES
 _LN2 = math.log(2.0)
@@ -493,7 +500,8 @@ class LinkStats:
     delivered : int
         Messages handed out by :meth:`DelayLine.pop_due`.
     dropped : dict[str, int]
-        Messages dropped, by reason (``late``, ``sinr_floor``).
+        Messages dropped, by reason (``late``, ``sinr_floor``, ``superseded``: overtaken by a newer
+        message on an ordered line, see :class:`DelayLine`).
     within_tau_max : int
         Messages whose drawn (channel) delay was <= ``tau_max_s``, delivered or not.
     """
@@ -503,7 +511,7 @@ class LinkStats:
         self.model = model
         self.count = 0
         self.delivered = 0
-        self.dropped: dict[str, int] = {"late": 0, "sinr_floor": 0}
+        self.dropped: dict[str, int] = {"late": 0, "sinr_floor": 0, "superseded": 0}
         self.within_tau_max = 0
         self.delivered_within_tau_max = 0
         self.hist_counts = np.zeros(HIST_EDGES_S.size, dtype=np.int64)  # last bin: >= 10 s or inf
@@ -666,9 +674,18 @@ class DelayLine:
     tau_max_s : float, optional
         The deadline (needed by ``drop_late`` and for the reliability statistics).
     preserve_order : bool
-        If true a message is never delivered before one pushed earlier on this
-        line (it is held until then: head-of-line blocking, as on an ordered
-        link); if false messages may overtake each other.
+        If true a message is never delivered after one pushed later on this
+        line (the receiver sees the messages in send order, some missing); if
+        false messages may overtake each other (``latest`` still ignores an
+        older one arriving after a newer one).
+    overtaken : {"drop", "hold"}
+        How an ordered line keeps its order when a message draws a longer
+        delay than the ones pushed after it. ``"drop"`` (default): each message
+        arrives at its own draw and an older one still in flight when a newer
+        one arrives is dropped as ``superseded`` (the newer state replaces it;
+        counted in ``stats.dropped``). ``"hold"``: the newer ones wait behind it
+        (head-of-line blocking: one 30-s draw delays every later message by up
+        to 30 s).
     sinr_floor_db : float, optional
         For ``drop_below_sinr_floor``: messages whose SINR is below it are dropped.
     link : str, optional
@@ -692,9 +709,12 @@ class DelayLine:
         sinr_floor_db: float | None = None,
         link: str | None = None,
         default_distance_m: float | None = None,
+        overtaken: str = "drop",
     ):
         if policy not in POLICIES:
             raise ValueError(f"unknown policy {policy!r}; expected one of {', '.join(POLICIES)}")
+        if overtaken not in OVERTAKEN:
+            raise ValueError(f"unknown overtaken {overtaken!r}; expected one of {', '.join(OVERTAKEN)}")
         if tau_max_s is not None and not (tau_max_s > 0 and math.isfinite(tau_max_s)):
             raise ValueError(f"tau_max_s must be > 0, got {tau_max_s}")
         if policy == "drop_late" and tau_max_s is None:
@@ -710,11 +730,15 @@ class DelayLine:
         self.policy = policy
         self.tau_max_s = tau_max_s
         self.preserve_order = bool(preserve_order)
+        self.overtaken = overtaken
+        self._hold = self.preserve_order and overtaken == "hold"  # head-of-line: newer ones wait behind
+        self._supersede = self.preserve_order and overtaken == "drop"  # the overtaken one is dropped
         self.sinr_floor = None if sinr_floor_db is None else 10.0 ** (sinr_floor_db / 10.0)
         self.link = link
         self.default_distance_m = default_distance_m
         self._sampler = model.sampler(self.rng, link)
-        self._heap: list[tuple[float, int, float, float, Any]] = []  # (due, seq, sent, drawn, payload)
+        self._heap: list[tuple[float, int, float, float, Any, Any]] = []  # (due, seq, sent, drawn, kind, payload)
+        self._arrived_seq: dict[Any, int] = {}  # per kind: the newest delivered message (overtaken="drop")
         self._seq = 0
         self._last_due = -math.inf
         self._latest: Any = None
@@ -728,11 +752,15 @@ class DelayLine:
             raise ValueError("no now_s given and the line has no clock")
         return self.clock.now()
 
-    def push(self, payload: Any, now_s: float | None = None, distance_m: float | None = None) -> float | None:
+    def push(self, payload: Any, now_s: float | None = None, distance_m: float | None = None,
+             kind: Any = None) -> float | None:
         """Enqueue a message sent at ``now_s`` over a link of length ``distance_m``.
 
         The delay is drawn here. Returns the delivery time (s), or ``None`` if
-        the policy dropped the message.
+        the policy dropped the message. ``kind`` (hashable): with
+        ``overtaken="drop"`` a message is superseded only by a newer one of
+        its kind (the proxy passes the MAVLink message id: a newer HEARTBEAT
+        supersedes an older HEARTBEAT, not a COMMAND_ACK); default: one stream.
         """
         now = self._now(now_s)
         d = self.default_distance_m if distance_m is None else distance_m
@@ -749,11 +777,11 @@ class DelayLine:
             self.stats.record_drop("late")
             return None
         due = now + delay
-        if self.preserve_order:
+        if self._hold:
             if due < self._last_due:
                 due = self._last_due
             self._last_due = due
-        heapq.heappush(self._heap, (due, self._seq, now, delay, payload))
+        heapq.heappush(self._heap, (due, self._seq, now, delay, kind, payload))
         self._seq += 1
         return due
 
@@ -774,7 +802,12 @@ class DelayLine:
         h = self._heap
         out = []
         while h and h[0][0] <= now:
-            due, seq, sent, drawn, payload = heapq.heappop(h)
+            due, seq, sent, drawn, kind, payload = heapq.heappop(h)
+            if self._supersede:
+                if seq < self._arrived_seq.get(kind, -1):  # a newer one of its kind arrived first: superseded
+                    self.stats.record_drop("superseded")
+                    continue
+                self._arrived_seq[kind] = seq
             self.stats.record_delivery(due - sent, drawn)
             if seq > self._latest_seq:
                 self._latest, self._latest_seq = payload, seq
@@ -822,6 +855,7 @@ class ShimConfig:
     distance_m: float
     link: LinkParams
     model: DelayModel = field(compare=False, repr=False)
+    overtaken: str = "drop"
 
     def delay_line(self, clock: Clock | None = None, link: str | None = None, **overrides: Any) -> DelayLine:
         """A :class:`DelayLine` configured from this section (``overrides`` go to its constructor)."""
@@ -829,6 +863,7 @@ class ShimConfig:
             policy=self.policy,
             tau_max_s=self.tau_max_s,
             preserve_order=self.preserve_order,
+            overtaken=self.overtaken,
             sinr_floor_db=self.sinr_floor_db,
             default_distance_m=self.distance_m,
         )
@@ -846,6 +881,7 @@ class ShimConfig:
             policy=self.policy,
             sinr_floor_db=self.sinr_floor_db,
             preserve_order=self.preserve_order,
+            overtaken=self.overtaken,
             seed=self.seed,
             distance_m=self.distance_m,
         )
@@ -872,7 +908,7 @@ def shim_config(section: "ShimSection | ShimConfig") -> ShimConfig:
                                  constant_delay_s=sec.constant_delay_s, uniform_max_s=sec.uniform_max_s)
     return ShimConfig(sec.mode, sec.tau_max_s, sec.density_per_m2, sec.redraw, sec.coherence_time_s, sec.policy,
                       sec.sinr_floor_db, sec.preserve_order, sec.seed, sec.constant_delay_s, sec.uniform_max_s,
-                      sec.trace_csv, sec.distance_m, sec.link, model)
+                      sec.trace_csv, sec.distance_m, sec.link, model, sec.overtaken)
 
 
 def parse_shim_section(node: Node, scenario: Scenario, base_dir: str | Path | None = None) -> ShimConfig:

@@ -351,7 +351,7 @@ class ShimProxy:
             meta = (f0.sysid, f0.seq, f0.msgid, now, dist)
         else:
             meta = (-1, -1, -1, now, dist)
-        self._line(direction, sysid).push((data, meta), now, dist)
+        self._line(direction, sysid).push((data, meta), now, dist, kind=meta[2])  # superseded per message id
 
     def _sync_realtime(self) -> None:
         # kernel receive stamps are CLOCK_REALTIME; the scheduler runs on perf_counter

@@ -142,7 +142,8 @@ def test_sinr_floor_needs_the_wireless_model():
 
 
 def test_preserve_order_never_reorders_and_holds_behind_a_late_message():
-    line = DelayLine(make_delay_model("uniform", uniform_max_s=0.05), rng=4, preserve_order=True)
+    # overtaken="hold": the ordered link's head-of-line blocking (the default, "drop", is in test_shim_order.py)
+    line = DelayLine(make_delay_model("uniform", uniform_max_s=0.05), rng=4, preserve_order=True, overtaken="hold")
     clock_t = np.arange(0, 2.0, 0.002)
     for i, t in enumerate(clock_t):
         line.push(i, t)

@@ -245,8 +245,11 @@ def test_proxy_tracks_the_distance_from_global_position_int(session):
     assert dist[-1] == pytest.approx(30.0, abs=0.2)
     link = summary["links"]["down/1"]
     assert link["lemma1"] is not None and 0 <= link["observed_reliability"] <= 1
-    # drop_late: what was not delivered was dropped late, or was still on its way when the proxy stopped
-    assert link["dropped"]["late"] + link["in_flight"] == link["count"] - link["delivered"]
+    # drop_late: what was not delivered was dropped late, superseded by a newer message of its kind (an ordered
+    # line, overtaken: drop), or was still on its way when the proxy stopped
+    assert (link["dropped"]["late"] + link["dropped"]["superseded"] + link["in_flight"]
+            == link["count"] - link["delivered"] == link["dropped_total"] + link["in_flight"])
+    assert link["dropped"]["sinr_floor"] == 0
     assert 0 <= link["in_flight"] <= 3
     assert summary["counters"]["gpi_decoded"] > 10
 

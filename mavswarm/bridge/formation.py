@@ -201,6 +201,7 @@ class Bridge:
     # ------------------------------------------------------------------ before and after the loop
     def setup(self, takeoff: bool = True) -> None:
         """Connect, identify, request telemetry, wait for readiness, set mode, arm, take off (:mod:`.launch`)."""
+        self._open_csv()  # ticks.csv from the start: a stop during the take-off leaves it too (records.py)
         launch.setup(self, takeoff)
 
     def hold_all(self, reason: str) -> None:
@@ -274,10 +275,7 @@ class Bridge:
         self.records.open([v.name for v in self.vehicles], [v.name for v in self.vehicles[1:]])
 
     def _close_records(self) -> None:
-        for v in self.vehicles:
-            if v.tlog is not None:
-                v.tlog.flush()
-        self.records.close(self.summary)
+        records.close_run(self)
 
     # ------------------------------------------------------------------ the loop
     def run(self, duration_s: float | None = None, settle_hold_s: float | None = None) -> RunSummary:

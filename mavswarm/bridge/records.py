@@ -4,7 +4,11 @@ The records step of the tick (:func:`record_tick`): the row of ``ticks.csv``, th
 ``on_tick`` and ``on_second``.
 
 The ``.tlog`` is each vehicle link's own (:class:`mavswarm.vehicle.Vehicle`). Records are flushed on every
-way out of a run: normal end, abort, Ctrl-C and SIGTERM (see :meth:`Bridge._guarded`).
+way out of a run: normal end, abort, Ctrl-C and SIGTERM (see :meth:`Bridge._guarded`), in every phase:
+``ticks.csv`` is opened (its header written) when the setup starts, so a run stopped during the take-off
+leaves a readable ``ticks.csv`` too (its take-off ticks, phase ``takeoff``, when the climb records them:
+:func:`record_climb`), and :func:`close_run` writes a complete ``summary.json`` (``phase``: where the run
+was when it ended) whichever way the run ended.
 """
 
 from __future__ import annotations
@@ -21,7 +25,11 @@ import numpy as np
 from ..taps import TickRecord  # taps (issue 16)
 from .loop_state import LoopState, Tick
 
-__all__ = ["RunSummary", "TickRecorder", "record_tick", "tick_row"]
+__all__ = ["RunSummary", "TickRecorder", "record_tick", "tick_row", "record_climb", "close_run", "PHASES"]
+
+#: where a run can be (``RunSummary.phase``): connecting, readiness and the plan; arming and the climb; then the
+#: loop's phases (:mod:`.phase`)
+PHASES = ("setup", "takeoff", "assemble", "runup", "formation")
 
 
 @dataclass
@@ -29,6 +37,7 @@ class RunSummary:
     """End-of-run figures (JSON-ready through :meth:`to_dict`)."""
 
     outcome: str = "not started"  # converged | not converged | aborted: <reason> | interrupted
+    phase: str = "setup"  # where the run was when it ended (PHASES): with "interrupted", where the stop came
     converged: bool = False
     settling_time_s: float = math.nan
     worst_spacing_error_m: float = math.nan
@@ -51,6 +60,7 @@ class RunSummary:
 
         return {
             "outcome": self.outcome,
+            "phase": self.phase,
             "converged": self.converged,
             "settling_time_s": num(self.settling_time_s),
             "worst_spacing_error_m": num(self.worst_spacing_error_m),
@@ -74,7 +84,8 @@ class RunSummary:
         def r(x: float) -> str:
             return "n/a" if x is None or not math.isfinite(x) else f"{x:.2f}"
 
-        return (f"{self.outcome}; settling {r(self.settling_time_s)} s, worst spacing error "
+        where = f" in {self.phase}" if self.outcome == "interrupted" else ""  # where the stop came
+        return (f"{self.outcome}{where}; settling {r(self.settling_time_s)} s, worst spacing error "
                 f"{r(self.worst_spacing_error_m)} m, final {r(self.final_spacing_error_m)} m / "
                 f"{r(self.final_velocity_error_m_s)} m/s, min separation {r(self.min_separation_m)} m")
 
@@ -92,7 +103,8 @@ class TickRecorder:
         return self._csv is not None
 
     def open(self, names: Sequence[str], follower_names: Sequence[str]) -> None:
-        if self.log_dir is None:
+        """Write the header (once: a recorder already open, since the setup, goes on appending)."""
+        if self.log_dir is None or self._csv is not None:
             return
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._file = open(self.log_dir / "ticks.csv", "w", newline="")  # noqa: SIM115
@@ -107,9 +119,11 @@ class TickRecorder:
         self._csv.writerow(cols)
 
     def row(self, row: Sequence[Any]) -> None:
+        """One row (the columns of :meth:`open`)."""
         self._csv.writerow(row)
 
     def close(self, summary: RunSummary) -> None:
+        """Flush and close ``ticks.csv``, write ``summary.json``."""
         if self._file is not None:
             self._file.flush()
             self._file.close()
@@ -145,6 +159,7 @@ def record_tick(bridge, st: LoopState, tick: Tick) -> None:
     if bridge.taps:  # taps (issue 16)
         bridge.taps.tick(TickRecord(now, phase, t_engage, tick.pos.tolist(), tick.vel.tolist(), e_s.tolist(),
                                     e_v.tolist(), tick.delays.tolist(), tick.dmin_m))  # taps (issue 16)
+    bridge.summary.phase = phase
     if bridge.records.active:
         bridge.records.row(tick_row(tick, bridge.vehicles, e_s, e_v))
     sec = int(now - t_engage) if phase == "formation" else -1
@@ -154,3 +169,47 @@ def record_tick(bridge, st: LoopState, tick: Tick) -> None:
             f"t={now - t_engage:5.1f} s  spacing err max {float(np.abs(e_s).max()):.3f} m  "
             f"velocity err max {float(np.abs(e_v).max()):.3f} m/s  min sep {tick.dmin_m:.2f} m"
         )
+
+
+def record_climb(bridge) -> None:
+    """One take-off tick (phase ``takeoff``): a row of ``ticks.csv`` from the vehicles' telemetry, for the climb
+    loop (:func:`.launch.setup`) to call once a tick. Spacing errors from the slots as they stand; no law, no
+    command (zero, NaN delays); the separation is the 3-D minimum (the guard is not judged here)."""
+    bridge.summary.phase = "takeoff"
+    if not bridge.records.active:
+        return
+    vs = bridge.vehicles
+    now = bridge.clock.now()
+    p3 = np.array([v.state.pos_ned_m for v in vs], float)
+    v3 = np.array([v.state.vel_ned_m_s for v in vs], float)
+    d = np.linalg.norm(p3[:, None] - p3[None, :], axis=-1)
+    d[np.diag_indices(len(vs))] = np.inf
+    dmin = float(np.nanmin(d)) if len(vs) > 1 and not np.isnan(d).all() else math.inf
+    n = len(vs) - 1
+    tick = Tick(now, [v.state for v in vs], p3.tolist(), v3, p3[:, :2], v3[:, :2], phase="takeoff", dmin_m=dmin,
+                us=np.zeros((n, 2)), cmds=np.full((n, 2), np.nan), delays=np.full((n, 2), np.nan))
+    e_s = p3[:1, :2] - p3[1:, :2] - bridge.offsets
+    e_v = v3[1:, :2] - v3[:1, :2]
+    bridge.records.row(tick_row(tick, vs, e_s, e_v))
+
+
+def close_run(bridge) -> None:
+    """The records on every way out of a run (its end, an abort, Ctrl-C, SIGTERM, in any phase): the tlogs
+    flushed; ``ticks.csv`` (at least its header: a run stopped before its first tick) and ``summary.json``
+    with the links' and vehicles' figures and the phase the run ended in."""
+    for v in bridge.vehicles:
+        if v.tlog is not None:
+            v.tlog.flush()
+    s = bridge.summary
+    if s.phase == "setup" and any(getattr(v, "armed", False) for v in bridge.vehicles):
+        s.phase = "takeoff"  # armed but no tick yet: stopped in the climb (or at its top)
+    if not s.counters:
+        s.counters = {v.name: dict(v.counters) for v in bridge.vehicles}
+    if not s.links:
+        try:
+            s.links = bridge.links.stats(bridge.link_model_figures)
+        except Exception as exc:  # noqa: BLE001 - the records must still be written
+            s.links = {"error": f"{exc.__class__.__name__}: {exc}"}
+    if bridge.log_dir is not None and not bridge.records.active and not (bridge.log_dir / "ticks.csv").exists():
+        bridge.records.open([v.name for v in bridge.vehicles], [v.name for v in bridge.vehicles[1:]])
+    bridge.records.close(s)
