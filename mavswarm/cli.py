@@ -132,7 +132,12 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         raise UsageError(f"--rate must be in (0, 400] Hz, got {args.rate:g}")
     if not args.speedup > 0:
         raise UsageError(f"--speedup must be > 0, got {args.speedup:g}")
-    sc = load_scenario(args.config)
+    if args.sitl is not None:  # the swarm's endpoints replace the config's: it may name fewer than it flies
+        from .sitl_instances import swarm_scenario
+
+        sc = swarm_scenario(args.config)
+    else:
+        sc = load_scenario(args.config)
     if sc.vehicles is None:
         raise ConfigError(args.config, "vehicles", "required to fly: leader and follower endpoints")
     if args.rate is not None:

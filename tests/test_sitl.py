@@ -80,16 +80,12 @@ bridge:
 """
 
 
-def swarm_config(autopilot: str, tmp_path: Path, endpoints: bool = False) -> Path:
-    """configs/ARDUPILOT-sitl.yaml (or px4-sitl.yaml) with a 5-vehicle V (6 m) instead of the paper's triangle.
-    ``endpoints``: with a vehicles: section naming all five (placeholders: `fly --sitl` rewrites them; its config
-    loader wants an endpoint per follower, while `mavswarm sitl` prints them)."""
-    p = tmp_path / f"{autopilot}-v5{'-endpoints' if endpoints else ''}.yaml"
-    text = SWARM.format(config=REPO / "configs" / f"{autopilot}-sitl.yaml")
-    if endpoints:
-        text += "vehicles:\n  leader: {connection: 'tcp:127.0.0.1:5760', system_id: 1}\n  followers:\n" + "".join(
-            f"    - {{id: {i}, connection: 'tcp:127.0.0.1:{5750 + 10 * i}', system_id: {i}}}\n" for i in range(2, 6))
-    p.write_text(text)
+def swarm_config(autopilot: str, tmp_path: Path) -> Path:
+    """configs/ARDUPILOT-sitl.yaml (or px4-sitl.yaml) with a 5-vehicle V (6 m) instead of the paper's triangle; its
+    vehicles: section (the base config's) names two followers: `mavswarm sitl` prints all five endpoints, and
+    `fly --sitl` takes the swarm's (mavswarm.sitl_instances.swarm_scenario)."""
+    p = tmp_path / f"{autopilot}-v5.yaml"
+    p.write_text(SWARM.format(config=REPO / "configs" / f"{autopilot}-sitl.yaml"))
     return p
 
 
@@ -140,13 +136,15 @@ def _flown(run_dir: Path, guard_m: float) -> dict:
 
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 def test_five_vehicles_fly_through_fly_sitl(autopilot, tmp_path):
-    """`mavswarm fly CONFIG --sitl BUILD` starts five instances, assembles a V from the launcher's take-off grid,
-    converges without the guard, and stops every instance."""
+    """`mavswarm fly CONFIG --sitl BUILD` on a V of five whose config names two followers' endpoints: starts five
+    instances, assembles the V from the launcher's take-off grid, converges without the guard, and stops every
+    instance. (PX4: the five are switched to OFFBOARD and armed together, each climbing as soon as it is armed;
+    one by one, the leader sat armed on the ground for > 10 s and PX4 disarmed it: COM_DISARM_PRFLT.)"""
     import subprocess
     import sys
 
     binary = swarm_build(autopilot)
-    cfg = swarm_config(autopilot, tmp_path, endpoints=True)
+    cfg = swarm_config(autopilot, tmp_path)
     r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(cfg), "--sitl", str(binary), "--duration",
                         "40", "--log-dir", str(tmp_path / "runs")], capture_output=True, text=True, timeout=600,
                        cwd=REPO)

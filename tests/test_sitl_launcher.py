@@ -649,6 +649,43 @@ def test_more_px4_instances_than_its_ports_allow_is_exit_2_and_nothing_starts(tm
     assert not (tmp_path / "px4-ran").exists() and not (tmp_path / "runs").exists()
 
 
+def test_fly_sitl_takes_a_shape_whose_config_names_fewer_endpoints(tmp_path):
+    """`fly --sitl` loads the config as `mavswarm sitl` does (sitl_instances.swarm_scenario): a V of 11 extending
+    configs/px4-sitl.yaml, whose vehicles: names two followers, is not refused for its missing endpoints
+    ("no endpoint for follower(s)") but planned for 11 instances, and then refused for PX4's port limit."""
+    exe = px4_standin(tmp_path)
+    env = {**os.environ, "TMPDIR": str(tmp_path), "MAVSWARM_SITL_ANY_INTERFACE": "1"}
+    cfg = shape_config(tmp_path, "px4", 11)
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(cfg), "--log-dir", str(tmp_path / "runs")],
+                       capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 2 and "no endpoint for follower" in r.stderr, r.stderr  # without --sitl it stands
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(cfg), "--sitl", str(exe), "--log-dir",
+                        str(tmp_path / "runs")], capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 2 and "no endpoint for follower" not in r.stderr, r.stderr
+    assert "11 PX4 instances" in r.stderr and "at most 10 from instance 0" in r.stderr, r.stderr
+    assert not (tmp_path / "px4-ran").exists() and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.xdist_group("sitl-default-ports")
+def test_fly_sitl_flies_a_shape_whose_config_names_fewer_endpoints(standin, tmp_path):
+    """A line of 4 extending the mock config (whose vehicles: names two followers): fly --sitl starts 4 stand-ins
+    serving a sitl_mock vehicle each, flies all four (sysids 1-4) to convergence and stops them."""
+    cfg = tmp_path / "line4.yaml"
+    cfg.write_text(f"extends: {_fly_config(tmp_path)}\n"
+                   "formation: {shape: line, count: 4, spacing_m: 4.0, gains: {a: 1.0, b: 1.0, a_hat: 1.5, b_hat: 1.5}}\n")
+    env = {**os.environ, "STANDIN_MOCK": "1", "MAVSWARM_SITL_ANY_INTERFACE": "1"}
+    r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(cfg), "--sitl", str(standin), "--speedup",
+                        "5", "--duration", "40", "--log-dir", str(tmp_path / "runs")], capture_output=True, text=True,
+                       timeout=240, env=env)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    run = next((tmp_path / "runs").iterdir())
+    assert json.loads((run / "summary.json").read_text())["converged"] is True
+    recs = [json.loads(p.read_text()) for p in sorted((run / "sitl").glob("*/standin.json"))]
+    assert sorted(d["sysid"] for d in recs) == [1, 2, 3, 4]
+    assert "stopped 4 ArduCopter instances" in r.stderr
+    assert not any(alive(d["pid"]) for d in recs)
+
+
 def test_a_px4_port_in_use_is_exit_2_and_nothing_starts(tmp_path):
     exe = px4_standin(tmp_path)
     env = {**os.environ, "TMPDIR": str(tmp_path), "MAVSWARM_SITL_ANY_INTERFACE": "1"}

@@ -9,9 +9,11 @@ off); then mode, arm and the climb to the formation altitude, every vehicle held
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Callable
+from contextlib import contextmanager
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from ..vehicle import NotReady, Vehicle
 from .assembly import AssemblyUnsafe, optimal_assignment
@@ -20,11 +22,55 @@ from .guards import FormationAborted
 if TYPE_CHECKING:
     from .formation import Bridge
 
-__all__ = ["setup", "assign_and_plan", "plan_text", "wait_all", "stream_zero"]
+__all__ = ["setup", "connect", "arm_and_climb", "climb", "interruptible", "together", "assign_and_plan",
+           "plan_text", "wait_all"]
+
+OFFBOARD_LEAD_S = 1.2  # zero-velocity set-points streamed to every PX4 vehicle before OFFBOARD is asked
+MODE_TIMEOUT_S = 10.0  # every vehicle in its mode (OFFBOARD / GUIDED) within this, or NotReady
+ARM_TIMEOUT_S = 10.0  # every vehicle armed within this (each climbs the moment it is), or NotReady
+RESEND_S = 1.0  # a mode or arming request repeated this often to a vehicle that has not complied
+STEP_S = 0.05  # the set-point stream's period while modes and arming are waited for (20 Hz)
 
 
 def setup(b: Bridge, takeoff: bool = True) -> None:
-    """Connect, identify, request telemetry, wait for readiness, set mode, arm, take off."""
+    """Connect, identify, request telemetry, wait for readiness, set mode, arm, take off.
+
+    Every wait in it, the vehicles' own (heartbeat, command ACKs, a mode in the heartbeat) included, ends at
+    once with :class:`FormationAborted` when the bridge is asked to stop (:func:`interruptible`)."""
+    with interruptible(b):
+        connect(b)
+        if not takeoff or b._refused is not None:
+            return
+        alt = b.sc.formation.altitude_m
+        spots = arm_and_climb(b, alt)
+        b._event(f"armed; climbing to {alt:g} m")
+        climb(b, alt, spots)
+
+
+@contextmanager
+def interruptible(b: Bridge) -> Iterator[None]:
+    """While in it, every wait of a vehicle (:meth:`Vehicle.wait_for`: heartbeats, ACKs, modes) keeps every
+    vehicle's set-points streaming, as the bridge's keepalive does, and raises :class:`FormationAborted` as
+    soon as the bridge's stop is requested (a SIGTERM is acted on within one wait step, not after the ACK's
+    timeout). The vehicles' own hooks are restored on the way out, so ending safe is not interrupted."""
+    given = {id(v): (v, v.idle_hook) for v in b.vehicles}
+
+    def hook() -> None:
+        if b.stop_requested():
+            raise FormationAborted("interrupted during setup")
+        b._keepalive_all()
+
+    for v, _ in given.values():
+        v.idle_hook = hook
+    try:
+        yield
+    finally:
+        for v, old in given.values():
+            v.idle_hook = old
+
+
+def connect(b: Bridge) -> None:
+    """Heartbeats, telemetry streams, readiness, the common NED origin, the assignment and the assembly's plan."""
     vcfg = b.sc.vehicles
     hb_timeout = vcfg.heartbeat_timeout_s if vcfg else 10.0
     ready_timeout = vcfg.ready_timeout_s if vcfg else 90.0
@@ -44,26 +90,101 @@ def setup(b: Bridge, takeoff: bool = True) -> None:
         v.origin = origin
     b._event(f"common NED origin lat {origin[0]:.7f} lon {origin[1]:.7f} alt {origin[2]:.1f} m")
     assign_and_plan(b, ready_timeout)
-    if not takeoff or b._refused is not None:
-        return
-    alt = b.sc.formation.altitude_m
-    for v in b.vehicles:
-        if v.dialect == "px4":
-            # OFFBOARD needs set-points streaming first (PX4 rejects the switch otherwise)
-            stream_zero(b, v, 1.2)
-            v.set_mode("OFFBOARD")
-            v.arm()
-        else:
-            v.set_mode("GUIDED")
-            v.arm()
-            v.takeoff(alt)
-    b._event(f"armed; climbing to {alt:g} m")
-    # climb: PX4 by velocity set-points, ArduPilot by its takeoff; hold everyone meanwhile
+
+
+def arm_and_climb(b: Bridge, alt: float) -> dict[int, tuple[float, float] | None]:
+    """Mode and arming for every vehicle together, each one's climb begun the moment it is seen armed.
+
+    PX4: zero-velocity set-points to every PX4 vehicle for :data:`OFFBOARD_LEAD_S` (PX4 takes OFFBOARD only
+    with them flowing), then OFFBOARD asked of all, then the arming of all; every PX4 vehicle's set-points
+    stream at :data:`STEP_S` throughout (zero on the ground, the climb once armed). ArduPilot: GUIDED for
+    all, the arming of all, each one's take-off sent as soon as it is armed. So no vehicle sits armed on the
+    ground waiting for the others (PX4 disarms after COM_DISARM_PRFLT, 10 s; ArduPilot after DISARM_DELAY),
+    whatever N. Requests go out without waiting for their ACKs and are repeated every :data:`RESEND_S` to
+    whoever has not complied; :class:`NotReady` names who had not after :data:`MODE_TIMEOUT_S` /
+    :data:`ARM_TIMEOUT_S`. Returns where each vehicle took off (held while it climbs), by index.
+    """
+    vs = b.vehicles
+    spots: dict[int, tuple[float, float] | None] = {}
+    climbing: set[int] = set()
+    px4 = [k for k, v in enumerate(vs) if v.dialect == "px4"]
+    want = ["OFFBOARD" if v.dialect == "px4" else "GUIDED" for v in vs]
+
+    def tick() -> None:
+        for k, v in enumerate(vs):  # a vehicle seen armed climbs at once
+            if v.armed and k not in climbing:
+                climbing.add(k)
+                spots[k] = b._spot(v)
+                if v.dialect != "px4":
+                    v.takeoff(alt)  # ArduPilot acks at once (a refusal raises CommandDenied)
+        for k in px4:
+            v = vs[k]
+            if k in climbing:  # hold the spot while climbing (see climb)
+                hn, he = b._hold(v, spots.get(k))
+                v.send_velocity_ned(hn, he, b._vd(v, alt))
+            else:
+                v.send_velocity_ned(0.0, 0.0, 0.0)
+
+    if px4:
+        t_end = b.clock.now() + OFFBOARD_LEAD_S
+        together(b, "streaming set-points", 2.0 * OFFBOARD_LEAD_S, tick, lambda k: b.clock.now() >= t_end,
+                 lambda k: None, lambda v: "streaming")
+    together(b, "in the flight mode asked (" + "/".join(sorted(set(want))) + ")", MODE_TIMEOUT_S, tick,
+             lambda k: vs[k].mode == want[k], lambda k: vs[k].request_mode(want[k]),
+             lambda v: f"mode {v.mode}", refused=lambda k: _refused(vs[k].mode_request_result()))
+    together(b, "armed", ARM_TIMEOUT_S, tick, lambda k: k in climbing,
+             lambda k: vs[k].command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, wait=False),
+             lambda v: "disarmed" if not v.armed else "armed")
+    return spots
+
+
+def _refused(result: int | None) -> bool:
+    """A final refusal (not a temporary one: PX4 rejects OFFBOARD until its set-points are seen)."""
+    return result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED, mavlink.MAV_RESULT_FAILED)
+
+
+def together(b: Bridge, what: str, timeout_s: float, tick: Callable[[], None], done: Callable[[int], bool],
+             ask: Callable[[int], object], why: Callable[[Vehicle], str],
+             refused: Callable[[int], bool] = lambda k: False) -> None:
+    """Until ``done(k)`` holds for every vehicle index ``k``: ``tick()`` every :data:`STEP_S` (set-points),
+    ``ask(k)`` of each vehicle not done every :data:`RESEND_S`, a heartbeat every second, the stop request
+    checked every step. :class:`NotReady` after ``timeout_s`` (or at once when ``refused(k)``), naming each
+    vehicle not done (``why``) and its last STATUSTEXT."""
+    deadline = b.clock.now() + timeout_s
+    asked: dict[int, float] = {}
+    next_beat = b.clock.now()
+    while True:
+        b._poll_all()
+        tick()
+        pending = [k for k in range(len(b.vehicles)) if not done(k)]
+        if not pending:
+            return
+        if b.stop_requested():
+            raise FormationAborted(f"interrupted while waiting until {what}")
+        now = b.clock.now()
+        no = [k for k in pending if k in asked and refused(k)]  # an answer to what was asked here
+        if now >= deadline or no:
+            lacking = "; ".join(f"{b.vehicles[k].name}: {why(b.vehicles[k])}"
+                                + (f" ({t})" if (t := b.vehicles[k].last_statustext(30)) else "")
+                                for k in (no or pending))
+            raise NotReady(f"not {what}" + (" (refused)" if no else f" after {timeout_s:g} s") + f": {lacking}")
+        for k in pending:
+            if now - asked.get(k, -math.inf) >= RESEND_S - 1e-9:
+                ask(k)
+                asked[k] = now
+        if now >= next_beat:
+            for v in b.vehicles:
+                v.send_heartbeat()
+            next_beat = now + 1.0
+        b.clock.sleep(STEP_S)
+
+
+def climb(b: Bridge, alt: float, spots: dict[int, tuple[float, float] | None]) -> None:
+    """Every vehicle to ``alt``: PX4 by velocity set-points, ArduPilot by its takeoff; everyone held over its spot."""
     deadline = b.clock.now() + 20.0 + alt / 0.5
     reached: set[int] = set()
     period = 1.0 / b.cfg.rate_hz
     b.modes.arm()  # a failsafe during the climb (PX4 SIH: "No valid data from Baro") ends it at once
-    spots: dict[int, tuple[float, float] | None] = {}  # where each vehicle took off: held while it climbs
     while True:
         b._poll_all()
         b.modes.check(b.clock.now())
@@ -143,15 +264,6 @@ def plan_text(b: Bridge) -> str:
     return (f"assembly: followers climb to their layers over their take-off spots ({by_layer or 'none'}), then "
             f"fly to their slots ({waves}), then descend; planned separation {plan.planned_summary() or '-'}"
             f" (guard {b.cfg.min_separation_m:g} m); planned {plan.duration_s:.1f} s")
-
-
-def stream_zero(b: Bridge, v: Vehicle, duration_s: float) -> None:
-    """Stream zero-velocity set-points to ``v`` for ``duration_s`` (PX4 takes OFFBOARD only with them flowing)."""
-    end = b.clock.now() + duration_s
-    while b.clock.now() < end:
-        v.poll()
-        v.send_velocity_ned(0.0, 0.0, 0.0)
-        b.clock.sleep(0.05)
 
 
 def wait_all(b: Bridge, pred, timeout_s: float, what: str, why: Callable[[Vehicle], str]) -> None:
