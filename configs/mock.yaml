@@ -19,4 +19,6 @@ bridge:
   lost_link_abort_s: 5.0
   geofence_radius_m: 1000
   runup_s: 20
+  formation_layer_m: 1.5         # followers 1.5 m apart in height, as on ArduCopter SITL (configs/ardupilot-sitl.yaml):
+                                 # with ArduCopter's dead time the paper's 1.41-m slots come within 1 m at one height
   on_exit: hold

@@ -11,6 +11,8 @@ description: >-
   Ten UAVs in a V behind the leader (30 degree half-angle), 6 m apart, in the paper's sparsest
   interferer field (0.01 /m^2), where the follower links meet the 90 % reliability rule up to 8.81 m.
 
+bridge:
+  formation_layer_m: 0        # 6 m between slots: one height (mock.yaml staggers the paper's 1.41-m slots)
 formation:
   shape: v                  # triangle | line | v | grid | ring
   count: 10                 # vehicles, the leader included: followers 2 .. 10

@@ -15,16 +15,17 @@ READY_AFTER_BOOT_S = 41.0
 
 #: The response and noise this personality reproduces (ArduCopter SITL 4.7-dev: the step response and the
 #: identified closed-loop model in tests/data, see tests/data/README.md and docs/sitl-mock.md).  MockConfig
-#: fields left at None take these.  Horizontal: 0.26 s of dead time (its position controller and EKF path:
-#: identified 0.29 ± 0.14 s), then a target velocity shaped by a 0.28 s lag limited to 2.65 m/s², flown at
-#: 86 % at once and caught up by the position error against the target's track (P 0.9 /s, I 0.22 /s²).
+#: fields left at None take these.  Horizontal: 0.29 s of dead time (its position controller and EKF path,
+#: as identified: 0.29 ± 0.14 s; 0.26 s flew the recorded formations' tails better damped than ArduCopter and
+#: settled the campaign's draws in 9.75 s where it took 12.1 s), then a target velocity shaped by a 0.28 s lag
+#: limited to 2.65 m/s², flown at 86 % at once and caught up by the position error against the target's track (P 0.9 /s, I 0.22 /s²).
 CALIBRATED = {
     "velocity_tau_s": 0.28, "velocity_tau_z_s": 0.6, "accel_max_m_s2": 2.65, "accel_max_z_m_s2": 2.5,
     "climb_speed_m_s": 2.5, "xy_fast_gain": 0.86, "xy_creep_tau_s": 3.0,
     "xy_catchup_p_1_s": 0.9, "xy_catchup_i_1_s2": 0.22,
     "gps_noise_m": 0.0, "gps_noise_tau_s": 0.0, "velocity_noise_m_s": 0.0007, "velocity_noise_tau_s": 0.45,
     "velocity_wobble": 0.0, "velocity_wobble_tau_s": 0.0, "velocity_wobble_onset_m_s": 0.0,
-    "velocity_delay_s": 0.26,
+    "velocity_delay_s": 0.29,
     "velocity_bias_m_s": 0.0, "velocity_bias_tau_s": 0.0,
     # wind: SITL's quad frame's drag (SIM_Frame: momentum drag 0.2, area drag from 45 deg at 15.08 m/s);
     # AC_PosControl's velocity loop (PSC_VELXY_P 2, PSC_VELXY_I 1) behind the attitude loop

@@ -302,3 +302,16 @@ def local_dask_cluster():
         return distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                         dashboard_address="127.0.0.1:0", worker_dashboard_address=None,
                                         silence_logs=40)
+
+
+def paper_plan_dict() -> dict:
+    """configs/paper-triangle.yaml with configs/plan-paper.yaml's bridge section (the followers 1.5 m apart in
+    height: with ArduCopter's dead time the paper's 1.41-m slots come within 1 m of each other at one height)."""
+    from pathlib import Path
+
+    import yaml
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    d = yaml.safe_load((configs / "paper-triangle.yaml").read_text())
+    d["bridge"] = yaml.safe_load((configs / "plan-paper.yaml").read_text())["bridge"]
+    return d

@@ -157,7 +157,7 @@ def test_lost_link_guard_holds_the_others_then_aborts(tmp_path):
 
 
 def test_a_formation_whose_slots_collide_is_refused_before_anything_moves(tmp_path):
-    sc = mock_scenario()
+    sc = mock_scenario(formation_layer_m=0.0)  # one height: the slots can collide
     fs = list(sc.formation.followers)
     # follower 3's slot 0.3 m from follower 2's: no assembly (nor formation) keeps the 1 m guard
     fs[1] = dataclasses.replace(fs[1], offset_m=(fs[0].offset_m[0] + 0.3, fs[0].offset_m[1]))
@@ -179,7 +179,7 @@ def test_minimum_separation_guard_stops_a_collision_course(tmp_path):
     follower 2 at engagement (the run-up's moving slots, which the assembly plan does not check)."""
     from mavswarm.config import InitialCondition
 
-    sc = mock_scenario()
+    sc = mock_scenario(formation_layer_m=0.0)  # one height: the slots can collide
     f2, f3 = sc.formation.followers
     # spacing error = leader - follower - offset: follower 3 at engagement where follower 2 should be
     d = (f2.offset_m[0] - f3.offset_m[0] + 0.3, f2.offset_m[1] - f3.offset_m[1])
@@ -322,9 +322,10 @@ def test_a_follower_that_reboots_mid_flight_aborts_the_run(tmp_path, personality
 
     PX4 streams after boot without being asked; ArduPilot streams nothing until the bridge, seeing
     heartbeats but no position, asks for GLOBAL_POSITION_INT again."""
-    # PX4 SIH wobbles ±0.18 m/s in cruise: the 1.41 m slots need the layers its profile flies (px4-sitl.yaml)
+    # the 1.41 m slots need the layers each profile flies (px4-sitl.yaml: SIH wobbles ±0.18 m/s in cruise;
+    # ardupilot-sitl.yaml, mock.yaml: ArduCopter's dead time)
     sc = mock_scenario(lost_link_timeout_s=1.0, lost_link_abort_s=10.0,
-                       formation_layer_m=2.5 if personality == "px4" else 0.0)
+                       formation_layer_m=2.5 if personality == "px4" else 1.5)
     fleet, clock, bridge, _ = in_memory(personality, sc, tmp_path)
     bridge.setup()
     at_formation_time(clock, bridge, 5.0, lambda: fleet.restart(1))

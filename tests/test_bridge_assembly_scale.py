@@ -53,7 +53,9 @@ def slots_m(shape: str, n: int, s: float) -> np.ndarray:
 
 
 def scenario_with_slots(rel_m: np.ndarray, **bridge):
-    """configs/mock.yaml with explicit followers (ids 2, 3, ...) at ``rel_m``, each listening to its nearest."""
+    """configs/mock.yaml with explicit followers (ids 2, 3, ...) at ``rel_m``, each listening to its nearest; at one
+    height unless ``formation_layer_m`` says otherwise (mock.yaml staggers the paper's 1.41-m triangle)."""
+    bridge.setdefault("formation_layer_m", 0.0)
     sc = mock_scenario(**bridge)
     g = sc.formation.followers[0]
     ids = list(range(2, 2 + len(rel_m)))
@@ -185,7 +187,7 @@ def plan_for(shape, seed, **kw):
     slots = spots[0] + slots_m(shape, len(spots) - 1, SPACING_M)
     a = optimal_assignment(spots[1:], slots)
     positions = np.vstack([spots[:1], spots[1:][a]])
-    plan = AssemblyPlan(len(slots), 10.0, 1.0, cfg=mock_scenario().bridge)
+    plan = AssemblyPlan(len(slots), 10.0, 1.0, cfg=mock_scenario(formation_layer_m=0.0).bridge)
     return plan, positions, slots
 
 
@@ -215,7 +217,7 @@ def test_followers_fly_in_waves_when_three_layers_are_not_enough(tmp_path):
         spots = random_spots(seed, count=16, half_m=5.0, apart_m=1.6)
         slots = spots[0] + rel
         a = optimal_assignment(spots[1:], slots)
-        plan = AssemblyPlan(15, 10.0, 1.0, cfg=mock_scenario().bridge)
+        plan = AssemblyPlan(15, 10.0, 1.0, cfg=mock_scenario(formation_layer_m=0.0).bridge)
         try:
             plan.start(np.vstack([spots[:1], spots[1:][a]]), slots)
         except AssemblyUnsafe:

@@ -7,6 +7,7 @@ bridge believes), so a guard that acted on a bad position would show.
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pymap3d
@@ -34,6 +35,12 @@ def event_times(summary, fragment):
     return [t for t, e in summary.events if e.startswith(fragment)]
 
 
+def jump_m(text, prefix="follower2: position jumped "):
+    """The jump a guard event or outcome names (the step beyond what the reported velocity explains: the 3-m
+    jump plus what the vehicle's own acceleration left over one telemetry period, a centimetre)."""
+    return float(re.search(re.escape(prefix) + r"([0-9.]+) m", text).group(1))
+
+
 # ------------------------------------------------------------------ GPS jump
 
 JUMP_NED_M = (2.12, 2.12, 0.0)  # 3 m along the flight direction: away from follower3 and short of the leader
@@ -53,11 +60,12 @@ def test_a_gps_jump_accepted_after_the_window_converges_again(tmp_path):
                                                   position_jump_confirm_s=2.0)
     assert summary.outcome == "converged", summary.events
     t_eng = bridge.t_engage_s
-    [t_jump] = event_times(summary, "follower2: position jumped 3.00 m")
+    [t_jump] = event_times(summary, "follower2: position jumped")
+    assert jump_m(next(e for _, e in summary.events if "position jumped" in e)) == pytest.approx(3.0, abs=0.03)
     assert t_eng + 5.0 < t_jump < t_eng + 5.2  # at the next position after the jump
     jump_event = next(e for _, e in summary.events if "position jumped" in e)
     assert "follower2, follower3 hold their velocity" in jump_event  # follower3 listens to follower2
-    [t_accept] = event_times(summary, "follower2: new position accepted (3.00 m")
+    [t_accept] = event_times(summary, "follower2: new position accepted (")
     assert t_accept - t_jump == pytest.approx(2.0, abs=0.06)
     # while the window ran, neither follower acted on the jumped position: it kept its velocity
     t, P, V, E = read_formation(tmp_path / "ticks.csv")
@@ -76,7 +84,7 @@ def test_a_gps_jump_is_no_velocity_to_the_fused_estimate(tmp_path):
     bridge, summary, true_sep = fly_with_gps_jump(tmp_path, 0.0, on_position_jump="accept",
                                                   position_jump_confirm_s=2.0, velocity_fusion_s=0.5)
     assert summary.outcome == "converged", summary.events
-    [t_jump] = event_times(summary, "follower2: position jumped 3.00 m")
+    [t_jump] = event_times(summary, "follower2: position jumped")
     t, P, V, E = read_formation(tmp_path / "ticks.csv")
     near = np.abs(t + bridge.t_engage_s - t_jump) < 3.0
     assert np.abs(np.diff(V[near, 1, :], axis=0)).max() < 0.3  # the formation still closing: < 6 m/s²
@@ -85,8 +93,9 @@ def test_a_gps_jump_is_no_velocity_to_the_fused_estimate(tmp_path):
 
 def test_a_gps_jump_aborts_after_the_window_by_default(tmp_path):
     bridge, summary, true_sep = fly_with_gps_jump(tmp_path, 0.0, duration_s=30.0)
-    assert summary.outcome == ("aborted: follower2: position jumped 3.00 m and stayed "
-                               "(GPS jump or EKF reset; on_position_jump: abort)"), summary.outcome
+    assert re.fullmatch(r"aborted: follower2: position jumped [0-9.]+ m and stayed "
+                        r"\(GPS jump or EKF reset; on_position_jump: abort\)", summary.outcome), summary.outcome
+    assert jump_m(summary.outcome) == pytest.approx(3.0, abs=0.03)
     [t_jump] = event_times(summary, "follower2: position jumped")
     [t_abort] = event_times(summary, "hold: follower2: position jumped")
     assert t_abort - t_jump == pytest.approx(2.0, abs=0.06)

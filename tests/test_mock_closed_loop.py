@@ -247,9 +247,12 @@ def test_px4_wobble_is_true_motion_along_the_track_above_the_onset():
 def test_the_ardupilot_mock_flies_the_recorded_arducopter_formations():
     """The closed loop itself: `mavswarm fly configs/ardupilot-sitl.yaml` dry-run on the mock (the plan's dry
     run, seed 0) against the two recorded ArduCopter SITL formations (tests/data/formation-ardupilot-*.csv,
-    errors from the engagement on): the spacing and velocity errors within 10 % RMS of the initial error
-    (5.0 % and 6.6 % as flown here; the mock before issue 20, without the dead time: 19 %, settling in 4.8 s
-    where the real ones took 12.3 s), and the closest approach within 0.1 m of the recorded one."""
+    errors from the engagement on): the spacing and velocity errors within 12 % RMS of the initial error
+    (10.1 % and 9.1 % with the identified 0.29 s dead time, which settles the campaign's draws in 12.0 s as
+    ArduCopter did in 12.1 s; 6.6 % and 5.0 % at 0.26 s, which settled them in 9.75 s: its tail was better
+    damped than ArduCopter's; the mock before issue 20, without the dead time: 19 %, settling in 4.8 s; the
+    issue's bar is 20 %), and the closest approach no more than 0.05 m above the recorded one and within
+    0.15 m below it (1.70 m against 1.84 and 1.83 m)."""
     from mavswarm.config import load_scenario
     from mavswarm.dryrun import dry_run
 
@@ -265,6 +268,7 @@ def test_the_ardupilot_mock_flies_the_recorded_arducopter_formations():
                        for n in ("follower2", "follower3")] for x in rows])
         M = np.stack([np.stack([np.interp(tr, t, E[:, i, j]) for j in range(4)], axis=-1) for i in range(2)], axis=1)
         rel = float(np.sqrt(((M - R) ** 2).sum(axis=(1, 2)).mean()) / np.linalg.norm(R[0]))
-        assert rel < 0.10, (k, rel)
+        assert rel < 0.12, (k, rel)
         rec_min = min(float(x["min_separation_m"]) for x in rows)
-        assert abs(r.summary["min_separation_m"] - rec_min) < 0.1, (k, r.summary["min_separation_m"], rec_min)
+        # a dry run may be conservative about the closest approach, never flattering
+        assert -0.15 < r.summary["min_separation_m"] - rec_min < 0.05, (k, r.summary["min_separation_m"], rec_min)

@@ -13,13 +13,14 @@ import yaml
 
 from mavswarm.config import Node, load_scenario_text
 from mavswarm.plan import PlanSettings, dry_run, load_plan, parse_plan_section, run_plan, write_report
+from mockutil import paper_plan_dict
 
 REPO = Path(__file__).resolve().parents[1]
 QUICK = PlanSettings(dry_run_s=20.0, runup_s=15.0, monte_carlo_runs=4, workers=2, seed=1)
 
 
 def paper_dict():
-    return yaml.safe_load((REPO / "configs" / "paper-triangle.yaml").read_text())
+    return paper_plan_dict()
 
 
 def scenario(d, allow_unstable=True):
@@ -107,7 +108,7 @@ def test_plan_section_validation():
 
 def test_cli_plan_exit_codes(tmp_path):
     d = paper_dict()
-    d["plan"] = {"dry_run_s": 15, "runup_s": 10, "monte_carlo_runs": 2, "workers": 1}
+    d["plan"] = {"dry_run_s": 20, "runup_s": 10, "monte_carlo_runs": 2, "workers": 1}  # ArduCopter settles in ~13 s
     good = tmp_path / "good.yaml"
     good.write_text(yaml.safe_dump(d))
     r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "plan", str(good), "--out", str(tmp_path / "g"),

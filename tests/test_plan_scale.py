@@ -23,15 +23,16 @@ from mavswarm.executors import DaskExecutor, Executor, InProcess, LocalPool
 from mavswarm.mcstats import EXACT_CAP, MonteCarloStats
 from mavswarm.montecarlo import fly_chunk, replay_run, run_job, run_monte_carlo
 from mavswarm.plan import PlanSettings, monte_carlo_spec, run_plan
+from mockutil import paper_plan_dict
 
 REPO = Path(__file__).resolve().parents[1]
-# short runs: 12 s run-up (the branch point 4.6 s before its end), formation up to 8 s, ending 2 s after settling
-SMALL = PlanSettings(dry_run_s=14.0, runup_s=12.0, monte_carlo_runs=24, monte_carlo_hold_s=2.0, workers=2, seed=1)
+# short runs: 12 s run-up (the branch point 4.6 s before its end), formation up to 20 s, ending 2 s after settling
+SMALL = PlanSettings(dry_run_s=20.0, runup_s=12.0, monte_carlo_runs=24, monte_carlo_hold_s=2.0, workers=2, seed=1)
 WALL = ("wall_s", "wall_s_total", "executor", "resumed_from_runs")
 
 
 def paper_dict():
-    return yaml.safe_load((REPO / "configs" / "paper-triangle.yaml").read_text())
+    return paper_plan_dict()
 
 
 @pytest.fixture(scope="module")
@@ -245,7 +246,7 @@ def test_statistics_stay_small_and_merge_exactly():
 
 def _plan_file(tmp_path: Path, runs: int, **plan) -> Path:
     d = paper_dict()
-    d["plan"] = {"dry_run_s": 14, "runup_s": 12, "monte_carlo_runs": runs, "monte_carlo_hold_s": 2, "workers": 2,
+    d["plan"] = {"dry_run_s": 20, "runup_s": 12, "monte_carlo_runs": runs, "monte_carlo_hold_s": 2, "workers": 2,
                  "seed": 4, **plan}
     f = tmp_path / "plan.yaml"
     f.write_text(yaml.safe_dump(d))

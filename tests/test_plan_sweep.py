@@ -16,14 +16,15 @@ import yaml
 from mavswarm.config import ConfigError, Node, load_scenario_text
 from mavswarm.plan import PlanSettings
 from mavswarm.sweep import SweepSettings, parse_sweep_section, point_scenario, run_sweep, sweep_points, write_sweep
+from mockutil import paper_plan_dict
 
 REPO = Path(__file__).resolve().parents[1]
-SMALL = PlanSettings(dry_run_s=14.0, runup_s=12.0, monte_carlo_runs=4, monte_carlo_hold_s=2.0, workers=1, seed=2)
+SMALL = PlanSettings(dry_run_s=20.0, runup_s=12.0, monte_carlo_runs=4, monte_carlo_hold_s=2.0, workers=1, seed=2)
 
 
 @pytest.fixture(scope="module")
 def sc():
-    d = yaml.safe_load((REPO / "configs" / "paper-triangle.yaml").read_text())
+    d = paper_plan_dict()
     return load_scenario_text(yaml.safe_dump(d), "sweep-test.yaml", allow_unstable=True)
 
 
@@ -92,8 +93,8 @@ def test_a_sweep_gives_the_table_the_figure_and_the_design_rule(sc, tmp_path):
 
 
 def test_cli_runs_a_sweep_file(tmp_path):
-    d = yaml.safe_load((REPO / "configs" / "paper-triangle.yaml").read_text())
-    d["plan"] = {"dry_run_s": 14, "runup_s": 12, "monte_carlo_runs": 3, "monte_carlo_hold_s": 2, "workers": 2}
+    d = paper_plan_dict()
+    d["plan"] = {"dry_run_s": 20, "runup_s": 12, "monte_carlo_runs": 3, "monte_carlo_hold_s": 2, "workers": 2}
     d["sweep"] = {"spacing_m": [1.41, 2.0], "convergence_target": 0.9}
     f = tmp_path / "sw.yaml"
     f.write_text(yaml.safe_dump(d))
