@@ -17,6 +17,7 @@ import csv
 import json
 import math
 import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -75,13 +76,19 @@ def test_live_view_during_a_mock_flight_then_the_report(browser, tmp_path):
         page.goto(url)
         page.wait_for_function("window.mavswarmView.updates > 0 && window.mavswarmView.lastT !== null",
                                timeout=30_000)
-        # the markers move: two looks, 1.5 s of wall time apart, while the followers assemble and run up
+        # the markers move while the followers assemble and run up (looked at until they have: a climb over the
+        # take-off spot moves no marker of the plan view, and how long it lasts depends on the launch)
         a = _markers(page)
-        t_a = page.evaluate("window.mavswarmView.lastT")
-        page.wait_for_function(f"window.mavswarmView.lastT > {t_a} + 4.0", timeout=20_000)
-        b = _markers(page)
         assert set(a) == {"leader", "follower2", "follower3"}
-        assert any(abs(a[k][0] - b[k][0]) + abs(a[k][1] - b[k][1]) > 0.01 for k in ("follower2", "follower3")), (a, b)
+
+        def moved(b):
+            return any(abs(a[k][0] - b[k][0]) + abs(a[k][1] - b[k][1]) > 0.01 for k in ("follower2", "follower3"))
+
+        deadline, b = time.monotonic() + 40.0, a
+        while not moved(b) and time.monotonic() < deadline:
+            page.wait_for_timeout(250)
+            b = _markers(page)
+        assert moved(b), (a, b)
         # it keeps updating with new records (its rate, >= 5 Hz, is a speed figure: bench/view.py measures it)
         seq = page.evaluate("window.mavswarmView.state.seqCount")
         n = page.evaluate("window.mavswarmView.updates")
