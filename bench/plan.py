@@ -29,6 +29,7 @@ import os
 import platform
 import resource
 import time
+from pathlib import Path
 
 from mavswarm.config import load_scenario
 from mavswarm.plan import PlanSettings, dry_run, monte_carlo_spec, run_plan
@@ -84,7 +85,8 @@ def main() -> None:
     ap.add_argument("--sweep-runs", type=int, default=50, help="Monte Carlo runs per sweep point (0: skip)")
     args = ap.parse_args()
     load0 = os.getloadavg()
-    sc = load_scenario()
+    # the paper's scenario as its plan flies it (configs/plan-paper.yaml: the followers 1.5 m apart in height)
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "configs" / "plan-paper.yaml")
     dry_run(sc, seed=0, duration_s=5.0, runup_s=5.0)  # warm imports
 
     t0 = time.perf_counter()
