@@ -504,15 +504,17 @@ def test_fly_sitl_starts_flies_and_stops_the_swarm_in_one_command(standin, tmp_p
     fly --sitl rewrites the config's endpoints to them, flies the formation to convergence, and stops them."""
     env = {**os.environ, "STANDIN_MOCK": "1", "MAVSWARM_SITL_ANY_INTERFACE": "1"}
     r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "fly", str(_fly_config(tmp_path)), "--sitl",
-                        str(standin), "--speedup", "5", "--duration", "30", "--log-dir", str(tmp_path / "runs")],
-                       capture_output=True, text=True, timeout=180, env=env)
+                        str(standin), "--speedup", "3", "--duration", "30", "--log-dir", str(tmp_path / "runs")],
+                       capture_output=True, text=True, timeout=240, env=env)
+    # at 3x, not 5x: over TCP the wall clock's latency counts three times on the calibrated dead time, and at 5x
+    # a late telemetry blip on a 2-core CI machine left the last tick outside the band once
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     assert "converged" in r.stdout
     run = next((tmp_path / "runs").iterdir())
     assert json.loads((run / "summary.json").read_text())["converged"] is True
     recs = [json.loads(p.read_text()) for p in sorted((run / "sitl").glob("*/standin.json"))]
     assert sorted(d["sysid"] for d in recs) == [1, 2, 3]
-    assert all(d["argv"][d["argv"].index("--speedup") + 1] == "5" for d in recs)
+    assert all(d["argv"][d["argv"].index("--speedup") + 1] == "3" for d in recs)
     assert "stopped 3 ArduCopter instances" in r.stderr
     assert not any(alive(d["pid"]) for d in recs)
 
