@@ -93,7 +93,8 @@ class MockProcess:
 
     def __init__(self, count: int, personality: str, speedup: float, timeout_s: float = 20.0, ideal: bool = False):
         cmd = [sys.executable, "-m", "sitl_mock.cli", "--count", str(count), "--personality", personality,
-               "--base-port", "0", "--speedup", f"{speedup:g}", "--quiet"] + (["--ideal"] if ideal else [])
+               "--base-port", "0", "--speedup", f"{speedup:g}", "--quiet", "--exit-with-parent"]
+        cmd += ["--ideal"] if ideal else []
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      start_new_session=True)
         self.connections: list[str] = []

@@ -10,7 +10,8 @@ import argparse
 import os
 import signal
 import sys
-from typing import Sequence
+import time
+from typing import Callable, Sequence
 
 __all__ = ["main", "build_parser"]
 
@@ -117,7 +118,39 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"file holding the MAVLink 2 signing secret (64 hex digits or a passphrase); "
                         f"or set {ENV_SIGNING_KEY}")
     p.add_argument("--quiet", action="store_true", help="print only the ready lines")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop (as on SIGTERM) when the process that started this one exits, so that a test "
+                        "runner or a script killed without its clean-up leaves no vehicle behind")
     return p
+
+
+def _say(line: str) -> None:
+    """Print a status line; a reader that went away (its parent killed, a closed pipe) costs the line, not the
+    shutdown: stdout then goes to /dev/null, as Python's docs advise for SIGPIPE."""
+    try:
+        print(line, flush=True)
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+
+
+def _watch_parent(stop: Callable[[], None], poll_s: float = 0.25) -> None:
+    """Call ``stop`` once this process's parent has exited (it is then re-parented: the parent pid changes)."""
+    import threading
+
+    parent = os.getppid()
+
+    def _watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)  # a watchdog thread's poll, not logic: the simulation never waits on it
+        try:
+            print(f"sitl-mock: parent process {parent} exited; stopping", file=sys.stderr, flush=True)
+        except OSError:
+            pass
+        stop()
+
+    threading.Thread(target=_watch, name="sitl-mock-parent-watch", daemon=True).start()
 
 
 def _load_signing_key(args: argparse.Namespace) -> bytes | None:
@@ -181,11 +214,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
+    if args.exit_with_parent:
+        _watch_parent(server.request_stop)
     for i in range(args.count):
         conns = server.connection_strings(i)
-        print(f"sitl-mock: vehicle {i} sysid {i + 1} {args.personality} ready: {' '.join(conns)}", flush=True)
+        _say(f"sitl-mock: vehicle {i} sysid {i + 1} {args.personality} ready: {' '.join(conns)}")
     if not args.quiet and key is not None:
-        print("sitl-mock: MAVLink 2 signing enabled", flush=True)
+        _say("sitl-mock: MAVLink 2 signing enabled")
     try:
         server.serve_forever()
     except KeyboardInterrupt:
@@ -193,7 +228,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         server.close()
     if not args.quiet:
-        print("sitl-mock: stopped", flush=True)
+        _say("sitl-mock: stopped")
     return 0
 
 

@@ -258,7 +258,18 @@ class UdpFleetServer:
         while not self._stop.is_set():
             now_wall = time.monotonic()
             timeout = max(0.0, next_tick - now_wall)
-            for key, _ in sel.select(timeout):
+            events = sel.select(timeout)
+            if events:
+                # the vehicles live up to the instant the bytes are read before they read them: a set-point that
+                # arrives mid-tick, or after this process was kept off the CPU, acts from then on, never from the
+                # last tick before it (which made the response look faster than it is: identify under load)
+                now_wall = time.monotonic()
+                if virtual:
+                    fleet.step((now_wall - last_wall) * speed)
+                else:
+                    fleet.update()
+                last_wall = now_wall
+            for key, _ in events:
                 kind, i = key.data
                 if kind == "udp":
                     self._read_udp(i, now_wall)

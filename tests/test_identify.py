@@ -134,7 +134,8 @@ def test_cli_identifies_a_sitl_mock_over_udp(tmp_path):
     base = free_port_block(1)
     cfg = tmp_path / "mock.json"
     cfg.write_text(json.dumps({"velocity_tau_s": 0.5, "accel_max_m_s2": 1.8, "ideal": True}))  # known response only
-    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--count", "1", "--base-port", str(base),
+    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--exit-with-parent", "--count", "1",
+                             "--base-port", str(base),
                              "--speedup", "4", "--config", str(cfg), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -170,7 +171,8 @@ def test_recorded_sitl_excitation_is_predicted_within_15_percent(name, tmp_path)
 
 def _mock(tmp_path, speedup="8"):
     base = free_port_block(1)
-    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--count", "1", "--base-port", str(base),
+    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--exit-with-parent", "--count", "1",
+                             "--base-port", str(base),
                              "--speedup", speedup, "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     wait_for(lambda: mock.stdout.readline(), 20, "sitl-mock ready line")

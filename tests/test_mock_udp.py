@@ -21,7 +21,7 @@ def _cli(*args, env=None):
     e = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
     if env:
         e.update(env)
-    return subprocess.Popen([sys.executable, "-m", "sitl_mock", *args], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "sitl_mock", "--exit-with-parent", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=e, cwd=REPO)
 
 
@@ -173,6 +173,78 @@ def test_cli_three_vehicles_distinct_sysids_and_sigterm():
         rc = _stop(p)
     assert rc == 0
     assert "Traceback" not in p.stderr.read()
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.parametrize("watch", [True, False])
+def test_cli_exit_with_parent_leaves_no_vehicle_behind_a_killed_parent(tmp_path, watch):
+    """A parent killed without its clean-up (a test runner SIGKILLed, a script's crash): with --exit-with-parent
+    its sitl-mock stops on its own, cleanly (a line saying why, no traceback); without it, the mock is orphaned and runs on."""
+    base = free_port_block(1)
+    err = tmp_path / "mock.err"
+    code = ("import subprocess, sys\n"
+            f"p = subprocess.Popen([sys.executable, '-m', 'sitl_mock', '--base-port', '{base}'"
+            f"{', ' + repr('--exit-with-parent') if watch else ''}], stdout=subprocess.PIPE, text=True,"
+            f" stderr=open({str(err)!r}, 'w'), cwd={REPO!r})\n"
+            "print(p.pid, flush=True); print(p.stdout.readline(), end='', flush=True)\n"
+            "import time; time.sleep(600)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    child = None
+    try:
+        child = int(parent.stdout.readline())
+        assert " ready: " in parent.stdout.readline()
+        parent.kill()
+        parent.wait(10)
+        if watch:
+            wait_for(lambda: not _alive(child), 10, "the orphaned sitl-mock to stop")
+            assert "parent process" in err.read_text() and "Traceback" not in err.read_text()
+        else:  # the control: the same mock without the flag outlives its parent
+            time_end = time.monotonic() + 1.0
+            while time.monotonic() < time_end:
+                assert _alive(child)
+                time.sleep(0.1)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        if child is not None and _alive(child):
+            os.kill(child, signal.SIGKILL)
+
+
+def test_a_set_point_acts_from_when_it_arrives_not_from_the_tick_before_it():
+    """The server's loop steps the vehicles to the instant it reads a datagram before the vehicle reads it: a
+    set-point that arrives late in a tick (or after the mock's process was kept off the CPU: the coarsest tick the
+    mock allows, 0.1 s, stands for such a stall) acts from its arrival. Before, it acted from the previous tick,
+    up to a stall earlier than it was sent: the response looked faster than the vehicle's, and `mavswarm identify`
+    on a loaded machine fitted a lag 3-8 % short (bench/identify_load.py)."""
+    from mockutil import ap_airborne
+
+    accel = 1.8
+    fleet, _ = ap_airborne(ideal=True, velocity_tau_s=0.5, accel_max_m_s2=accel, physics_dt_s=0.1)
+    v = fleet.vehicles[0]
+    srv = UdpFleetServer(fleet, base_port=0, speedup=1.0).start()
+    peer = UdpPeer(srv.udp_ports[0])
+    try:
+        peer.wait("HEARTBEAT")
+        t_prev = v.t_s
+        wait_for(lambda: v.t_s > t_prev + 0.05, 5, "a tick", poll_s=0.001)  # just after it: the next is 0.1 s away
+        tick_sim, tick_wall = v.t_s, time.monotonic()
+        wait_for(lambda: time.monotonic() >= tick_wall + 0.08, 5, "late in the tick", poll_s=0.001)
+        sent_sim = tick_sim + (time.monotonic() - tick_wall)  # it arrives at or after this (simulated) instant
+        peer.send(peer.mav.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, 0x0DC7, 0, 0, 0,
+                                                                5.0, 0, 0, 0, 0, 0, 0, 0))
+        wait_for(lambda: v.vn > 0.0, 5, "the set-point to act")
+        # accelerating at most `accel` from its arrival on (the old loop: accel x 0.1 s from the tick before)
+        assert v.vn <= accel * (v.t_s - sent_sim) + 0.05, (v.vn, v.t_s - sent_sim)
+    finally:
+        peer.close()
+        srv.stop()
 
 
 def test_cli_tcp_and_out_like_sitl():
