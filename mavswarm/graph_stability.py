@@ -50,11 +50,6 @@ import math
 from graphlib import TopologicalSorter
 
 import numpy as np
-import scipy.linalg as sla
-from scipy import optimize
-from scipy.linalg import lapack
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from .stability import (
     DelayMargin,
@@ -114,10 +109,9 @@ def follower_blocks(m1: np.ndarray, m2: np.ndarray) -> list[np.ndarray] | None:
     if st is None:
         return None
     kz, cz, b2 = st
-    n = kz.shape[0]
     dep = (kz != 0) | (cz != 0) | (b2 != 0)
     np.fill_diagonal(dep, False)
-    ncomp, labels = connected_components(csr_matrix(dep), directed=True, connection="strong")
+    ncomp, labels = strong_components(dep)
     members = [np.nonzero(labels == c)[0] for c in range(ncomp)]
     ts: TopologicalSorter = TopologicalSorter()
     for c in range(ncomp):  # insertion in order of the lowest member: a deterministic order
@@ -126,6 +120,29 @@ def follower_blocks(m1: np.ndarray, m2: np.ndarray) -> list[np.ndarray] | None:
         ts.add(c, *sorted(deps))
     order = list(ts.static_order())
     return [members[c] for c in order]
+
+
+def strong_components(dep: np.ndarray) -> tuple[int, np.ndarray]:
+    """The strongly connected components of the directed graph ``dep`` (``dep[i, j]``: an edge i -> j).
+
+    Returns ``(count, labels)``, the components numbered in order of their lowest member. Warshall's
+    transitive closure, one vectorised step per vertex: O(n^3) bit operations, 15 ms for the largest
+    fleet (250), and no scipy.sparse to import when a config is loaded (0.4 s of a CLI's start-up).
+    ``tests/test_graph_stability.py`` holds it to :func:`scipy.sparse.csgraph.connected_components`.
+    """
+    dep = np.asarray(dep, bool)
+    n = dep.shape[0]
+    reach = dep | np.eye(n, dtype=bool)
+    for k in range(n):
+        reach |= reach[:, k:k + 1] & reach[k:k + 1, :]
+    mutual = reach & reach.T
+    labels = np.full(n, -1, dtype=np.intp)
+    count = 0
+    for i in range(n):
+        if labels[i] < 0:
+            labels[mutual[i]] = count
+            count += 1
+    return count, labels
 
 
 def _state_index(block: np.ndarray, n: int) -> np.ndarray:
@@ -176,6 +193,9 @@ def block_lyapunov_c(m1: np.ndarray, m2: np.ndarray, blocks: list[np.ndarray]) -
     ValueError
         When M1 + M2 is not Hurwitz.
     """
+    from scipy.linalg import schur  # scipy where it is used: a CLI that loads a config never imports it
+    from scipy.linalg.lapack import dtrsyl
+
     a = np.asarray(m1, float) + np.asarray(m2, float)
     big_n = a.shape[0]
     if not np.max(block_eigenvalues(m1, m2, blocks).real) < 0:
@@ -191,7 +211,7 @@ def block_lyapunov_c(m1: np.ndarray, m2: np.ndarray, blocks: list[np.ndarray]) -
         ub = u[k:k + m, k:k + m]
         key = bytes(str(m), "ascii") + ub.tobytes()
         if key not in schurs:
-            schurs[key] = sla.schur(ub, output="real")
+            schurs[key] = schur(ub, output="real")
         q[k:k + m, k:k + m] = schurs[key][1]
         spans.append((k, m, schurs[key][0]))
         k += m
@@ -199,7 +219,7 @@ def block_lyapunov_c(m1: np.ndarray, m2: np.ndarray, blocks: list[np.ndarray]) -
     for k, m, tb in spans:  # exactly quasi-triangular: the Schur forms on the diagonal, zeros below
         t[k:k + m, k:k + m] = tb
         t[k + m:, k:k + m] = 0.0
-    y, scale, info = lapack.dtrsyl(t, t, -np.eye(big_n), trana="N", tranb="T", isgn=1)
+    y, scale, info = dtrsyl(t, t, -np.eye(big_n), trana="N", tranb="T", isgn=1)
     if info < 0:  # pragma: no cover - argument error
         raise ValueError(f"dtrsyl: illegal argument {-info}")
     cp = q @ (y / scale) @ q.T
@@ -397,8 +417,10 @@ def reduced_time_varying_bound(m1: np.ndarray, m2: np.ndarray, blocks: list[np.n
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
     peak = float(sv[i])
     if hi > lo:  # Brent's method between the grid points beside the largest value
-        res = optimize.minimize_scalar(lambda w: -float(loop.sigma(np.array([w]))[0]), bounds=(lo, hi),
-                                       method="bounded", options={"xatol": 1e-10 * hi, "maxiter": maxiter})
+        from scipy.optimize import minimize_scalar
+
+        res = minimize_scalar(lambda w: -float(loop.sigma(np.array([w]))[0]), bounds=(lo, hi),
+                              method="bounded", options={"xatol": 1e-10 * hi, "maxiter": maxiter})
         peak = max(peak, -float(res.fun))
     norm = max(peak, inf_val)
     return 0.0 if not math.isfinite(norm) or norm <= 0 else 1.0 / norm

@@ -36,7 +36,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import optimize
 
 __all__ = [
     "LinkParams",
@@ -386,5 +385,7 @@ def max_spacing_m(
         hi *= 2.0
         if hi > upper_m:
             return math.inf
-    return float(optimize.brentq(g, lo, hi, xtol=1e-10, rtol=1e-12))
+    from scipy.optimize import brentq  # imported where used: keeps the CLI's start-up light
+
+    return float(brentq(g, lo, hi, xtol=1e-10, rtol=1e-12))
 

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
-import scipy.linalg as sla
 
 if TYPE_CHECKING:  # pragma: no cover
     from .vehicle_model import VehicleModel
@@ -74,7 +73,9 @@ def lyapunov_c(m1: np.ndarray, m2: np.ndarray) -> np.ndarray:
     a = np.asarray(m1, float) + np.asarray(m2, float)
     if not is_hurwitz(a):
         raise ValueError("M1 + M2 is not Hurwitz: the formation is unstable even without delay")
-    c = sla.solve_continuous_lyapunov(a.T, -np.eye(a.shape[0]))
+    from scipy.linalg import solve_continuous_lyapunov  # imported where used: keeps the CLI's start-up light
+
+    c = solve_continuous_lyapunov(a.T, -np.eye(a.shape[0]))
     return 0.5 * (c + c.T)
 
 
@@ -760,9 +761,11 @@ def simulate_vehicle_loop(
     T = float(velocity_time_constant_s)
     steps = int(round(duration_s / dt_s))
     ss = [v.state_space() for v in vehicles]
+    from scipy.linalg import expm  # imported where used: keeps the CLI's start-up light
+
     disc = []
     for a, b, _c in ss:
-        ad = sla.expm(a * dt_s)
+        ad = expm(a * dt_s)
         disc.append((ad, np.linalg.solve(a, (ad - np.eye(a.shape[0])) @ b[:, 0])))
     xi = []
     for i, (a, b, c) in enumerate(ss):

@@ -27,7 +27,6 @@ from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import numpy as np
-from scipy.optimize import minimize
 
 from .config import Scenario
 from .control import FollowerGains
@@ -268,6 +267,8 @@ def tune_gains(sc: Scenario, objective: str = "settling", max_evals: int = 150,
             return e.settling_time_s + 1e4 * short
         over = max(0.0, e.settling_time_s - base.settling_time_s)
         return -e.time_varying_bound_s * 100.0 + 10.0 * over
+
+    from scipy.optimize import minimize  # imported where used: keeps the CLI's start-up light
 
     x0 = np.log([g0.a, g0.b, g0.a_hat, g0.b_hat])
     minimize(lambda x: cost_of(ev(x)), x0, method="Nelder-Mead",

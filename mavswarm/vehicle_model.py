@@ -32,7 +32,6 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.optimize import least_squares
 
 __all__ = [
     "VehicleModel",
@@ -407,6 +406,8 @@ def fit_response(
     def resid(x: np.ndarray) -> np.ndarray:
         pred = _predict(_make_model(structure, x, base), tg, cg, t_meas[use], v0)
         return (pred - vel[use]).ravel()
+
+    from scipy.optimize import least_squares  # imported where used: keeps the CLI's start-up light
 
     best = None
     if start is not None:

@@ -10,8 +10,7 @@ import argparse
 import os
 import signal
 import sys
-import time
-from typing import Callable, Sequence
+from typing import Sequence
 
 __all__ = ["main", "build_parser"]
 
@@ -135,24 +134,6 @@ def _say(line: str) -> None:
         os.close(devnull)
 
 
-def _watch_parent(stop: Callable[[], None], poll_s: float = 0.25) -> None:
-    """Call ``stop`` once this process's parent has exited (it is then re-parented: the parent pid changes)."""
-    import threading
-
-    parent = os.getppid()
-
-    def _watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(poll_s)  # a watchdog thread's poll, not logic: the simulation never waits on it
-        try:
-            print(f"sitl-mock: parent process {parent} exited; stopping", file=sys.stderr, flush=True)
-        except OSError:
-            pass
-        stop()
-
-    threading.Thread(target=_watch, name="sitl-mock-parent-watch", daemon=True).start()
-
-
 def _load_signing_key(args: argparse.Namespace) -> bytes | None:
     from .fleet import signing_key_from_text
     text = None
@@ -215,7 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
     if args.exit_with_parent:
-        _watch_parent(server.request_stop)
+        server.stop_when_parent_exits()
     for i in range(args.count):
         conns = server.connection_strings(i)
         _say(f"sitl-mock: vehicle {i} sysid {i + 1} {args.personality} ready: {' '.join(conns)}")
@@ -227,6 +208,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         pass
     finally:
         server.close()
+    if server.parent_exited:
+        try:
+            print(f"sitl-mock: parent process {server.parent_exited} exited; stopped", file=sys.stderr, flush=True)
+        except OSError:
+            pass
     if not args.quiet:
         _say("sitl-mock: stopped")
     return 0

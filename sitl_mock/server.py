@@ -11,6 +11,7 @@ feeds the vehicles, steps the fleet and sends what they produce.
 from __future__ import annotations
 
 import errno
+import os
 import selectors
 import socket
 import threading
@@ -62,6 +63,9 @@ class UdpFleetServer:
         self.outs = [(h, int(p)) for h, p in outs]
         self.speedup = float(speedup)
         self.port_step = int(port_step)
+        self._parent_pid: int | None = None
+        #: the parent's pid once :meth:`stop_when_parent_exits` stopped the loop because it had gone, else 0
+        self.parent_exited = 0
         self.udp_ports: list[int] = []
         self.tcp_ports: list[int] = []
         self._udp: list[socket.socket] = []
@@ -290,6 +294,9 @@ class UdpFleetServer:
                     next_tick = now_wall + tick_wall_s
             if now_wall >= next_expiry:
                 next_expiry = now_wall + 1.0
+                if self._parent_pid is not None and os.getppid() != self._parent_pid:
+                    self.parent_exited = self._parent_pid
+                    self._stop.set()
                 for peers in self._peers:
                     for addr, seen in list(peers.items()):
                         if now_wall - seen > peer_timeout:
@@ -311,6 +318,11 @@ class UdpFleetServer:
             self._thread.join(timeout=5.0)
             self._thread = None
         self.close()
+
+    def stop_when_parent_exits(self) -> None:
+        """Stop the loop (as :meth:`request_stop`) within a second of this process's parent exiting, however
+        it ended: the process is then re-parented and its parent pid changes (``sitl-mock --exit-with-parent``)."""
+        self._parent_pid = os.getppid()
 
     def request_stop(self) -> None:
         """Ask the loop to stop at its next iteration (safe from a signal handler)."""

@@ -422,3 +422,26 @@ def test_analyze_a_100_vehicle_grid_finishes():
     assert w.follower_link and w.distance_m == pytest.approx(4.0)
     far = max(math.hypot(*f.offset_m) for f in sc.formation.followers)
     assert rep.links[rep.weakest_leader_link].distance_m == pytest.approx(far)
+
+
+@pytest.mark.parametrize("n,p", [(1, 0.5), (7, 0.2), (30, 0.05), (30, 0.15), (60, 0.03)])
+def test_strong_components_partition_the_graph_as_scipy_does(n, p):
+    """follower_blocks' components (Warshall's closure in numpy, no scipy.sparse at config load) against
+    scipy.sparse.csgraph's strongly connected components, on random directed graphs."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from mavswarm.graph_stability import strong_components
+
+    rng = np.random.default_rng(n * 1000 + int(p * 100))
+    for _ in range(5):
+        dep = rng.random((n, n)) < p
+        count, labels = strong_components(dep)
+        ref_count, ref = connected_components(csr_matrix(dep), directed=True, connection="strong")
+        assert count == ref_count
+        ours = {frozenset(np.nonzero(labels == c)[0].tolist()) for c in range(count)}
+        theirs = {frozenset(np.nonzero(ref == c)[0].tolist()) for c in range(ref_count)}
+        assert ours == theirs
+        firsts = [int(np.nonzero(labels == c)[0][0]) for c in range(count)]
+        assert firsts == sorted(firsts)  # numbered in order of their lowest member
+

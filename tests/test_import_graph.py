@@ -70,6 +70,21 @@ def test_config_parses_the_shim_section_without_the_shim():
     assert r.stdout.strip() == "False"
 
 
+def test_the_cli_and_a_config_load_import_no_scipy():
+    """scipy is imported where it is used (a fit, an assignment, a stability margin): `mavswarm --help`, a bad
+    option and a config load -- the paper's triangle, a 10-vehicle V, a 100-vehicle grid -- start in a fifth of
+    a second of CPU instead of two thirds (every CLI process the test suite starts paid the difference)."""
+    code = ("import sys; import mavswarm.cli; from mavswarm.config import load_scenario, load_scenario_text; "
+            "load_scenario(); load_scenario(sys.argv[1]); "
+            "load_scenario_text('extends: paper-triangle.yaml\\nformation: {shape: grid, count: 100, spacing_m: 6, "
+            "gains: {a: 1.0, b: 1.0, a_hat: 1.5, b_hat: 1.5}}\\n', 'x.yaml'); "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'matplotlib', 'dask', 'pandas'}))")
+    r = subprocess.run([sys.executable, "-c", code, str(REPO / "configs" / "v-10.yaml")], capture_output=True,
+                       text=True, timeout=60, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
+
+
 def test_the_shim_builds_the_same_delay_lines_from_the_parsed_section():
     from mavswarm.clock import VirtualClock
     from mavswarm.config import Node, ShimSection, load_scenario_text

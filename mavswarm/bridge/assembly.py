@@ -77,7 +77,6 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from ..config import BridgeConfig
 
@@ -122,6 +121,8 @@ def optimal_assignment(spots_m: Sequence[Sequence[float]], slots_m: Sequence[Seq
         raise ValueError(f"optimal_assignment: {len(p)} take-off spots for {len(s)} slots")
     if not len(p):
         return []
+    from scipy.optimize import linear_sum_assignment  # imported where used: keeps the CLI's start-up light
+
     cost = np.hypot(*(p[:, None, :] - s[None, :, :]).transpose(2, 0, 1))
     rows, cols = linear_sum_assignment(cost)
     out = np.empty(len(p), int)
