@@ -19,7 +19,10 @@ RESPONSE_FIELDS = ("velocity_tau_s", "velocity_tau_z_s", "accel_max_m_s2", "acce
                    "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s", "velocity_wobble_onset_m_s",
                    "xy_catchup_p_1_s", "xy_catchup_i_1_s2", "wind_drag_linear_1_s", "wind_drag_quadratic_1_m",
                    "wind_reject_p_1_s", "wind_reject_i_1_s2", "wind_reject_lag_s", "tilt_max_deg",
-                   "gps_glitch_reset_s")
+                   "gps_glitch_reset_s", "altitude_noise_m", "altitude_noise_tau_s", "altitude_noise_step_m")
+
+#: response fields a personality (or the ideal vehicle) may leave out of its calibrated values: then these
+OPTIONAL_RESPONSE = {"altitude_noise_m": 0.0, "altitude_noise_tau_s": 0.0, "altitude_noise_step_m": 0.0}
 
 
 class ConfigError(ValueError):
@@ -75,6 +78,14 @@ class MockConfig:
         horizontal; tau 0: white).
     velocity_noise_m_s, velocity_noise_tau_s : float or None
         The same for the reported velocity.
+    altitude_noise_m, altitude_noise_tau_s, altitude_noise_step_m : float or None
+        The reported altitude above home's own error (GLOBAL_POSITION_INT.relative_alt
+        only; its alt, LOCAL_POSITION_NED, the GPS fix and the velocities keep
+        theirs): stationary sd, correlation time, and the smallest of its
+        excursions (:class:`sitl_mock.noise.AltitudeNoise`; step 0: a smooth
+        Gauss-Markov error).  PX4 SIH's steps by 1.0-2.5 m for 0.1-0.5 s at a
+        time, about once a second (the PX4 personality's values); ArduPilot and
+        the ideal vehicle: 0, none.
     velocity_bias_m_s, velocity_bias_tau_s : float or None
         The velocity *estimate*'s slow error: a Gauss-Markov offset on the
         reported horizontal velocity only, not on the position (the EKF's
@@ -221,6 +232,9 @@ class MockConfig:
     velocity_wobble_onset_m_s: float | None = None
     xy_catchup_p_1_s: float | None = None
     xy_catchup_i_1_s2: float | None = None
+    altitude_noise_m: float | None = None
+    altitude_noise_tau_s: float | None = None
+    altitude_noise_step_m: float | None = None
     ideal: bool = False
     speed_max_m_s: float = 10.0
     descent_speed_m_s: float = 1.5
@@ -279,7 +293,8 @@ class MockConfig:
                         "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s",
                         "hover_current_a", "velocity_wobble_onset_m_s", "xy_catchup_p_1_s", "xy_catchup_i_1_s2",
                         "reboot_ready_delay_s", "wind_speed_m_s", "wind_turbulence_m_s", "wind_drag_linear_1_s",
-                        "wind_drag_quadratic_1_m", "wind_reject_p_1_s", "wind_reject_i_1_s2", "wind_reject_lag_s")
+                        "wind_drag_quadratic_1_m", "wind_reject_p_1_s", "wind_reject_i_1_s2", "wind_reject_lag_s",
+                        "altitude_noise_m", "altitude_noise_tau_s", "altitude_noise_step_m")
         if self.tilt_max_deg is not None and (isinstance(self.tilt_max_deg, bool)
                                               or not isinstance(self.tilt_max_deg, (int, float))
                                               or not 5.0 <= self.tilt_max_deg <= 80.0):
@@ -357,7 +372,8 @@ class MockConfig:
         """
         from .dynamics import IDEAL
         base = IDEAL if self.ideal else calibrated
-        return dataclasses.replace(self, **{k: base[k] for k in RESPONSE_FIELDS if getattr(self, k) is None})
+        return dataclasses.replace(self, **{k: base[k] if k in base else OPTIONAL_RESPONSE[k]
+                                            for k in RESPONSE_FIELDS if getattr(self, k) is None})
 
     def replace(self, **changes: Any) -> "MockConfig":
         """Return a copy with some fields changed (validated)."""

@@ -59,6 +59,10 @@ CALIBRATED = {
     # EKF2: a rejected GNSS position is reset to after reset_timeout_max
     "gps_glitch_reset_s": 7.0,
     "tilt_max_deg": 45.0,  # MPC_TILTMAX_AIR 45: the lean that holds the motion against the drag
+    # GLOBAL_POSITION_INT.relative_alt steps off the altitude by 1.0-2.5 m for 0.1-0.5 s about once a second
+    # (the bridge's altitude hold chases it); fitted so that the bridge's recorded formations
+    # (tests/data/formation-px4-*.csv) show it as flown: tests/test_px4_altitude_wobble.py
+    "altitude_noise_m": 0.52, "altitude_noise_tau_s": 0.17, "altitude_noise_step_m": 1.0,
 }
 
 

@@ -30,7 +30,7 @@ import mavwire
 
 from .dynamics import IDEAL, VelocityResponse, WindResponse
 from .geo import LocalFrame
-from .noise import GaussMarkov3
+from .noise import AltitudeNoise, GaussMarkov3
 from .wind import Wind
 
 __all__ = ["MockVehicle", "TELEMETRY_MESSAGES"]
@@ -712,6 +712,9 @@ class MockVehicle:
         cfg = self.cfg
         self.position_noise = GaussMarkov3(self.rng, cfg.gps_noise_m, cfg.gps_noise_tau_s, sd_d_factor=1.5)
         self.velocity_noise = GaussMarkov3(self.rng, cfg.velocity_noise_m_s, cfg.velocity_noise_tau_s)
+        # relative_alt's own error (PX4 SIH's steps), its own generator: the other draws stay as they were
+        self.altitude_noise = AltitudeNoise(random.Random(self.seed * 1000003 + self.index + 0xA17),
+                                            cfg.altitude_noise_m, cfg.altitude_noise_tau_s, cfg.altitude_noise_step_m)
         # its own generator: the telemetry noise draws the same numbers with or without it
         self.wobble = GaussMarkov3(random.Random(self.seed * 1000003 + self.index + 0x5EED5), 1.0,
                                    cfg.velocity_wobble_tau_s)  # unit sd: scaled by the speed where flown
@@ -886,9 +889,11 @@ class MockVehicle:
             on, oe, od = self.ekf_offset_ned_m
             n, e, d, vn, ve, vd = self.pn + on, self.pe + oe, self.pd + od, self.vn, self.ve, self.vd
         lat, lon, alt = self.home.to_geodetic(n, e, d)
+        rel = alt - self.home.alt_m
+        if self.altitude_noise.sd > 0.0:  # relative_alt's own steps (PX4 SIH's): not alt, local z nor vz
+            rel += self.altitude_noise.sample(self.t_s)
         return self.mav.global_position_int_encode(int(since_boot_s * 1000.0) & 0xFFFFFFFF, round(lat * 1e7),
-                                                   round(lon * 1e7),
-                                                   round(alt * 1000), round((alt - self.home.alt_m) * 1000),
+                                                   round(lon * 1e7), round(alt * 1000), round(rel * 1000),
                                                    round(vn * 100), round(ve * 100), round(vd * 100), hdg)
 
     def global_position_not_ready(self, hdg: int) -> Any:
