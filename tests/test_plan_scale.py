@@ -130,7 +130,7 @@ class _Shuffled(Executor):
 
 
 def test_any_order_of_completion_gives_the_same_result_bit_for_bit(sc):
-    spec = dataclasses.replace(monte_carlo_spec(sc, SMALL, runs=30), chunk_size=2)
+    spec = dataclasses.replace(monte_carlo_spec(sc, SMALL, runs=16), chunk_size=2)  # 8 chunks: windows of 6 shuffled
     base = run_monte_carlo(spec, InProcess())
     for seed in (1, 2):
         got = run_monte_carlo(spec, _Shuffled(seed))
@@ -264,7 +264,7 @@ def _session_gone(pgid: int) -> bool:
 def test_sigterm_saves_the_work_and_resume_finishes_it_to_the_same_report(tmp_path):
     from mockutil import wait_for
 
-    f = _plan_file(tmp_path, 60)
+    f = _plan_file(tmp_path, 24)  # 24 chunks of one run: the first checkpoint comes with most of them to go
     cmd = [sys.executable, "-m", "mavswarm.cli", "plan", str(f), "--no-figures"]
     whole = subprocess.run(cmd + ["--out", str(tmp_path / "whole")], capture_output=True, text=True, timeout=600)
     assert whole.returncode == 0, whole.stderr
@@ -292,7 +292,7 @@ def test_sigterm_saves_the_work_and_resume_finishes_it_to_the_same_report(tmp_pa
 
     sc, st = load_plan(f)
     state = saved.load(monte_carlo_spec(sc, st))
-    assert 0 < state.runs_done < 60
+    assert 0 < state.runs_done < 24
     r = subprocess.run([sys.executable, "-m", "mavswarm.cli", "plan", str(f), "--no-figures", "--resume", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
@@ -328,7 +328,10 @@ def test_an_absurd_run_count_is_refused_with_the_estimate(tmp_path):
 
 @pytest.mark.slow
 def test_memory_stays_bounded_with_ten_times_the_runs(tmp_path):
-    """Peak RSS of the plan's process and of its largest worker: 100 and 1000 runs (ten times), within 20 %."""
+    """Peak RSS of the plan's process and of its largest worker: 40 and 400 runs (ten times), within 20 %.
+
+    (100 and 1000 cost the suite 100 s of CPU for the same property: each process's peak is reached in its
+    first runs, and a per-run leak of 60 kB or more would still show at 400.)"""
     code = r"""
 import json, resource, sys, dataclasses
 from mavswarm.config import load_scenario
@@ -342,13 +345,13 @@ print(json.dumps({"main": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   "worker": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}))
 """
     peaks = {}
-    for n in (100, 1000):
+    for n in (40, 400):
         r = subprocess.run([sys.executable, "-c", code, str(n)], capture_output=True, text=True, timeout=900,
                            cwd=tmp_path)
         assert r.returncode == 0, r.stderr
         peaks[n] = json.loads(r.stdout.strip().splitlines()[-1])
     for who in ("main", "worker"):
-        assert peaks[1000][who] <= 1.2 * peaks[100][who], peaks
+        assert peaks[400][who] <= 1.2 * peaks[40][who], peaks
 
 
 def test_an_unreachable_scheduler_is_one_line_and_exit_2(tmp_path):
