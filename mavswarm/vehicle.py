@@ -99,6 +99,7 @@ JUMP_ACCEL_MARGIN_M_S2 = 5.0
 VELOCITY_TYPE_MASK = 0x0DC7
 #: horizontal velocity and a z position (PX4 holds the altitude itself; ArduPilot does not take this mix)
 VELOCITY_XY_Z_TYPE_MASK = 0x0DE3
+_SET_POSITION_TARGET_LOCAL_NED = mavlink.MAVLink_set_position_target_local_ned_message
 
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
 #: PX4 (main mode, sub mode) as packed into custom_mode bytes 2 and 3.
@@ -464,22 +465,24 @@ class Vehicle:
             return 0
         now = self.clock.now()
         n = 0
+        counters, tlog, listeners = self.counters, self.tlog, self.listeners
         for m in self._parse(data):
-            if m.get_type() == "BAD_DATA":
+            t = m.get_type()
+            if t == "BAD_DATA":
                 reason = str(getattr(m, "reason", ""))
-                self.counters["rx_bad_signature" if "ignature" in reason else "rx_bad"] += 1
+                counters["rx_bad_signature" if "ignature" in reason else "rx_bad"] += 1
                 continue
-            if self.tlog is not None:
-                self.tlog.write(now, bytes(m.get_msgbuf()))
+            if tlog is not None:
+                tlog.write(now, bytes(m.get_msgbuf()))
             src = m.get_srcSystem()
-            if self.target_system is None and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+            if self.target_system is None and t == "HEARTBEAT" and m.get_srcComponent() == 1:
                 self.target_system = src
             if src != self.target_system:
-                self.counters["rx_other_system"] += 1
+                counters["rx_other_system"] += 1
                 continue
-            self.counters["rx_packets"] += 1
-            self._handle(m, now)
-            for cb in self.listeners:
+            counters["rx_packets"] += 1
+            self._handle(m, now, t)
+            for cb in listeners:
                 cb(m)
             n += 1
         return n
@@ -501,6 +504,9 @@ class Vehicle:
         try:
             mav.buf.extend(data)
             while True:
+                if not mav.buf:  # all read: what pymavlink's parser does on an empty buffer, and all it does
+                    mav.have_prefix_error = False
+                    break
                 m = mav.parse_fast()  # a good frame the fast path covers (most of them): no checks needed
                 if m is not None:
                     out.append(m)
@@ -541,8 +547,9 @@ class Vehicle:
             mav.expected_length = mavlink.HEADER_LEN_V1 + 2
         return out
 
-    def _handle(self, m: Any, now: float) -> None:
-        t = m.get_type()
+    def _handle(self, m: Any, now: float, t: str | None = None) -> None:
+        if t is None:
+            t = m.get_type()
         if t == "GLOBAL_POSITION_INT":
             s = self.state
             if self._boot_ms is not None and m.time_boot_ms + 2000 < self._boot_ms:
@@ -612,11 +619,13 @@ class Vehicle:
         dt = ((s.time_boot_ms - t0_ms) & 0xFFFFFFFF) * 1e-3
         if not 0.0 < dt <= 60.0 or any(map(math.isnan, p0)):
             return
-        v1 = s.vel_ned_m_s
-        step = [s.pos_ned_m[k] - p0[k] - 0.5 * (v0[k] + v1[k]) * dt for k in range(3)]
-        size = math.sqrt(sum(x * x for x in step))
+        v1, p1 = s.vel_ned_m_s, s.pos_ned_m
+        sn = p1[0] - p0[0] - 0.5 * (v0[0] + v1[0]) * dt
+        se = p1[1] - p0[1] - 0.5 * (v0[1] + v1[1]) * dt
+        sd = p1[2] - p0[2] - 0.5 * (v0[2] + v1[2]) * dt
+        size = math.sqrt(sn * sn + se * se + sd * sd)
         if size > self.jump_threshold_m + 0.5 * JUMP_ACCEL_MARGIN_M_S2 * dt * dt:
-            self.position_jumps.append((now, tuple(step), dt))
+            self.position_jumps.append((now, (sn, se, sd), dt))
             self.counters["position_jumps"] = len(self.position_jumps)
 
     def _forget_boot(self) -> None:
@@ -830,9 +839,10 @@ class Vehicle:
         self.last_setpoint = (vn_m_s, ve_m_s, vd_m_s)
         self.last_setpoint_z_m = None
         self.last_setpoint_s = now
-        self.mav.set_position_target_local_ned_send(
-            t_ms, self.target_system or 1, self.target_component, mavlink.MAV_FRAME_LOCAL_NED,
-            VELOCITY_TYPE_MASK, 0, 0, 0, vn_m_s, ve_m_s, vd_m_s, 0, 0, 0, 0, 0,
+        # what set_position_target_local_ned_send sends, without the message object nobody reads
+        self.mav.send_fields(
+            _SET_POSITION_TARGET_LOCAL_NED, t_ms, self.target_system or 1, self.target_component,
+            mavlink.MAV_FRAME_LOCAL_NED, VELOCITY_TYPE_MASK, 0, 0, 0, vn_m_s, ve_m_s, vd_m_s, 0, 0, 0, 0, 0,
         )
 
     def send_velocity_xy_z(self, vn_m_s: float, ve_m_s: float, z_m: float) -> None:
@@ -844,9 +854,9 @@ class Vehicle:
         self.last_setpoint = (vn_m_s, ve_m_s, 0.0)
         self.last_setpoint_z_m = z_m
         self.last_setpoint_s = now
-        self.mav.set_position_target_local_ned_send(
-            t_ms, self.target_system or 1, self.target_component, mavlink.MAV_FRAME_LOCAL_NED,
-            VELOCITY_XY_Z_TYPE_MASK, 0, 0, z_m, vn_m_s, ve_m_s, 0, 0, 0, 0, 0, 0,
+        self.mav.send_fields(
+            _SET_POSITION_TARGET_LOCAL_NED, t_ms, self.target_system or 1, self.target_component,
+            mavlink.MAV_FRAME_LOCAL_NED, VELOCITY_XY_Z_TYPE_MASK, 0, 0, z_m, vn_m_s, ve_m_s, 0, 0, 0, 0, 0, 0,
         )
 
     def readiness(self) -> str:

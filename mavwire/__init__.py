@@ -12,7 +12,7 @@ leaves everything else to pymavlink, unchanged:
   parsing loop of their own): a complete, unsigned MAVLink 2
   frame with no incompatibility flags, of a message without arrays or strings,
   whose CRC checks, on a parser without a signing key. Its message object is
-  built from a per-type template: the same class, the same attributes in the
+  built by code generated per type from a template: the same class, the same attributes in the
   same order, the same header, ``_msgbuf``, ``_payload`` and ``_crc`` as
   pymavlink's ``decode`` gives, and the parser is left in the same state
   (buffer index, expected length, counters, callbacks). Any other frame, and any
@@ -22,7 +22,9 @@ leaves everything else to pymavlink, unchanged:
   signed and not forced to MAVLink 1: the payload packed with the type's own
   ``struct``, trailing zeros cut as MAVLink 2 requires, header and CRC packed
   in one go. The message object gets the same ``_header``, ``_payload``,
-  ``_msgbuf`` and ``_crc`` that pymavlink's ``pack`` gives it.
+  ``_msgbuf`` and ``_crc`` that pymavlink's ``pack`` gives it. A caller that
+  only wants the bytes sent (a set-point stream) can skip the object:
+  :meth:`send_fields` ``(msgtype, *args)`` writes what ``send(msgtype(*args))`` writes.
 
 Both are checked against pymavlink for every eligible message of the dialect
 (``tests/test_mavwire.py``). It is shared by ``mavswarm`` and ``sitl_mock``
@@ -33,6 +35,7 @@ fastcrc.
 from __future__ import annotations
 
 import copy
+import keyword
 import operator
 import struct
 from types import ModuleType
@@ -62,7 +65,7 @@ class _Spec:
     """What the fast path needs of one message type, worked out once."""
 
     __slots__ = ("cls", "msgid", "id_lo", "id_hi", "size", "unpack", "unpack_from", "pack", "names", "template",
-                 "values", "extra", "zeros")
+                 "values", "extra", "zeros", "build", "header", "order")
 
     def __init__(self, msgtype: type) -> None:
         self.cls = msgtype
@@ -73,6 +76,9 @@ class _Spec:
         self.unpack_from = msgtype.unpacker.unpack_from
         self.pack = msgtype.unpacker.pack
         self.names = tuple(msgtype.ordered_fieldnames)  # wire order, the unpacker's order
+        # wire order as indices into the constructor's arguments (fieldnames order): send_fields
+        order = operator.itemgetter(*[list(msgtype.fieldnames).index(n) for n in self.names])
+        self.order = order if len(self.names) > 1 else (lambda a, _o=order: (_o(a),))
         get = operator.attrgetter(*self.names)
         self.values = get if len(self.names) > 1 else (lambda m, _g=get: (_g(m),))
         # what a decoded object of this type holds: build one as pymavlink does, keep its attribute
@@ -80,6 +86,74 @@ class _Spec:
         self.template = dict(msgtype(*[0] * len(msgtype.fieldnames)).__dict__)
         self.extra = bytes((msgtype.crc_extra,))
         self.zeros = bytes(self.size)
+        self.build = None  # set by fast_class: (buf, idx, end, mlen, crc, values) -> the decoded message
+        self.header = None  # set by fast_class: (mlen, seq, sysid, compid, compat_flags) -> its MAVLink_header
+
+
+def _header_of(spec: _Spec, header_cls: type) -> Any:
+    """``(mlen, seq, sysid, compid, compat_flags) -> MAVLink_header`` of an encoded message of ``spec``'s type."""
+    def header(mlen, seq, sysid, compid, compat, _h=header_cls, _id=spec.msgid):
+        return _h(_id, 0, compat, mlen, seq, sysid, compid)
+    return header
+
+
+def _first_build(spec: _Spec, header_cls: type) -> Any:
+    """``spec.build`` until the type's first frame is decoded: generates the real one (``_builders``) then,
+    so that importing mavwire compiles nothing (most of the dialect's types are never received)."""
+    def build(*args):
+        _builders(spec, header_cls)
+        return spec.build(*args)
+    return build
+
+
+def _builders(spec: _Spec, header_cls: type) -> None:
+    """Give ``spec`` the function that builds a decoded message the way pymavlink does.
+
+    A decoded message gets its attributes set one by one in the template's order (the order pymavlink's
+    constructor sets them, so the object's dictionary is the one a constructed message has), in code
+    generated once per type: half the work of copying the template and updating it field by field.
+    """
+    index = {n: i for i, n in enumerate(spec.names)}
+    if any(keyword.iskeyword(k) or not k.isidentifier() for k in spec.template):
+        def build(buf, idx, end, mlen, crc, t, _spec=spec, _h=header_cls):  # not as code: by the template
+            d = _spec.template.copy()
+            d.update(zip(_spec.names, t))
+            msgbuf = buf[idx:end]
+            d["_signed"] = False
+            d["_msgbuf"] = msgbuf
+            d["_payload"] = msgbuf[6:-2]
+            d["_crc"] = crc
+            d["_header"] = _h(_spec.msgid, 0, buf[idx + 3], mlen, buf[idx + 4], buf[idx + 5], buf[idx + 6])
+            m = object.__new__(_spec.cls)
+            m.__dict__ = d
+            return m
+
+        spec.build = build
+        return
+    consts: list = []
+    lines = []
+    for k, v in spec.template.items():
+        if k in index:
+            val = f"t[{index[k]}]"
+        elif k == "_header":
+            val = f"_H({spec.msgid}, 0, buf[idx + 3], mlen, buf[idx + 4], buf[idx + 5], buf[idx + 6])"
+        elif k == "_payload":
+            val = "msgbuf[6:-2]"
+        elif k == "_msgbuf":
+            val = "msgbuf"
+        elif k == "_crc":
+            val = "crc"
+        elif k == "_signed":
+            val = "False"
+        else:  # what every message of the type shares with the template (its type name, field names ...)
+            val = f"_K[{len(consts)}]"
+            consts.append(v)
+        lines.append(f"    m.{k} = {val}\n")
+    ns = {"_new": object.__new__, "_C": spec.cls, "_K": tuple(consts), "_H": header_cls}
+    exec("def build(buf, idx, end, mlen, crc, t):\n"  # noqa: S102 - generated from the dialect's own names
+         "    msgbuf = buf[idx:end]\n"
+         "    m = _new(_C)\n" + "".join(lines) + "    return m\n", ns)
+    spec.build = ns["build"]
 
 
 def _pymavlink_crc16(dialect: ModuleType) -> Any:
@@ -106,6 +180,9 @@ def fast_class(dialect: ModuleType) -> type:
             if eligible(msgtype):
                 specs[msgid] = _Spec(msgtype)
     header_cls = dialect.MAVLink_header
+    for spec in specs.values():
+        spec.build = _first_build(spec, header_cls)
+        spec.header = _header_of(spec, header_cls)
     crc16 = _mcrf4xx if _mcrf4xx is not None else _pymavlink_crc16(dialect)
     v2_idle_length = dialect.HEADER_LEN_V2 + 2
     ignore_crc = bool(dialect.MAVLINK_IGNORE_CRC)
@@ -129,21 +206,11 @@ def fast_class(dialect: ModuleType) -> type:
         crc = buf[end - 2] | buf[end - 1] << 8
         if crc16(spec.extra, crc16(buf[idx + 1:end - 2], _X25_INIT)) != crc:
             return None  # pymavlink reports it
-        size = spec.size
-        if mlen >= size:
+        if mlen >= spec.size:
             t = spec.unpack_from(buf, idx + 10)
         else:
-            t = spec.unpack(bytes(buf[idx + 10:end - 2]) + spec.zeros[mlen:])
-        d = spec.template.copy()
-        d.update(zip(spec.names, t))
-        msgbuf = buf[idx:end]
-        d["_signed"] = False
-        d["_msgbuf"] = msgbuf
-        d["_payload"] = msgbuf[6:-2]
-        d["_crc"] = crc
-        d["_header"] = header_cls(spec.msgid, 0, buf[idx + 3], mlen, buf[idx + 4], buf[idx + 5], buf[idx + 6])
-        m = object.__new__(spec.cls)
-        m.__dict__ = d
+            t = spec.unpack(buf[idx + 10:end - 2] + spec.zeros[mlen:])  # trailing zeros cut: put back
+        m = spec.build(buf, idx, end, mlen, crc, t)
         self.buf_index = end
         self.expected_length = v2_idle_length
         self.have_prefix_error = False
@@ -196,16 +263,32 @@ def fast_class(dialect: ModuleType) -> type:
         payload = spec.pack(*spec.values(mavmsg))
         p = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 drops trailing zeros, keeps one byte
         seq, sysid, compid = self.seq, self.srcSystem, self.srcComponent
-        hdr = _HDR.pack(_STX2, len(p), 0, 0, seq, sysid, compid, spec.id_lo, spec.id_hi)
-        crc = crc16(spec.extra, crc16(p, crc16(hdr[1:], _X25_INIT)))
-        msgbuf = bytearray(hdr)
-        msgbuf += p
-        msgbuf += _CRC.pack(crc)
+        n = len(p)
+        frame = _HDR.pack(_STX2, n, 0, 0, seq, sysid, compid, spec.id_lo, spec.id_hi) + p
+        crc = crc16(spec.extra, crc16(frame[1:], _X25_INIT))
+        frame += _CRC.pack(crc)
         mavmsg._payload = p
-        mavmsg._header = header_cls(spec.msgid, 0, 0, len(p), seq, sysid, compid)
-        mavmsg._msgbuf = msgbuf
+        mavmsg._header = spec.header(n, seq, sysid, compid, 0)
+        mavmsg._msgbuf = bytearray(frame)
         mavmsg._crc = crc
-        return bytes(msgbuf)
+        return frame
+
+    def send_fields(self: Any, msgtype: type, *args: Any) -> None:
+        """``send(msgtype(*args))`` — the same bytes on the same file, the same counters — without building
+        the message object where nothing would see it (a covered type, not signed, no send callback)."""
+        spec = specs.get(msgtype.id)
+        if spec is None or spec.cls is not msgtype or self.signing.sign_outgoing or self.send_callback is not None:
+            send(self, msgtype(*args))
+            return
+        payload = spec.pack(*spec.order(args))
+        p = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 drops trailing zeros, keeps one byte
+        frame = _HDR.pack(_STX2, len(p), 0, 0, self.seq, self.srcSystem, self.srcComponent, spec.id_lo,
+                          spec.id_hi) + p
+        frame += _CRC.pack(crc16(spec.extra, crc16(frame[1:], _X25_INIT)))
+        self.file.write(frame)
+        self.seq = (self.seq + 1) % 256
+        self.total_packets_sent += 1
+        self.total_bytes_sent += len(frame)
 
     def send(self: Any, mavmsg: Any, force_mavlink1: bool = False) -> None:
         """pymavlink's ``send`` through :meth:`pack`."""
@@ -232,7 +315,7 @@ def fast_class(dialect: ModuleType) -> type:
         "__doc__": f"{base.__module__}.MAVLink with mavwire's fast path for {len(specs)} message types.",
         "fast_types": frozenset(specs),
         "parse_char": parse_char, "parse_buffer": parse_buffer, "parse_fast": parse_fast, "pack": pack,
-        "send": send, "_fast_frame": _fast_frame, "__deepcopy__": __deepcopy__,
+        "send": send, "send_fields": send_fields, "_fast_frame": _fast_frame, "__deepcopy__": __deepcopy__,
     })
     _classes[dialect.__name__] = cls
     return cls

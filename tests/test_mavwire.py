@@ -203,6 +203,45 @@ def test_send_counts_and_callbacks_like_pymavlink():
     assert got[0][2] == 4  # the sequence number wrapped
 
 
+def test_send_fields_writes_what_send_writes_for_every_covered_type():
+    """send_fields(type, *args) (no message object) puts the bytes send(type(*args)) puts on the file, with
+    the same sequence numbers and counters; signed, or with a send callback, it takes send's own path."""
+    class File:
+        def __init__(self):
+            self.data = []
+
+        def write(self, b):
+            self.data.append(bytes(b))
+
+    rng = random.Random(11)
+    for t in FAST:
+        args = [[_value(ft, rng, rng.random() < 0.3) for ft in t.fieldtypes] for _ in range(3)]
+        got = []
+        for fields in (False, True):
+            f = File()
+            mav = mavwire.MAVLink(f, 9, 3)
+            mav.seq = 254
+            for a in args:
+                mav.send_fields(t, *a) if fields else mav.send(t(*a))
+            got.append((f.data, mav.seq, mav.total_packets_sent, mav.total_bytes_sent))
+        assert got[1] == got[0], t.msgname
+    # the paths that need the object: a send callback sees it, a signed link signs it
+    spt = M.MAVLink_set_position_target_local_ned_message
+    args = (1000, 2, 1, M.MAV_FRAME_LOCAL_NED, 0x0DC7, 0, 0, 0, 1.5, -2.0, 0.25, 0, 0, 0, 0, 0)
+    for setup in ("callback", "signed"):
+        out = []
+        for fields in (False, True):
+            f, seen = File(), []
+            mav = mavwire.MAVLink(f, 9, 3)
+            if setup == "callback":
+                mav.set_send_callback(lambda m: seen.append((m.get_type(), m.vx)))
+            else:
+                mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.timestamp = bytes(range(32)), True, 7
+            mav.send_fields(spt, *args) if fields else mav.send(spt(*args))
+            out.append((f.data, seen))
+        assert out[1] == out[0] and (out[0][1] or out[0][0][0][2] & M.MAVLINK_IFLAG_SIGNED), setup
+
+
 def test_the_crc_without_fastcrc_is_the_same():
     rng = random.Random(5)
     slow = mavwire._pymavlink_crc16(M)

@@ -85,7 +85,16 @@ class SeparationGuard:
         """The closest pair (first in the order of the plain loop on ties), every pair at once."""
         p = np.asarray(p3, float)
         ia, ib = self._iu
-        d = np.sqrt((np.square(p[ia] - p[ib])).sum(axis=1))
+        # per axis over the pairs, summed in the order sum(axis=1) sums (the same bits); a (pairs, 3) array
+        # summed along its short axis costs four times as much at 100 vehicles
+        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        t = x[ia] - x[ib]
+        d2 = t * t
+        t = y[ia] - y[ib]
+        d2 += t * t
+        t = z[ia] - z[ib]
+        d2 += t * t
+        d = np.sqrt(d2)
         d[np.isnan(d)] = math.inf
         j = int(np.argmin(d))
         if not d[j] < math.inf:
