@@ -28,9 +28,9 @@ CALIBRATED = {
     "velocity_delay_s": 0.29,
     "velocity_bias_m_s": 0.0, "velocity_bias_tau_s": 0.0,
     # wind: SITL's quad frame's drag (SIM_Frame: momentum drag 0.2, area drag from 45 deg at 15.08 m/s);
-    # AC_PosControl's velocity loop (PSC_VELXY_P 2, PSC_VELXY_I 1) behind the attitude loop
+    # AC_PosControl's velocity loop (PSC_VELXY_P 2, PSC_VELXY_I 1, PSC_VELXY_D 0.5) behind the attitude loop
     "wind_drag_linear_1_s": 0.25, "wind_drag_quadratic_1_m": 0.033,
-    "wind_reject_p_1_s": 2.0, "wind_reject_i_1_s2": 1.0, "wind_reject_lag_s": 0.15,
+    "wind_reject_p_1_s": 2.0, "wind_reject_i_1_s2": 1.0, "wind_reject_lag_s": 0.15, "wind_reject_d_s": 0.5,
     # EKF3: a rejected GPS is reset to after posRetryTimeUseVel_ms
     "gps_glitch_reset_s": 10.0,
     # the lean that holds the motion against the drag: ANGLE_MAX is 30 deg; 32.5 here gives the airspeed ceiling
@@ -55,6 +55,22 @@ class ArduPilotVehicle(MockVehicle):
     MODE_NAMES = {v: k for k, v in MODES.items()}
     _NEEDS_POSITION = ("GUIDED", "LOITER", "RTL", "BRAKE")
     _ARMABLE = ("STABILIZE", "ALT_HOLD", "GUIDED", "LOITER")
+
+    def _drag_heading_rad(self) -> float:
+        """ArduCopter given no yaw faces where it is going (WP_YAW_BEHAVIOR's default; in GUIDED the position
+        controller's yaw follows its target velocity once that passes 5 % of WPNAV_SPEED, 0.5 m/s) and holds its
+        heading below; a commanded yaw or yaw rate it flies.  The mock's reported yaw does not follow (calm air
+        unchanged): this is the heading the drag sees, kept by the wind's response."""
+        wr = self.wind_response
+        if self.yaw_target_rad is not None or self.yaw_rate_rad_s:
+            wr.heading_rad = self.yaw_rad
+        else:
+            tn, te = self.response.tn, self.response.te
+            if tn * tn + te * te > 0.25:
+                wr.heading_rad = math.atan2(te, tn)
+            elif wr.heading_rad is None:
+                wr.heading_rad = self.yaw_rad
+        return wr.heading_rad
 
     def initial_mode(self) -> str:
         """Flight mode after boot."""

@@ -19,10 +19,12 @@ RESPONSE_FIELDS = ("velocity_tau_s", "velocity_tau_z_s", "accel_max_m_s2", "acce
                    "velocity_delay_s", "velocity_bias_m_s", "velocity_bias_tau_s", "velocity_wobble_onset_m_s",
                    "xy_catchup_p_1_s", "xy_catchup_i_1_s2", "wind_drag_linear_1_s", "wind_drag_quadratic_1_m",
                    "wind_reject_p_1_s", "wind_reject_i_1_s2", "wind_reject_lag_s", "tilt_max_deg",
-                   "gps_glitch_reset_s", "altitude_noise_m", "altitude_noise_tau_s", "altitude_noise_step_m")
+                   "wind_reject_d_s", "gps_glitch_reset_s", "altitude_noise_m", "altitude_noise_tau_s",
+                   "altitude_noise_step_m")
 
 #: response fields a personality (or the ideal vehicle) may leave out of its calibrated values: then these
-OPTIONAL_RESPONSE = {"altitude_noise_m": 0.0, "altitude_noise_tau_s": 0.0, "altitude_noise_step_m": 0.0}
+OPTIONAL_RESPONSE = {"wind_reject_d_s": 0.0, "altitude_noise_m": 0.0, "altitude_noise_tau_s": 0.0,
+                     "altitude_noise_step_m": 0.0}
 
 
 class ConfigError(ValueError):
@@ -181,12 +183,15 @@ class MockConfig:
         A constant wind (the air's velocity, NED) added to the mean; the
         vertical component is ignored.
     wind_drag_linear_1_s, wind_drag_quadratic_1_m : float or None
-        The airframe's drag per mass, ``(c1 + c2 |V|) V`` at airspeed V
-        (ArduPilot SITL's quad: 0.25 /s and 0.033 /m).
+        The airframe's drag per mass, ``(c1 + c2 |V_x|) V_x`` along each body
+        axis at airspeed V (ArduPilot SITL's quad, SIM_Frame: 0.25 /s and 0.033 /m).
     wind_reject_p_1_s, wind_reject_i_1_s2, wind_reject_lag_s : float or None
         The velocity loop's P and I on the velocity error the wind leaves, and
         the lag its correction takes (the attitude loop).  See
         :class:`sitl_mock.dynamics.WindResponse`.
+    wind_reject_d_s : float or None
+        The velocity loop's D on that error (PSC_VELXY_D 0.5, MPC_XY_VEL_D_ACC 0.2),
+        through a 5 Hz filter.
     tilt_max_deg : float or None
         The largest lean (ANGLE_MAX 30 degrees, MPC_TILTMAX_AIR 45): the thrust that
         holds the motion against the drag passes no further (in wind only).
@@ -268,6 +273,7 @@ class MockConfig:
     wind_reject_p_1_s: float | None = None
     wind_reject_i_1_s2: float | None = None
     wind_reject_lag_s: float | None = None
+    wind_reject_d_s: float | None = None
     tilt_max_deg: float | None = None
     battery_capacity_mah: float = 5000.0
     hover_current_a: float = 15.0
@@ -294,7 +300,7 @@ class MockConfig:
                         "hover_current_a", "velocity_wobble_onset_m_s", "xy_catchup_p_1_s", "xy_catchup_i_1_s2",
                         "reboot_ready_delay_s", "wind_speed_m_s", "wind_turbulence_m_s", "wind_drag_linear_1_s",
                         "wind_drag_quadratic_1_m", "wind_reject_p_1_s", "wind_reject_i_1_s2", "wind_reject_lag_s",
-                        "altitude_noise_m", "altitude_noise_tau_s", "altitude_noise_step_m")
+                        "wind_reject_d_s", "altitude_noise_m", "altitude_noise_tau_s", "altitude_noise_step_m")
         if self.tilt_max_deg is not None and (isinstance(self.tilt_max_deg, bool)
                                               or not isinstance(self.tilt_max_deg, (int, float))
                                               or not 5.0 <= self.tilt_max_deg <= 80.0):

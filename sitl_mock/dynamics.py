@@ -21,14 +21,17 @@ Vertical: the same rate-limited lag (``velocity_tau_z_s``, ``accel_max_z_m_s2``)
 on the command clamped to the climb / descent limits.
 
 Wind (:class:`WindResponse`): the air moving at ``w`` changes the airframe's drag from what it was in the calm
-air the response above was fitted in, by ``a = -(f(v - w) - f(v))`` with ``f(V) = (c1 + c2 |V|) V``
+air the response above was fitted in, by ``a = -(f(v - w) - f(v))`` with ``f`` SIM_Frame's drag, per body
+axis at the airframe's heading: ``(c1 + c2 |V_x|) V_x`` along it, the same across
 (``wind_drag_linear_1_s``, ``wind_drag_quadratic_1_m``: ArduPilot SITL's quad frame, its momentum and its
-area drag).  That acceleration is a disturbance the vehicle's velocity loop rejects with its own P and I
-(``wind_reject_p_1_s``, ``wind_reject_i_1_s2``, through the attitude loop's lag ``wind_reject_lag_s``): the
+area drag; ArduCopter faces its course, PX4 holds its yaw).  That acceleration is a disturbance the vehicle's
+velocity loop rejects with its own P, I and D (``wind_reject_p_1_s``, ``wind_reject_i_1_s2``,
+``wind_reject_d_s`` through a 5 Hz filter, all through the attitude loop's lag ``wind_reject_lag_s``): the
 velocity error ``u`` it leaves is added to the response's velocity, and (ArduCopter) the position controller
 sees the position it loses, which the catch-up's P and I then win back.  The thrust that holds the motion
 against the drag cannot pass ``g tan(tilt_max_deg)`` (ANGLE_MAX, MPC_TILTMAX_AIR): into a strong enough
-wind the vehicle falls short, an airspeed ceiling (ArduCopter SITL's 30 degrees: about 10.4 m/s).
+wind the vehicle falls short, an airspeed ceiling (ArduCopter SITL's 30 degrees: about 10.4 m/s along a body
+axis), taken in the air as the lean follows it (through the velocity loop, not every gust).
 
 Plain floats, one call per physics sub-step: the dry runs step it millions of
 times.
@@ -41,6 +44,8 @@ import math
 __all__ = ["IDEAL", "VelocityResponse", "WindResponse"]
 
 G_M_S2 = 9.80665
+#: the velocity loop's D term's input filter (ArduCopter's PSC_VELXY_FLTD, PX4's MPC_VELD_LP: 5 Hz)
+D_FILTER_HZ = 5.0
 
 #: The ideal vehicle (``MockConfig(ideal=True)``): the first-order lag and
 #: limits the mock had before it was calibrated, no shortfall, no noise.
@@ -157,7 +162,7 @@ class WindResponse:
         A resolved config: ``wind_drag_*``, ``wind_reject_*`` (read at every step).
     """
 
-    __slots__ = ("cfg", "un", "ue", "zn", "ze", "cn", "ce")
+    __slots__ = ("cfg", "un", "ue", "zn", "ze", "cn", "ce", "dn", "de", "fn", "fe", "heading_rad")
 
     def __init__(self, cfg: object) -> None:
         self.cfg = cfg
@@ -168,32 +173,53 @@ class WindResponse:
         self.un = self.ue = 0.0  # the velocity error the wind leaves
         self.zn = self.ze = 0.0  # the velocity loop's integrator (what it has learnt of the wind's force)
         self.cn = self.ce = 0.0  # its correction, through the attitude loop's lag
+        self.dn = self.de = 0.0  # the error's rate, through the D term's filter
+        self.fn = self.fe = math.nan  # the air as the lean follows it (the ceiling's), none yet
+        self.heading_rad: float | None = None  # the airframe's heading the drag acts in (None: not set yet)
 
-    def step(self, wn: float, we: float, vn: float, ve: float, dt: float) -> tuple[float, float]:
-        """Advance ``dt`` with the air at (wn, we) and the vehicle at (vn, ve) over ground; the new error."""
+    def drag(self, n: float, e: float, heading_rad: float) -> tuple[float, float]:
+        """The drag per mass (north, east) of the airspeed (n, e): SIM_Frame's, per body axis,
+        ``-(c1 + c2 |V_x|) V_x`` along and ``-(c1 + c2 |V_y|) V_y`` across the heading."""
         cfg = self.cfg
         c1, c2 = cfg.wind_drag_linear_1_s, cfg.wind_drag_quadratic_1_m
-        an, ae = vn - wn, ve - we  # airspeed
-        s_air = math.hypot(an, ae)
-        s_gnd = math.hypot(vn, ve)
-        k_air = c1 + c2 * s_air
-        k_gnd = c1 + c2 * s_gnd
+        c, s = math.cos(heading_rad), math.sin(heading_rad)
+        x = c * n + s * e
+        y = c * e - s * n
+        fx = (c1 + c2 * abs(x)) * x
+        fy = (c1 + c2 * abs(y)) * y
+        return -(c * fx - s * fy), -(s * fx + c * fy)
+
+    def step(self, wn: float, we: float, vn: float, ve: float, dt: float,
+             heading_rad: float = 0.0) -> tuple[float, float]:
+        """Advance ``dt`` with the air at (wn, we), the vehicle at (vn, ve) over ground and heading
+        ``heading_rad``; the new error."""
+        cfg = self.cfg
         # the drag now, minus the drag of the same motion in calm air (which the fitted response has)
-        dn = -(k_air * an - k_gnd * vn)
-        de = -(k_air * ae - k_gnd * ve)
+        an, ae = self.drag(vn - wn, ve - we, heading_rad)
+        gn, ge = self.drag(vn, ve, heading_rad)
+        dn = an - gn
+        de = ae - ge
         kp, ki, lag = cfg.wind_reject_p_1_s, cfg.wind_reject_i_1_s2, cfg.wind_reject_lag_s
-        want_n = -kp * self.un - self.zn
-        want_e = -kp * self.ue - self.ze
+        kd = cfg.wind_reject_d_s
+        want_n = -kp * self.un - self.zn - kd * self.dn
+        want_e = -kp * self.ue - self.ze - kd * self.de
         if lag > 0.0:
             f = 1.0 - math.exp(-dt / lag)
             self.cn += (want_n - self.cn) * f
             self.ce += (want_e - self.ce) * f
         else:
             self.cn, self.ce = want_n, want_e
-        self.un += (dn + self.cn) * dt
-        self.ue += (de + self.ce) * dt
+        rn = dn + self.cn  # the error's rate
+        re = de + self.ce
+        self.un += rn * dt
+        self.ue += re * dt
         self.zn += ki * self.un * dt
         self.ze += ki * self.ue * dt
+        if kd > 0.0:
+            # the D term's input filter (PSC_VELXY_FLTD, MPC_VELD_LP: 5 Hz)
+            f = 1.0 - math.exp(-dt * 2.0 * math.pi * D_FILTER_HZ)
+            self.dn += (rn - self.dn) * f
+            self.de += (re - self.de) * f
         return self.un, self.ue
 
     def airspeed_max_m_s(self) -> float:
@@ -205,13 +231,37 @@ class WindResponse:
             return a / c1 if c1 > 0.0 else math.inf
         return (-c1 + math.sqrt(c1 * c1 + 4.0 * c2 * a)) / (2.0 * c2)
 
-    def ceiling(self, cn: float, ce: float, wn: float, we: float) -> tuple[float, float]:
+    def ceiling(self, cn: float, ce: float, wn: float, we: float, dt: float = 0.0,
+                heading_rad: float = 0.0) -> tuple[float, float]:
         """A velocity set-point (cn, ce) over ground held to the airspeed ceiling in the air at (wn, we): the
-        vehicle flies what it can (into a strong wind it falls short of the set-point)."""
+        vehicle flies what it can (into a strong wind it falls short of the set-point).
+
+        The lean is the velocity loop's output: it follows the air through the loop (time constant
+        1 / ``wind_reject_p_1_s``), not every gust (SITL's last 41 ms); ``dt`` advances that filter (0: the air
+        as given).  The drag is taken per body axis at ``heading_rad`` (:meth:`drag`)."""
+        if dt > 0.0:
+            if self.fn != self.fn:  # first sample
+                self.fn, self.fe = wn, we
+            else:
+                f = 1.0 - math.exp(-dt * max(self.cfg.wind_reject_p_1_s, 1e-3))
+                self.fn += (wn - self.fn) * f
+                self.fe += (we - self.fe) * f
+            wn, we = self.fn, self.fe
         an, ae = cn - wn, ce - we
         s = math.hypot(an, ae)
         vmax = self.airspeed_max_m_s()
-        if s <= vmax:
+        if s <= vmax:  # within the ceiling along a body axis, and so in every direction
             return cn, ce
-        k = vmax / s
-        return wn + an * k, we + ae * k
+        amax = G_M_S2 * math.tan(math.radians(self.cfg.tilt_max_deg))
+        dn, de = self.drag(an, ae, heading_rad)
+        if dn * dn + de * de <= amax * amax:
+            return cn, ce
+        lo, hi = vmax / s, 1.0  # the drag at lo is within the lean, at hi beyond it
+        for _ in range(30):
+            k = 0.5 * (lo + hi)
+            dn, de = self.drag(an * k, ae * k, heading_rad)
+            if dn * dn + de * de <= amax * amax:
+                lo = k
+            else:
+                hi = k
+        return wn + an * lo, we + ae * lo

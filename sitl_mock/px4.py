@@ -53,9 +53,9 @@ CALIBRATED = {
     "velocity_delay_s": 0.22, "xy_catchup_p_1_s": 0.0, "xy_catchup_i_1_s2": 0.0,
     "velocity_bias_m_s": 0.18, "velocity_bias_tau_s": 3.0,
     # wind: SIH has none (nothing to calibrate against): the same quad airframe's drag, PX4's velocity loop
-    # (MPC_XY_VEL_P_ACC 1.8, MPC_XY_VEL_I_ACC 0.4) behind its attitude loop
+    # (MPC_XY_VEL_P_ACC 1.8, MPC_XY_VEL_I_ACC 0.4, MPC_XY_VEL_D_ACC 0.2) behind its attitude loop
     "wind_drag_linear_1_s": 0.25, "wind_drag_quadratic_1_m": 0.033,
-    "wind_reject_p_1_s": 1.8, "wind_reject_i_1_s2": 0.4, "wind_reject_lag_s": 0.15,
+    "wind_reject_p_1_s": 1.8, "wind_reject_i_1_s2": 0.4, "wind_reject_lag_s": 0.15, "wind_reject_d_s": 0.2,
     # EKF2: a rejected GNSS position is reset to after reset_timeout_max
     "gps_glitch_reset_s": 7.0,
     "tilt_max_deg": 45.0,  # MPC_TILTMAX_AIR 45: the lean that holds the motion against the drag

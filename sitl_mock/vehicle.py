@@ -540,12 +540,13 @@ class MockVehicle:
             windy = not self.landed and self.wind.active
             if windy:
                 wn, we = self.wind.step(dt, -self.pd)
+                heading = self._drag_heading_rad()
                 # the airspeed ceiling (the drag takes all the lean there is): no faster through the air
-                cn, ce = wr.ceiling(cn, ce, wn, we)
+                cn, ce = wr.ceiling(cn, ce, wn, we, dt, heading)
             dvn, dve, dvd = self.response.step(cn, ce, cd, self.vn - un, self.ve - ue, self.vd, dt, un, ue)
             if windy:
                 # the wind's drag, rejected by the velocity loop: its error rides on the response
-                un2, ue2 = wr.step(wn, we, self.vn, self.ve, dt)
+                un2, ue2 = wr.step(wn, we, self.vn, self.ve, dt, heading)
                 dvn += un2 - un
                 dve += ue2 - ue
             self.an, self.ae, self.ad = dvn / dt, dve / dt, dvd / dt
@@ -583,6 +584,11 @@ class MockVehicle:
             self.yaw_rad = _wrap_pi(self.yaw_rad + self.yaw_rate_rad_s * dt)
         if self.armed:
             self.consumed_mah += cfg.hover_current_a * dt / 3.6
+
+    def _drag_heading_rad(self) -> float:
+        """The heading the airframe's drag acts in (in wind only; its drag is per body axis): the vehicle's
+        yaw (PX4 holds it under OFFBOARD velocity set-points that leave it out)."""
+        return self.yaw_rad
 
     def _unpowered(self, dt: float) -> None:
         """Disarmed: fall when in the air, else stand still; the wind's loop state is gone."""

@@ -182,6 +182,34 @@ def test_a_steady_wind_is_taken_up_by_the_velocity_loop():
     assert wr.ze == pytest.approx((0.25 + 0.033 * 6.0) * 6.0, rel=0.02) and abs(wr.zn) < 0.01
 
 
+def test_the_drag_is_sim_frame_s_per_body_axis_and_arducopter_faces_its_course():
+    """SIM_Frame's drag acts per body axis: along a body axis it is (c1 + c2 |V|) V, off it less; a wind
+    across the heading leaves the drag along it as in calm air (so in a crosswind the followers' velocity
+    changes along their course meet the calm-air drag the fitted response has)."""
+    from sitl_mock import ardupilot
+    from sitl_mock.dynamics import WindResponse
+
+    wr = WindResponse(MockConfig().resolved(ardupilot.CALIBRATED))
+    c1, c2 = 0.25, 0.033
+    assert wr.drag(6.0, 0.0, 0.0) == pytest.approx((-(c1 + c2 * 6.0) * 6.0, 0.0))
+    assert wr.drag(0.0, 6.0, math.pi / 2) == pytest.approx((0.0, -(c1 + c2 * 6.0) * 6.0), abs=1e-12)
+    d = wr.drag(6.0 / math.sqrt(2), 6.0 / math.sqrt(2), 0.0)  # 45 deg off the heading: each axis its own
+    assert d[0] == d[1] == pytest.approx(-(c1 + c2 * 6.0 / math.sqrt(2)) * 6.0 / math.sqrt(2))
+    # heading 45 deg at 7.07 m/s, the air from 135 deg at 6 m/s: the drag along the course is unchanged
+    h = math.radians(45.0)
+    air = mean_wind_ned(6.0, 135.0, 10.0, "none")
+    v = (5.0, 5.0)
+    calm, windy = wr.drag(*v, h), wr.drag(v[0] - air[0], v[1] - air[1], h)
+    along = lambda f: f[0] * math.cos(h) + f[1] * math.sin(h)  # noqa: E731
+    assert along(windy) == pytest.approx(along(calm), abs=1e-9)
+    # flying the course, ArduCopter's drag heading is its target velocity's direction
+    fleet, c = ap_airborne(10.0, wind_speed_m_s=6.0, wind_direction_deg=135.0, wind_profile="none")
+    for _ in range(100):
+        c.velocity(5.0, 5.0, 0.0)
+        c.step(0.05)
+    assert math.degrees(fleet.vehicles[0].wind_response.heading_rad) == pytest.approx(45.0, abs=1.0)
+
+
 def test_station_keeping_error_grows_with_the_wind():
     rms = [station_keeping(s, 1.0 if s else 0.0, wind_s=40.0, wind_turbulence_model="dryden")["wind"]
            ["position_error_rms_m"] for s in (0.0, 3.0, 9.0)]
@@ -195,16 +223,16 @@ def test_the_mock_keeps_station_in_6_m_s_wind_as_real_arducopter_does():
     set-points, SIM_WIND_SPD 6 from 45 deg, SIM_WIND_TURB 1, SIM_WIND_T 1) flown again on the mock with the
     same parameters set the same way: the station-keeping error (RMS and largest distance from the hold point)
     within 20 % in the onset (the first 20 s, the wind slewing in with SIM_WIND_TC 5 and the integrators taking
-    it up) and in the steady wind; blown the same way. The velocity error is rougher on the mock (onset 0.17
-    against 0.12 m/s, steady 0.038 against 0.029): within 50 %. The mock's defaults are ArduPilot's own numbers
-    (SIM_Frame's drag, PSC_VELXY_P 2 and _I 1), not a fit."""
+    it up) and in the steady wind; blown the same way. The velocity error: onset 0.146 against 0.117 m/s, steady
+    0.029 against 0.029 (before the velocity loop's D term, 0.17 and 0.038): within 30 %. The mock's defaults are
+    ArduPilot's own numbers (SIM_Frame's drag per body axis, PSC_VELXY_P 2, _I 1, _D 0.5), not a fit."""
     real = recorded_station()
     mock = station_keeping(6.0, 1.0, direction_deg=45.0, calm_s=10.0, wind_s=60.0, wind_turbulence_model="sitl")
     for phase in ("onset", "wind"):
         r, m = real[phase], mock[phase]
         for key in ("position_error_rms_m", "position_error_max_m"):
             assert m[key] == pytest.approx(r[key], rel=0.20), (phase, key, m[key], r[key])
-        assert m["velocity_error_rms_m_s"] == pytest.approx(r["velocity_error_rms_m_s"], rel=0.50), phase
+        assert m["velocity_error_rms_m_s"] == pytest.approx(r["velocity_error_rms_m_s"], rel=0.30), phase
     # the wind from the north-east blew both farthest to the south-west during the onset (ArduCopter then comes
     # back and stays a little downwind, mean offset 0.14 m; the mock overshoots upwind, mean offset 0.005 m)
     for fig in (real, mock):
@@ -228,11 +256,15 @@ def test_the_mock_flies_arducopter_s_recorded_formations_in_6_m_s_wind():
     """tests/data/wind-arducopter-formation-6*.csv: `mavswarm fly configs/ardupilot-sitl.yaml` on three ArduCopter
     SITL instances in 6 m/s wind with SIM_WIND_TURB 1 from boot (the course 45 deg at 7.07 m/s), the same take-off
     spots, dry-run on the mock with the same wind (`sitl` gusts). From 135 deg (crosswind, 9.3 m/s of airspeed
-    needed) both converge; the mock's spacing errors are larger: their RMS over the formation 0.77 m against
-    0.55 m (+38 %: the mock flies this draw's calm air at +13 % already, 0.61 against 0.54 m; the wind adds 26 % on
-    the mock, 3 % on ArduCopter), over the last 30 s 0.09 against 0.06 m. From 45 deg (headwind: 13.1 m/s of
-    airspeed needed, beyond the 10.4 m/s ArduCopter can fly at its lean limit) neither can hold the formation:
-    the leader falls short of its course speed and the spacing errors grow to metres."""
+    needed) both converge; their spacing errors' RMS over the formation 0.62 m against 0.55 m (+11.7 %; the mock
+    flies this draw's calm air at +14 % already, 0.616 against 0.54 m: the wind adds 0.5 % on the mock, 3 % on
+    ArduCopter), over the last 30 s 0.070 against 0.062 m; within 20 %. The mock flew it at 0.79 m (+43 %) while
+    its drag was isotropic, (c1 + c2 |V|) V: that drag's change with the velocity is larger in a crosswind than
+    in calm air, and the followers' velocity changes while they close on their slots turned it into a disturbance
+    that doubled the wind's share; SIM_Frame's drag is per body axis and ArduCopter faces its course, so a wind
+    across the course leaves the drag along it as in calm air. From 45 deg (headwind: 13.1 m/s of airspeed needed,
+    beyond the 10.4 m/s ArduCopter can fly at its lean limit) neither can hold the formation: the leader falls
+    short of its course speed and the spacing errors grow to metres (mock 3.9 m, ArduCopter 8.7 m)."""
     from mavswarm.config import load_scenario
     from mavswarm.dryrun import dry_run
     from mavswarm.takeoff import homes_ned_m
@@ -253,7 +285,7 @@ def test_the_mock_flies_arducopter_s_recorded_formations_in_6_m_s_wind():
                            _spacing_rms_m(tm - tm[0], np.asarray(r.trajectory["err"], float), 30.0)))
     r, (real_all, real_late), (mock_all, mock_late) = out[135.0]
     assert r.converged and real_late < 0.1 and mock_late < 0.15
-    assert mock_all == pytest.approx(real_all, rel=0.45), (mock_all, real_all)
+    assert mock_all == pytest.approx(real_all, rel=0.20), (mock_all, real_all)
     r, (real_all, real_late), (mock_all, mock_late) = out[45.0]
     assert not r.converged and real_late > 2.0 and mock_late > 2.0, (real_late, mock_late)
 
