@@ -413,9 +413,9 @@ def _serve(connection: str, follower_ids: list[int]) -> int:
             done.set()
 
     threading.Thread(target=pump, daemon=True).start()
-    fd = srv.transport.fileno()
     try:
         while not done.is_set():
+            fd = srv.transport.fileno()  # each time: a tcp: link's descriptor changes when it reconnects
             if fd is not None:
                 select.select([fd], [], [], 0.05)
             else:

@@ -19,7 +19,9 @@ heartbeat in time), :class:`CommandDenied`, :class:`CommandTimeout`,
 
 from __future__ import annotations
 
+import errno
 import math
+import socket
 import struct
 import time
 from dataclasses import dataclass
@@ -42,6 +44,7 @@ __all__ = [
     "NotReady",
     "Transport",
     "MavutilTransport",
+    "TcpTransport",
     "MemoryTransport",
     "open_transport",
     "wait_reading",
@@ -150,6 +153,10 @@ class Transport:
     """Bytes in and out. ``recv`` never blocks; it returns ``b""`` when nothing is waiting."""
 
     name = "?"
+    #: times the link was re-established after the peer dropped it (:class:`TcpTransport`)
+    reconnects = 0
+    #: writes dropped because the link was down (:class:`TcpTransport`)
+    tx_dropped = 0
 
     def recv(self) -> bytes:  # pragma: no cover - interface
         raise NotImplementedError
@@ -166,7 +173,7 @@ class Transport:
 
 
 class MavutilTransport(Transport):
-    """A pymavlink ``mavutil`` connection (udpin/udpout/tcp/serial) used as a byte pipe."""
+    """A pymavlink ``mavutil`` connection (udpin/udpout/tcpin/serial) used as a byte pipe (``tcp:``: :class:`TcpTransport`)."""
 
     def __init__(self, conn: Any, name: str):
         self.conn = conn
@@ -203,6 +210,168 @@ class MavutilTransport(Transport):
             return None
 
 
+_CONNECTING = (errno.EINPROGRESS, errno.EALREADY, errno.EWOULDBLOCK, errno.EINTR)
+
+
+class TcpTransport(Transport):
+    """A ``tcp:HOST:PORT`` client link that comes back by itself when the peer drops it.
+
+    ArduPilot SITL closes its TCP ports when the vehicle reboots (its process restarts) and listens
+    again on the same port. Coming back never blocks the caller: on EOF or a reset the socket is
+    closed, and each later :meth:`recv` advances one non-blocking connect -- the first attempt at once,
+    then ``BACKOFF_MIN_S`` doubling to ``BACKOFF_MAX_S`` between failed ones -- on the injected clock
+    (the :class:`Vehicle`'s, through :meth:`bind_clock`; the monotonic clock until one is bound).
+    Writes while the link is down are dropped and counted (:attr:`tx_dropped`): a set-point stream
+    replays nothing stale. :meth:`fileno` is the current socket's, None while down. :attr:`reconnects`
+    counts the links re-established, :attr:`last_outage_s` is how long the last one was down.
+
+    The first connect is one blocking attempt of up to ``connect_timeout_s``: nothing listening is an
+    :class:`EndpointError` naming the endpoint and the reason. Reconnection is driven by :meth:`recv`
+    alone (every user polls), so a writer thread never races it.
+    """
+
+    BACKOFF_MIN_S = 0.2
+    BACKOFF_MAX_S = 2.0
+    #: a non-blocking connect that has not completed by then is abandoned (and retried after the backoff)
+    PENDING_TIMEOUT_S = 3.0
+
+    def __init__(self, connection: str, host: str, port: int, connect_timeout_s: float = 5.0):
+        self.name = connection
+        try:
+            infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_STREAM)
+        except OSError as exc:
+            raise EndpointError(f"{connection}: cannot open: cannot resolve {host!r} "
+                                f"({exc.strerror or exc})") from None
+        self._addr = infos[0][4]
+        self._now: Callable[[], float] = time.monotonic
+        self.reconnects = 0
+        self.tx_dropped = 0
+        self.last_outage_s = 0.0
+        self._sock: socket.socket | None = None  # connected
+        self._pending: socket.socket | None = None  # a non-blocking connect under way
+        self._pending_since_s = 0.0
+        self._down_since_s = 0.0
+        self._next_try_s = 0.0
+        self._backoff_s = self.BACKOFF_MIN_S
+        self._tail = b""  # the end of a frame a full socket cut short: sent before anything new
+        self._tail_sock: socket.socket | None = None
+        self._closed = False
+        try:
+            s = socket.create_connection(self._addr, timeout=connect_timeout_s)
+        except OSError as exc:
+            raise EndpointError(f"{connection}: cannot open: {exc.strerror or exc}") from None
+        self._use(s)
+
+    def bind_clock(self, clock: Clock) -> None:
+        """Pace reconnection on ``clock`` (the :class:`Vehicle` binds its own)."""
+        self._now = clock.now
+
+    @property
+    def connected(self) -> bool:
+        """Whether a connection is up now."""
+        return self._sock is not None
+
+    def _use(self, s: socket.socket) -> None:
+        s.setblocking(False)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._sock = s
+
+    def recv(self) -> bytes:
+        s = self._sock
+        if s is None:
+            s = self._reconnect()
+            if s is None:
+                return b""
+        out = bytearray()
+        for _ in range(64):  # drain, bounded
+            try:
+                data = s.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # reset by the peer (or closed under us)
+                data = b""
+            if not data:
+                self._lost()
+                break
+            out += data
+        return bytes(out)
+
+    def _lost(self) -> None:
+        """The peer closed or reset the connection: close it, try again at once."""
+        s, self._sock = self._sock, None
+        if s is not None:
+            s.close()
+        now = self._now()
+        self._down_since_s = self._next_try_s = now
+        self._backoff_s = self.BACKOFF_MIN_S
+
+    def _reconnect(self) -> socket.socket | None:
+        """One non-blocking step of coming back: start an attempt when due, or see whether it completed."""
+        if self._closed:
+            return None
+        now = self._now()
+        p = self._pending
+        if p is None:
+            if now < self._next_try_s:
+                return None
+            p = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            p.setblocking(False)
+            self._pending, self._pending_since_s = p, now
+            err = p.connect_ex(self._addr)
+            if err in _CONNECTING:  # started; a loopback handshake is done by now: see at once
+                err = p.connect_ex(self._addr)
+        else:
+            err = p.connect_ex(self._addr)  # how it is going: EALREADY, EISCONN, or the error
+        if err in _CONNECTING:
+            if now - self._pending_since_s < self.PENDING_TIMEOUT_S:
+                return None
+            err = errno.ETIMEDOUT
+        self._pending = None
+        if err not in (0, errno.EISCONN):  # refused (nothing listens yet), unreachable, timed out
+            p.close()
+            self._next_try_s = now + self._backoff_s
+            self._backoff_s = min(2.0 * self._backoff_s, self.BACKOFF_MAX_S)
+            return None
+        self._use(p)
+        self.reconnects += 1
+        self.last_outage_s = now - self._down_since_s
+        return p
+
+    def write(self, data: bytes) -> None:
+        s = self._sock
+        if s is None:
+            self.tx_dropped += 1
+            return
+        try:
+            if self._tail:
+                if self._tail_sock is s:
+                    self._tail = self._tail[s.send(self._tail):]
+                    if self._tail:
+                        self.tx_dropped += 1
+                        return
+                else:  # the cut frame belonged to a connection that is gone
+                    self._tail = b""
+            n = s.send(data)
+            if n < len(data):
+                self._tail, self._tail_sock = bytes(data[n:]), s
+        except OSError:  # full (BlockingIOError), or reset/closed: recv finds out and reconnects
+            self.tx_dropped += 1
+
+    def close(self) -> None:
+        self._closed = True
+        for s in (self._sock, self._pending):
+            if s is not None:
+                s.close()
+        self._sock = self._pending = None
+
+    def fileno(self) -> int | None:
+        s = self._sock
+        if s is None:
+            return None
+        fd = s.fileno()
+        return fd if fd >= 0 else None
+
+
 class MemoryTransport(Transport):
     """An in-memory link (``sitl_mock.Fleet.memory_link(i)``: ``write(bytes)``, ``read() -> bytes``)."""
 
@@ -235,6 +404,9 @@ def exposed_address(connection: str) -> str | None:
 def open_transport(connection: str, source_system: int = 255) -> Transport:
     """Open a pymavlink connection string as a :class:`Transport`.
 
+    ``tcp:HOST:PORT`` gives a :class:`TcpTransport` (reconnects when the peer drops the connection, as
+    ArduPilot SITL does on a reboot); every other string a pymavlink connection.
+
     Raises
     ------
     EndpointError
@@ -242,6 +414,11 @@ def open_transport(connection: str, source_system: int = 255) -> Transport:
     """
     if not isinstance(connection, str) or not connection.strip():
         raise EndpointError(f"bad connection string {connection!r}")
+    if connection.startswith("tcp:"):  # a client link that reconnects when the peer drops it (TcpTransport)
+        host, sep, port = connection[4:].rpartition(":")
+        if not sep or not host or ":" in host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise EndpointError(f"{connection}: cannot open: expected tcp:HOST:PORT")
+        return TcpTransport(connection, host, int(port))
     try:
         conn = mavutil.mavlink_connection(
             connection, source_system=source_system, source_component=mavlink.MAV_COMP_ID_MISSIONPLANNER,
@@ -265,8 +442,9 @@ def wait_reading(clock, vehicles: Sequence["Vehicle"], until_s: float) -> None:
     tick to tick as the stream's phase slides against the ticks'. Waiting on the sockets instead
     stamps each message within the process's wake-up (1-2 ms on this 2-core machine with three PX4
     SITLs flying: the per-message error against the velocities fell from 0.12 to 0.02 m). Vehicles whose
-    transport has no descriptor (in memory) and clocks without ``wait_readable`` (virtual time)
-    are read at the next tick as before.
+    transport has no descriptor (in memory, or a TCP link that is down) and clocks without
+    ``wait_readable`` (virtual time) are read at the next tick as before; a descriptor that changes in a
+    read (the link went down) leaves the wait at once.
     """
     wait = getattr(clock, "wait_readable", None)
     by_fd = {}
@@ -283,10 +461,17 @@ def wait_reading(clock, vehicles: Sequence["Vehicle"], until_s: float) -> None:
             return
         ready = wait(list(by_fd), remaining)
         read = 0
+        moved = False
         for fd in ready:
             v = by_fd.get(fd)
             if v is not None:
                 read += v.poll()
+                moved = moved or v.transport.fileno() != fd
+        if moved:  # a link went down (or came back) in that read: never wait on a dead descriptor
+            by_fd = {fd: v for v in vehicles if (fd := v.transport.fileno()) is not None}
+            if not by_fd:
+                clock.sleep(until_s - clock.now())
+                return
         if ready and not read:  # readable but nothing for us (another system, an error): do not spin
             clock.sleep(min(remaining, 0.002))
 
@@ -398,6 +583,10 @@ class Vehicle:
         self.name = name
         self.transport = transport
         self.clock = clock
+        bind_clock = getattr(transport, "bind_clock", None)
+        if bind_clock is not None:  # a reconnecting link paces its attempts on our clock
+            bind_clock(clock)
+        self.link_reconnects = 0  # times the transport re-established the link (counters: link_reconnects)
         self.tlog = tlog
         self.target_system = target_system
         self.target_component = 1
@@ -461,6 +650,8 @@ class Vehicle:
     def poll(self) -> int:
         """Read and handle everything waiting; return the number of messages handled."""
         data = self.transport.recv()
+        if getattr(self.transport, "reconnects", 0) != self.link_reconnects:
+            self._reconnected()
         if not data:
             return 0
         now = self.clock.now()
@@ -486,6 +677,17 @@ class Vehicle:
                 cb(m)
             n += 1
         return n
+
+    def _reconnected(self) -> None:
+        """The transport re-established the link: count it, and drop the old stream's partial frame."""
+        tr = self.transport
+        self.link_reconnects = tr.reconnects
+        self.counters["link_reconnects"] = tr.reconnects
+        self.counters["link_tx_dropped"] = tr.tx_dropped
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
 
     def _parse(self, data: bytes) -> list:
         """Parse bytes into messages, resynchronising the way the MAVLink C library does.

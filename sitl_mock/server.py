@@ -4,8 +4,11 @@ Vehicle ``i`` listens on UDP ``base_port + 10*i`` (ArduPilot SITL numbering),
 answers every peer that has sent it a datagram (until it is silent for
 ``peer_timeout_s``), optionally listens on TCP ``tcp_base_port + 10*i`` and
 pushes to ``--out HOST:PORT`` (+ ``i``) destinations the way PX4 SITL pushes to
-14540 + i.  The server is single-threaded: one selector loop reads sockets,
-feeds the vehicles, steps the fleet and sends what they produce.
+14540 + i.  A vehicle's reboot closes its accepted TCP connections, as
+ArduPilot SITL's process restart does, and its listening socket keeps
+accepting (clients connect again); UDP peers are kept.  The server is
+single-threaded: one selector loop reads sockets, feeds the vehicles, steps
+the fleet and sends what they produce.
 """
 
 from __future__ import annotations
@@ -78,7 +81,8 @@ class UdpFleetServer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.counters = {"tx_datagrams": 0, "tx_errors": 0, "rx_datagrams": 0, "flood_dropped_bytes": 0,
-                         "tcp_tx_dropped": 0, "peers_evicted": 0, "tcp_refused": 0}
+                         "tcp_tx_dropped": 0, "peers_evicted": 0, "tcp_refused": 0, "tcp_closed_on_reboot": 0}
+        self._boots: list[int] = []  # each vehicle's boot count when its TCP connections were made
 
     # ------------------------------------------------------------ setup
     def open(self) -> None:
@@ -101,6 +105,7 @@ class UdpFleetServer:
                 self._sel.register(s, selectors.EVENT_READ, ("udp", i))
                 self._peers.append({})
                 self._tcp_conns.append({})
+                self._boots.append(self.fleet.vehicles[i].counters["boots"])
                 fixed = [(h, p + i) for h, p in self.outs]
                 self._fixed_peers.append(fixed)
                 if self.tcp_base_port is not None:
@@ -143,6 +148,8 @@ class UdpFleetServer:
         counters = self.counters
 
         def sink(frames: Sequence[bytes]) -> None:
+            if conns:
+                self._close_tcp_if_rebooted(i)  # before the new boot's first frames
             for addr in list(peers) + fixed:
                 for f in frames:
                     try:
@@ -160,6 +167,20 @@ class UdpFleetServer:
                     except OSError:
                         self._drop_tcp(i, c)
         return sink
+
+    def _close_tcp_if_rebooted(self, i: int) -> None:
+        """Vehicle ``i`` rebooted since its TCP clients connected: close their connections.
+
+        ArduPilot SITL restarts its process on a reboot (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN): every TCP
+        connection ends, and the new process listens on the same port again.  A client learns of the
+        reboot by losing its connection, and must connect again (PX4 SITL speaks MAVLink over UDP only).
+        """
+        boots = self.fleet.vehicles[i].counters["boots"]
+        if boots != self._boots[i]:
+            self._boots[i] = boots
+            for c in list(self._tcp_conns[i]):
+                self._drop_tcp(i, c)
+                self.counters["tcp_closed_on_reboot"] += 1
 
     def _drop_tcp(self, i: int, c: socket.socket) -> None:
         self._tcp_conns[i].pop(c, None)
@@ -221,6 +242,7 @@ class UdpFleetServer:
             c, _addr = self._tcp_listen[i].accept()
         except OSError:
             return
+        self._close_tcp_if_rebooted(i)  # (the older connections belong to a boot that has gone)
         if len(self._tcp_conns[i]) >= _MAX_TCP_CONNECTIONS:
             c.close()
             self.counters["tcp_refused"] += 1
@@ -232,6 +254,9 @@ class UdpFleetServer:
         self._sel.register(c, selectors.EVENT_READ, ("tcp", i))
 
     def _read_tcp(self, i: int, c: socket.socket) -> None:
+        self._close_tcp_if_rebooted(i)
+        if c not in self._tcp_conns[i]:  # closed by the vehicle's reboot: what it carried is lost
+            return
         try:
             data = c.recv(65536)
         except (BlockingIOError, InterruptedError):
