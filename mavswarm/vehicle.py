@@ -684,6 +684,10 @@ class Vehicle:
         self.link_reconnects = tr.reconnects
         self.counters["link_reconnects"] = tr.reconnects
         self.counters["link_tx_dropped"] = tr.tx_dropped
+        self._reset_parser()
+
+    def _reset_parser(self) -> None:
+        """Forget what the parser holds (a partial frame of a stream that is gone, or input it choked on)."""
         mav = self.mav
         mav.buf = bytearray()
         mav.buf_index = 0
@@ -744,9 +748,7 @@ class Vehicle:
                 out.append(m)
         except Exception:  # noqa: BLE001 - pymavlink can raise on some malformed input even in robust mode
             out.append(mavlink.MAVLink_bad_data(bytearray(), "parser error"))
-            mav.buf = bytearray()
-            mav.buf_index = 0
-            mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+            self._reset_parser()
         return out
 
     def _handle(self, m: Any, now: float, t: str | None = None) -> None:

@@ -57,8 +57,10 @@ _X25_INIT = 0xFFFF
 
 
 def eligible(msgtype: type) -> bool:
-    """Whether the fast path covers this message class: no array fields, no strings."""
-    return all(n == 1 for n in msgtype.lengths) and "char" not in msgtype.fieldtypes
+    """Whether the fast path covers this message class: no array fields, no strings, field names that can be
+    attribute names in generated code (every type of the common and ArduPilot dialects)."""
+    return (all(n == 1 for n in msgtype.lengths) and "char" not in msgtype.fieldtypes
+            and all(n.isidentifier() and not keyword.iskeyword(n) for n in msgtype.fieldnames))
 
 
 class _Spec:
@@ -114,22 +116,6 @@ def _builders(spec: _Spec, header_cls: type) -> None:
     generated once per type: half the work of copying the template and updating it field by field.
     """
     index = {n: i for i, n in enumerate(spec.names)}
-    if any(keyword.iskeyword(k) or not k.isidentifier() for k in spec.template):
-        def build(buf, idx, end, mlen, crc, t, _spec=spec, _h=header_cls):  # not as code: by the template
-            d = _spec.template.copy()
-            d.update(zip(_spec.names, t))
-            msgbuf = buf[idx:end]
-            d["_signed"] = False
-            d["_msgbuf"] = msgbuf
-            d["_payload"] = msgbuf[6:-2]
-            d["_crc"] = crc
-            d["_header"] = _h(_spec.msgid, 0, buf[idx + 3], mlen, buf[idx + 4], buf[idx + 5], buf[idx + 6])
-            m = object.__new__(_spec.cls)
-            m.__dict__ = d
-            return m
-
-        spec.build = build
-        return
     consts: list = []
     lines = []
     for k, v in spec.template.items():
