@@ -98,7 +98,7 @@ class AltitudeNoise:
     #: an excursion's mean size beyond step_m, as a fraction of it (PX4 SIH's steps: 1.33 ± 0.29 m, from 1.0 m)
     STEP_EXCESS = 0.33
 
-    __slots__ = ("rng", "sd", "tau_s", "step_m", "rest_s", "t_s", "t_next_s", "x", "off")
+    __slots__ = ("rng", "sd", "tau_s", "step_m", "rest_s", "t_s", "t_next_s", "x", "off", "smooth")
 
     def __init__(self, rng: random.Random, sd: float, tau_s: float, step_m: float = 0.0) -> None:
         self.rng = rng
@@ -116,6 +116,8 @@ class AltitudeNoise:
         self.t_next_s = math.inf
         self.x = 0.0
         self.off = False  # in an excursion
+        # step 0: a Gauss-Markov error (one axis of GaussMarkov3's)
+        self.smooth = GaussMarkov3(rng, self.sd, self.tau_s) if self.step_m <= 0.0 else None
 
     def _switch(self) -> None:
         self.off = not self.off
@@ -130,17 +132,12 @@ class AltitudeNoise:
         """The altitude's error (m, up) at time ``t_s`` (non-decreasing between calls)."""
         if self.sd <= 0.0:
             return 0.0
+        if self.smooth is not None:
+            return self.smooth.sample(t_s)[2]
         last = self.t_s
         if last is not None and t_s <= last:
             return self.x
         self.t_s = t_s
-        if self.step_m <= 0.0:  # Gauss-Markov, as GaussMarkov3's axes
-            if self.tau_s <= 0.0 or last is None:
-                self.x = self.rng.gauss(0.0, self.sd)
-            else:
-                r = math.exp(-(t_s - last) / self.tau_s)
-                self.x = self.x * r + math.sqrt(1.0 - r * r) * self.rng.gauss(0.0, self.sd)
-            return self.x
         if last is None:  # from the stationary distribution: off with probability tau / (tau + rest)
             self.off = self.rng.random() >= self.tau_s / (self.tau_s + self.rest_s)  # (then switched)
             self.t_next_s = t_s
