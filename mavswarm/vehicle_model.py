@@ -209,6 +209,10 @@ def simulate_velocity(model: VehicleModel, t_s: np.ndarray, cmd_m_s: np.ndarray,
     return _limited(cd, f, a1, a2, model.accel_max_m_s2 * dt, (1.0 - f) * v0, f * v0, out)
 
 
+#: The first window of a linear stretch in :func:`_limited` (steps; doubled while the limit stays slack).
+_LINEAR_WINDOW = 64
+
+
 def _limited(cd: np.ndarray, f: float, a1: float, a2: float, lim: float, x1: np.ndarray, x2: np.ndarray,
              out: np.ndarray) -> np.ndarray:
     """The acceleration-limited recursion of :func:`simulate_velocity`, in linear stretches.
@@ -225,8 +229,11 @@ def _limited(cd: np.ndarray, f: float, a1: float, a2: float, lim: float, x1: np.
     k = cd.shape[0]
     slow = f > 0.0
     i = 0
+    w = _LINEAR_WINDOW
     while i < k:
-        c = cd[i:]
+        # a linear stretch is filtered in windows that double while the limit stays slack, so a limited step
+        # soon after costs a short window, not a pass over the rest of the recording
+        c = cd[i:i + w]
         y1 = lfilter([a1], [1.0, a1 - 1.0], (1.0 - f) * c, axis=0, zi=((1.0 - a1) * x1)[None, :])[0]
         s1 = np.concatenate([x1[None, :], y1[:-1]])  # the state before each step
         d = a1 * ((1.0 - f) * c - s1)
@@ -238,10 +245,24 @@ def _limited(cd: np.ndarray, f: float, a1: float, a2: float, lim: float, x1: np.
         n = over[0] if over.size else c.shape[0]
         out[i:i + n] = s1[:n] + s2[:n] if slow else s1[:n]
         if n == c.shape[0]:
-            return out
+            i += n
+            if i >= k:
+                return out
+            x1 = y1[-1]
+            if slow:
+                x2 = y2[-1]
+            w *= 2
+            continue
+        w = _LINEAR_WINDOW
         p1 = s1[n].tolist()
         p2 = s2[n].tolist() if slow else [0.0] * len(p1)
         i += n
+        if len(p1) == 2:  # two axes (an excitation's north and east): the same steps on plain floats
+            i0 = i
+            i, p1, p2, rows = _limited_2(cd, i, k, f, a1, a2, lim, p1, p2, slow)
+            out[i0:i] = rows
+            x1, x2 = np.array(p1), np.array(p2)
+            continue
         rows = []
         while i < k:  # limited steps, one at a time (Python floats: a small array's numpy call costs more)
             rows.append([u + v for u, v in zip(p1, p2)])
@@ -258,6 +279,38 @@ def _limited(cd: np.ndarray, f: float, a1: float, a2: float, lim: float, x1: np.
         out[i - len(rows):i] = rows
         x1, x2 = np.array(p1), np.array(p2)
     return out
+
+
+def _limited_2(cd: np.ndarray, i: int, k: int, f: float, a1: float, a2: float, lim: float, p1: list, p2: list,
+               slow: bool) -> tuple[int, list, list, list]:
+    """:func:`_limited`'s one-at-a-time stretch for two axes, unrolled: the same float operations in the same
+    order (so the same numbers), without a list built per operation. Returns the index after the stretch, the
+    two parts' states there and the rows (the velocity before each step)."""
+    g1 = 1.0 - f
+    un, ue = p1
+    vn, ve = p2
+    rows = []
+    append = rows.append
+    sqrt = math.sqrt
+    while i < k:
+        append((un + vn, ue + ve))
+        cn, ce = cd[i].tolist()
+        dn, de = a1 * (g1 * cn - un), a1 * (g1 * ce - ue)
+        if slow:
+            en, ee = a2 * (f * cn - vn), a2 * (f * ce - ve)
+            sn, se = dn + en, de + ee
+        else:
+            en = ee = 0.0
+            sn, se = dn, de
+        h = sqrt(sn * sn + se * se)
+        i += 1
+        sc = lim / h if h > lim else 1.0
+        un, ue = un + sc * dn, ue + sc * de
+        if slow:
+            vn, ve = vn + sc * en, ve + sc * ee
+        if h <= lim:
+            break
+    return i, [un, ue], [vn, ve], rows
 
 
 # --------------------------------------------------------------------------- #
@@ -408,17 +461,22 @@ def fit_response(
         return (pred - vel[use]).ravel()
 
     from scipy.optimize import least_squares  # imported where used: keeps the CLI's start-up light
+    from threadpoolctl import threadpool_limits
 
     best = None
     if start is not None:
         init.update(start)
-    # the delay makes the cost multimodal: start from a few delays, keep the best
-    for d0 in ((init["delay_s"],) if start is not None else (0.05, 0.2, 0.4)):
-        x0 = np.array([init[p] if p != "delay_s" else d0 for p in names])
-        x0 = np.clip(x0, lo + 1e-6, hi - 1e-6)
-        r = least_squares(resid, x0, bounds=(lo, hi), x_scale="jac", diff_step=1e-3, max_nfev=200)
-        if best is None or r.cost < best.cost:
-            best = r
+    # the delay makes the cost multimodal: start from a few delays, keep the best.
+    # One BLAS thread: the Jacobian is a few thousand rows by at most six columns, and OpenBLAS's threads on it
+    # spin more than they compute (a PX4 excitation's fit on 2 cores: 8.2 s of CPU in 4.7 s with them, 4.2 s
+    # in 4.2 s without), taking the CPU a plan's other workers or a parallel test run would use.
+    with threadpool_limits(limits=1, user_api="blas"):
+        for d0 in ((init["delay_s"],) if start is not None else (0.05, 0.2, 0.4)):
+            x0 = np.array([init[p] if p != "delay_s" else d0 for p in names])
+            x0 = np.clip(x0, lo + 1e-6, hi - 1e-6)
+            r = least_squares(resid, x0, bounds=(lo, hi), x_scale="jac", diff_step=1e-3, max_nfev=200)
+            if best is None or r.cost < best.cost:
+                best = r
     x = best.x
     res = best.fun
     n = res.size

@@ -6,6 +6,7 @@ import json
 import re
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 
 import pytest
@@ -82,7 +83,10 @@ def test_bad_input_is_one_clear_line_and_exit_2(args, fragment):
 
 
 def test_console_script_is_installed():
-    r = subprocess.run(["mavswarm", "--version"], capture_output=True, text=True, timeout=60)
+    # the script of the environment that runs the tests (its bin directory need not be on PATH)
+    script = Path(sysconfig.get_path("scripts")) / "mavswarm"
+    assert script.is_file(), f"{script} is not installed"
+    r = subprocess.run([str(script), "--version"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.startswith("mavswarm ")
 
 

@@ -85,6 +85,28 @@ def test_fit_recovers_a_known_model_and_its_intervals_cover_it():
     assert f.rms_residual_m_s == pytest.approx(0.02, rel=0.1)  # the noise, nothing more
 
 
+def test_the_fit_runs_on_one_blas_thread(monkeypatch):
+    """The fit's optimiser sees one BLAS thread even where the caller allows more: OpenBLAS's threads on the
+    fit's tall, narrow Jacobian spin more than they compute (twice the CPU for no gain on 2 cores)."""
+    import scipy.optimize
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    real = scipy.optimize.least_squares
+    seen: list[list[int]] = []
+
+    def spy(*a, **k):
+        seen.append([i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"])
+        return real(*a, **k)
+
+    monkeypatch.setattr(scipy.optimize, "least_squares", spy)
+    t, c, tm, v = excite(VehicleModel(lag_s=0.45, delay_s=0.12, accel_max_m_s2=2.2))
+    with threadpool_limits(limits=2, user_api="blas"):  # what the caller allows (a 2-core machine's default)
+        fit_response(t, c, tm, v, "lag+accel", noise_m_s=0.02)
+        outside = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+    assert seen and all(n and set(n) == {1} for n in seen), seen
+    assert outside and set(outside) == {2}  # the caller's setting is given back
+
+
 def test_bic_picks_the_structure_that_made_the_data():
     px4_like = VehicleModel(lag_s=0.35, delay_s=0.05, gain=1.0, accel_max_m_s2=3.0, slow_fraction=0.15,
                             slow_lag_s=6.0)
@@ -144,14 +166,17 @@ def _stepwise(model, t, c, v0):
     return out
 
 
-@pytest.mark.parametrize("axes", [1, 2])
+@pytest.mark.parametrize("axes", [1, 2, 3])  # two axes (north, east) take an unrolled path of their own
 def test_the_limited_response_in_linear_stretches_is_the_stepwise_recursion(axes):
     rng = np.random.default_rng(7)
     t = np.arange(0.0, 40.0, 0.01)
     steps = np.repeat(rng.uniform(-6, 6, size=(20, axes)), len(t) // 20 + 1, axis=0)[: len(t)]
     for model in (vm.VehicleModel(lag_s=0.5, delay_s=0.29, gain=1.02, accel_max_m_s2=2.47),
                   vm.VehicleModel(lag_s=0.35, delay_s=0.22, gain=0.96, accel_max_m_s2=1.2, slow_fraction=0.3,
-                                  slow_lag_s=5.9)):
+                                  slow_lag_s=5.9),
+                  # the limit binds only just after the largest steps: long linear stretches, filtered in windows
+                  # that double across them
+                  vm.VehicleModel(lag_s=0.8, delay_s=0.1, accel_max_m_s2=7.0, slow_fraction=0.1, slow_lag_s=3.0)):
         got = vm.simulate_velocity(model, t, steps, np.zeros(axes))
         ref = _stepwise(model, t, steps, np.zeros(axes))
         assert np.abs(got - ref).max() < 1e-9
