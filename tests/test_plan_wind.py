@@ -184,3 +184,32 @@ def test_a_run_in_wind_with_faults_replays_bit_for_bit(tmp_path):
     again = replay_run(spec, 3, record=False)
     assert flown[1].summary == again.summary
     assert flown[0].summary != flown[1].summary
+
+
+def test_a_leader_into_a_wind_beyond_its_airspeed_ceiling_is_said_to_fall_short():
+    """Into an 8 m/s headwind the paper's leader (7.07 m/s over ground) would need 15 m/s through the air, past the
+    ArduPilot personality's airspeed ceiling (the drag law's, 10.4-10.7 m/s as ArduCopter SITL flew): it makes the
+    ceiling less the wind over ground, and the run's verdict says so; in calm air and with the same wind behind
+    it, it makes its target and the verdict says nothing of it."""
+    from types import SimpleNamespace
+
+    from mavswarm.bridge.records import RunSummary
+    from mavswarm.dryrun import dry_run
+    from sitl_mock.ardupilot import CALIBRATED
+    from sitl_mock.dynamics import WindResponse
+
+    sc, st = load_plan(REPO / "configs" / "plan-paper.yaml")
+    sc, st = point_scenario(sc, st, {"spacing_m": 4.24})
+    target = math.hypot(*sc.formation.leader_velocity_at(0.0))
+    ceiling = WindResponse(SimpleNamespace(**CALIBRATED)).airspeed_max_m_s()
+    head = dry_run(sc, 1, None, 20.0, st.runup_s, "ardupilot", wind=(8.0, 0.0, 45.0, "dryden")).summary
+    assert head["leader_speed_fraction"] == pytest.approx((ceiling - 8.0) / target, abs=0.05), (ceiling, head)
+    said = [e["event"] for e in head["events"] if e["event"].startswith("the leader made ")]
+    assert said and f"{head['leader_speed_fraction']:.0%} of its target speed" in said[0]
+    line = RunSummary(**{k: head[k] for k in ("outcome", "leader_speed_fraction")}).headline()
+    assert line.endswith(f"; the leader made only {head['leader_speed_fraction']:.0%} of its target speed")
+    for wind in (None, (8.0, 0.0, 225.0, "dryden")):
+        s = dry_run(sc, 1, None, 20.0, st.runup_s, "ardupilot", wind=wind).summary
+        assert s["leader_speed_fraction"] == pytest.approx(1.0, abs=0.02), (wind, s["leader_speed_fraction"])
+        assert not any(e["event"].startswith("the leader made ") for e in s["events"])
+        assert "the leader made" not in RunSummary(leader_speed_fraction=s["leader_speed_fraction"]).headline()

@@ -442,6 +442,7 @@ class Bridge:
         st.e_vel_m_s[:] = vel[1:] - vel[0]  # relative to the leader as it flies, not to its target (docs/bridge.md)
         alts: list = [None] * n
         if phase == "formation":
+            self.settle.track_leader(now, vel[0], self.vbar)  # did it make its target speed (the verdict says)
             held = self.jumps.held
             tick.us, tick.delays = self.law_step.accels(tick, self.links, self.vbar, self.stale_monitor, held)
             self.summary.stale_holds = self.stale_monitor.holds

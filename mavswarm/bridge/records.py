@@ -24,6 +24,7 @@ import numpy as np
 
 from ..taps import TickRecord  # taps (issue 16)
 from .loop_state import LoopState, Tick
+from .settle import LEADER_SHORT_FRACTION
 
 __all__ = ["RunSummary", "TickRecorder", "record_tick", "tick_row", "record_climb", "close_run", "PHASES"]
 
@@ -50,6 +51,9 @@ class RunSummary:
     settle_tolerance_m: float = math.nan  # the settle rule's tolerances (nominal, or raised to the noise floor)
     settle_tolerance_m_s: float = math.nan
     noise_floor_m_s: float = math.nan  # the leader's own wobble in the run-up (settle_window_s means), if measured
+    #: the leader's mean ground speed along its target velocity over the formation's last 10 s, as a share of the
+    #: target speed (settle.LEADER_WINDOW_S; nan without a moving target): below 0.9 the verdict says it fell short
+    leader_speed_fraction: float = math.nan
     events: list[tuple[float, str]] = field(default_factory=list)
     links: dict = field(default_factory=dict)
     counters: dict = field(default_factory=dict)
@@ -73,6 +77,7 @@ class RunSummary:
             "settle_tolerance_m": num(self.settle_tolerance_m),
             "settle_tolerance_m_s": num(self.settle_tolerance_m_s),
             "noise_floor_m_s": num(self.noise_floor_m_s),
+            "leader_speed_fraction": num(self.leader_speed_fraction),
             "events": [{"t_s": t, "event": e} for t, e in self.events],
             "links": self.links,
             "counters": self.counters,
@@ -85,9 +90,12 @@ class RunSummary:
             return "n/a" if x is None or not math.isfinite(x) else f"{x:.2f}"
 
         where = f" in {self.phase}" if self.outcome == "interrupted" else ""  # where the stop came
+        short = ""
+        if math.isfinite(self.leader_speed_fraction) and self.leader_speed_fraction < LEADER_SHORT_FRACTION:
+            short = f"; the leader made only {self.leader_speed_fraction:.0%} of its target speed"
         return (f"{self.outcome}{where}; settling {r(self.settling_time_s)} s, worst spacing error "
                 f"{r(self.worst_spacing_error_m)} m, final {r(self.final_spacing_error_m)} m / "
-                f"{r(self.final_velocity_error_m_s)} m/s, min separation {r(self.min_separation_m)} m")
+                f"{r(self.final_velocity_error_m_s)} m/s, min separation {r(self.min_separation_m)} m{short}")
 
 
 class TickRecorder:

@@ -34,6 +34,12 @@ CONVERGED_HOLD_FRACTION = 0.25
 #: its first FLOOR_SETTLE_S (the leader's own acceleration to its target, and PX4's creep, are no wobble)
 FLOOR_WINDOW_S = 15.0
 FLOOR_SETTLE_S = 10.0
+#: the formation's last seconds over which the leader's ground speed along its target velocity is measured, and
+#: the share of the target speed under which the run's verdict says the leader fell short (into a wind beyond
+#: its airspeed ceiling, or a speed limit): the followers' errors are then measured against a leader that is
+#: not flying the plan
+LEADER_WINDOW_S = 10.0
+LEADER_SHORT_FRACTION = 0.9
 
 
 def noise_floor_m_s(samples: Sequence[tuple[float, float, float]], window_s: float, rate_hz: float) -> float:
@@ -78,6 +84,7 @@ class SettleRule:
         self.worst_m = 0.0  # the largest spacing error seen in the formation
         self._window: deque = deque()  # (t, errors) over the last settle_window_s
         self._sums: np.ndarray | None = None
+        self._leader: deque = deque()  # (t, ground speed along the target velocity, target speed), formation
 
     # ------------------------------------------------------------------ before the formation
     def assembled(self) -> None:
@@ -144,6 +151,18 @@ class SettleRule:
         s.formation_duration_s = now - t_engage_s
         return self.hold_s is not None and now - max(self.last_bad_s, t_engage_s) >= self.hold_s
 
+    def track_leader(self, now: float, v_leader: Sequence[float], vbar: Sequence[float]) -> None:
+        """A formation tick's leader velocity (north, east) against its target velocity ``vbar``: over the last
+        ``LEADER_WINDOW_S``, for the verdict's ``leader_speed_fraction`` (ticks with a target below 0.5 m/s,
+        a hover, are not counted)."""
+        sp = math.hypot(vbar[0], vbar[1])
+        if sp < 0.5:
+            return
+        w = self._leader
+        w.append((now, (v_leader[0] * vbar[0] + v_leader[1] * vbar[1]) / sp, sp))
+        while w[0][0] <= now - LEADER_WINDOW_S:
+            w.popleft()
+
     def _errors(self, now: float, e_spacing: np.ndarray, e_vel: np.ndarray) -> tuple[float, float]:
         """The largest spacing and velocity errors the rule judges: each error's mean over the last
         ``settle_window_s``, or the errors themselves with no window."""
@@ -176,4 +195,12 @@ class SettleRule:
         )
         s.settling_time_s = max(self.last_bad_s - t_engage_s, 0.0) if s.converged else math.nan
         s.outcome = "converged" if s.converged else "not converged"
+        w = self._leader
+        if w:
+            along, target = sum(a for _, a, _ in w) / len(w), sum(v for *_, v in w) / len(w)
+            s.leader_speed_fraction = float(along / target)
+            if s.leader_speed_fraction < LEADER_SHORT_FRACTION:
+                self.event(f"the leader made {s.leader_speed_fraction:.0%} of its target speed ({along:.1f} of "
+                           f"{target:.1f} m/s) over the formation's last {w[-1][0] - w[0][0]:.0f} s: a wind beyond "
+                           "what it can fly against, or a speed limit")
         self.event(s.outcome)
