@@ -16,8 +16,7 @@ wind-3/6/9         ArduCopter only (PX4's SIH has no wind model): SIM_WIND_SPD 3
 gusty              ArduCopter: 6 m/s with SIM_WIND_TURB 2
 reboot             a follower gets MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (forced while armed: ArduCopter's
                    magic 20190226) from a second MAVLink client; the bridge flies with ``on_reboot: rejoin``;
-                   ArduCopter's follower is reached through a TCP proxy that reconnects to SITL after the
-                   reboot (SITL re-executes itself and drops its clients; a radio link would survive it)
+                   SITL re-executes itself and drops its TCP clients: the bridge's TCP transport reconnects
 gps-glitch         a follower's GPS jumps 10 m north for 10 s: ArduCopter SIM_GPS1_GLTCH_X (degrees of
                    latitude, libraries/SITL/SIM_GPS.cpp); PX4 SYS_FAILURE_EN 1 at boot and
                    MAV_CMD_INJECT_FAILURE (GPS, "wrong") for 10 s
@@ -122,9 +121,9 @@ FAULTS = {f.name: f for f in [
           expect_events={"ardupilot": ("rebooted mid-flight", "rejoined its slot"), "px4": ()},
           bridge=("on_reboot=rejoin", "rejoin_timeout_s=150"),
           note="others hold; the follower re-arms (ArduCopter ~40 s), takes off, rejoins; else aborted within "
-               "rejoin_timeout_s 150 s. ArduCopter SITL re-executes itself on a reboot and drops its TCP clients "
-               "(the bridge's TCP transport does not reconnect): the follower is reached through a proxy that "
-               "reconnects, as a telemetry radio's link survives the reboot. PX4 refuses the reboot while armed "
+               "rejoin_timeout_s 150 s. ArduCopter SITL re-executes itself on a reboot and drops its TCP clients: "
+               "the bridge's TCP transport connects again by itself (mavswarm.vehicle.TcpTransport; until "
+               "2026-12-25 this row went through a proxy that did). PX4 refuses the reboot while armed "
                "(Commander: param1 1 only when disarmed): the formation flies on"),
     Fault("gps-glitch", length_s=10.0, expected={"ardupilot": "aborted: position jump", "px4": "converged"},
           expect_events={"ardupilot": ("jump",), "px4": ()}, boot_params={"px4": {"SYS_FAILURE_EN": 1}},
@@ -698,7 +697,7 @@ def draw_setup(autopilot: str, fault: Fault, run_dir: Path, rng, settings: dict,
     if "SIM_WIND_SPD" in params:
         params["SIM_WIND_DIR"] = round(float(rng.uniform(0.0, 360.0)), 1)
     cut = None
-    if fault.name.startswith("telemetry") or (fault.name == "reboot" and autopilot == "ardupilot"):
+    if fault.name.startswith("telemetry"):
         cfg = yaml.safe_load(config.read_text())
         f = cfg["vehicles"]["followers"][-1]
         port = int(f["connection"].rsplit(":", 1)[1])
