@@ -53,7 +53,6 @@ DATA = REPO / "tests" / "data"
 STEP_M_S = 5.0
 STEP_S = 10.0
 ZERO_S = 12.0
-HOVER_LATERAL_M_S = 0.3  # the hover before the step: horizontal speed below this (and vertical below 0.1 m/s)
 RATE_HZ = 20.0
 HELD_WINDOW_S = 4.0
 MASK_VEL = 0x0DC7
@@ -275,11 +274,9 @@ class Probe:
             raise ProbeError(f"takeoff refused (result {r})")
         self.until(lambda: self.rel_alt_m is not None and self.rel_alt_m > 9.6, 60.0, "climb to 10 m",
                    every=keepalive)
-        # hover: the climb's transient over (vertical speed < 0.1 m/s) and no lateral motion that a 5 m/s step
-        # would notice (< 0.3 m/s: PX4's velocity estimate drifts by up to ~0.2 m/s in a hover, which a
-        # tighter bound waited out only by luck)
-        self.until(lambda: self.local is not None and abs(self.local[2]) < 0.1
-                   and math.hypot(self.local[0], self.local[1]) < HOVER_LATERAL_M_S, 20.0, "hover", every=keepalive)
+        self.until(lambda: False or (self.local is not None and abs(self.local[2]) < 0.1
+                                     and math.hypot(self.local[0], self.local[1]) < 0.1), 20.0, "hover",
+                   every=keepalive)
         # hold position 1 s with zero set-points (PX4: the stream that OFFBOARD requires), then switch
         self.stream_for(0.0, 1.0)
         if self.personality == "px4":
