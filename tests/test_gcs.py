@@ -235,7 +235,9 @@ def test_values_are_labelled_by_the_vehicle_that_flies_the_slot_after_the_assign
         assert before["f2dx"][:2] == (2, 191) and before["f3dx"][:2] == (3, 191)
         given[1].name, given[2].name = "follower3", "follower2"  # what Bridge._assign_and_plan does on a swap
         after = {}
-        while not after or after["f2dx"][0] != 3:  # the frames already under way drain
+        # the frames already under way drain: each name's first frame of a round may still be one sent before the
+        # rename (f2dx's and f3dx's drain separately), so wait until both come from their new fliers
+        while not after or (after["f2dx"][0], after["f3dx"][0]) != (3, 2):
             after = _published_sources(gcs, fwd, rec, ["f2dx", "f3dx"])
             assert rec[0].t_s < 200, after
     finally:
