@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 from ddsketch import DDSketch
 
+from .bridge.settle import LEADER_SHORT_FRACTION
+
 __all__ = ["MonteCarloStats", "Distribution", "EXACT_CAP", "SKETCH_RELATIVE_ACCURACY", "WORST_KEPT",
            "outcome_class"]
 
@@ -121,10 +123,14 @@ class MonteCarloStats:
     worst: list[dict] = field(default_factory=list)  # the WORST_KEPT worst runs, worst first
     spacing_error: Distribution = field(default_factory=Distribution)  # each run's worst spacing error (m)
     separation: Distribution = field(default_factory=Distribution)  # each run's minimum separation (m)
+    #: runs whose leader made less than LEADER_SHORT_FRACTION of its target speed (the summary's
+    #: leader_speed_fraction: a wind past its airspeed ceiling, or a speed limit)
+    leader_short: int = 0
 
     def __setstate__(self, state: dict) -> None:  # a checkpoint written before the distributions were kept
         state.setdefault("spacing_error", Distribution())
         state.setdefault("separation", Distribution())
+        state.setdefault("leader_short", 0)
         self.__dict__.update(state)
 
     # ---- reducing ------------------------------------------------------- #
@@ -156,6 +162,9 @@ class MonteCarloStats:
             self.separation.add(sep)
             self.min_separation_m_min = sep if self.min_separation_m_min is None else min(self.min_separation_m_min,
                                                                                          sep)
+        lead = s.get("leader_speed_fraction")
+        if lead is not None and lead < LEADER_SHORT_FRACTION:
+            self.leader_short += 1
         ok, n = result.within_tau()
         self.within_tau += ok
         self.messages += n
@@ -193,6 +202,7 @@ class MonteCarloStats:
         for name, pick in (("worst_spacing_error_m_max", max), ("min_separation_m_min", min)):
             a, b = getattr(self, name), getattr(other, name)
             setattr(self, name, b if a is None else a if b is None else pick(a, b))
+        self.leader_short += other.leader_short
         self.within_tau += other.within_tau
         self.messages += other.messages
         self.wall_s_total += other.wall_s_total
@@ -250,6 +260,7 @@ class MonteCarloStats:
             "worst_spacing_error_m_quantiles": {f"p{100 * q:g}": self.spacing_error.quantile(q)
                                                 for q in (0.05, 0.5, 0.9)},
             "min_separation_m_quantiles": {f"p{100 * q:g}": self.separation.quantile(q) for q in (0.05, 0.1, 0.5)},
+            "leader_short_of_target_runs": self.leader_short,
             "fraction_within_tau_max": self.within_tau / self.messages if self.messages else None,
             "messages": self.messages,
             "sim_s_per_run_mean": self.sim_s_total / self.runs,

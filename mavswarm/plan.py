@@ -75,6 +75,7 @@ import numpy as np
 
 from . import reliability as rel
 from .analysis import AnalysisReport, analyze_scenario
+from .bridge.settle import LEADER_SHORT_FRACTION
 from .campaign_compare import CampaignError, FlownCampaign, compare_line, compare_markdown, load_campaign
 from .campaign_compare import compare as compare_campaign
 from .config import Node, PlanFaults, PlanWind, Scenario, load_scenario, parse_plan_faults, parse_plan_wind
@@ -483,10 +484,13 @@ def check_monte_carlo(rep: PlanReport) -> bool:
     rate = mc.convergence_rate
     ci = mc.convergence_interval()
     outcomes = dict(sorted(mc.outcomes.items()))
+    # runs whose leader could not make its target speed (a wind past the airspeed ceiling): no gain fixes those
+    short = (f"; in {mc.leader_short} the leader made less than {LEADER_SHORT_FRACTION:.0%} of its target speed"
+             if getattr(mc, "leader_short", 0) else "")
     return rep.add_check("Monte Carlo convergence rate", rate >= settings.min_convergence_rate,
                          f"{rate:.1%} of {mc.runs} runs converged (95 % interval {ci[0]:.1%}–{ci[1]:.1%}; need "
-                         f"{settings.min_convergence_rate:.0%}); outcomes {outcomes}",
-                         f"only {rate:.1%} of the Monte Carlo dry runs converged")
+                         f"{settings.min_convergence_rate:.0%}); outcomes {outcomes}{short}",
+                         f"only {rate:.1%} of the Monte Carlo dry runs converged{short}")
 
 
 def compare_with_campaign(rep: PlanReport, say: Callable[[str], None]) -> None:

@@ -213,3 +213,22 @@ def test_a_leader_into_a_wind_beyond_its_airspeed_ceiling_is_said_to_fall_short(
         assert s["leader_speed_fraction"] == pytest.approx(1.0, abs=0.02), (wind, s["leader_speed_fraction"])
         assert not any(e["event"].startswith("the leader made ") for e in s["events"])
         assert "the leader made" not in RunSummary(leader_speed_fraction=s["leader_speed_fraction"]).headline()
+
+
+def test_the_plan_says_in_how_many_runs_the_leader_fell_short(tmp_path):
+    """A plan in an 8 m/s wind from ahead of the leader: its Monte Carlo check counts the runs whose leader made
+    less than 90 % of its target speed, and the NO-GO's reason says so; the same plan in calm air counts none."""
+    from mavswarm.plan import run_plan
+
+    plan = {"dry_run_s": 15, "runup_s": 12, "monte_carlo_runs": 2, "monte_carlo_hold_s": 2, "workers": 1,
+            "wind": {"mean_m_s": 8, "gust_m_s": 0, "direction_deg": 45}}
+    for wind, short in ((True, 2), (False, 0)):
+        p = dict(plan) if wind else {k: v for k, v in plan.items() if k != "wind"}
+        sc, st = load_plan(_plan(tmp_path, p, {"formation_layer_m": 3.0}))
+        rep = run_plan(sc, st, figures=False)
+        mc = rep.mc_stats()
+        assert mc["leader_short_of_target_runs"] == short, mc
+        (detail,) = [d for name, _, d in rep.checks if name == "Monte Carlo convergence rate"]
+        said = "the leader made less than 90% of its target speed"
+        assert (f"in {short} {said}" in detail) == wind, detail
+        assert any(said in r for r in rep.reasons) == wind, rep.reasons
