@@ -486,7 +486,7 @@ def check_monte_carlo(rep: PlanReport) -> bool:
     outcomes = dict(sorted(mc.outcomes.items()))
     # runs whose leader could not make its target speed (a wind past the airspeed ceiling): no gain fixes those
     short = (f"; in {mc.leader_short} the leader made less than {LEADER_SHORT_FRACTION:.0%} of its target speed"
-             if getattr(mc, "leader_short", 0) else "")
+             if mc.leader_short else "")
     return rep.add_check("Monte Carlo convergence rate", rate >= settings.min_convergence_rate,
                          f"{rate:.1%} of {mc.runs} runs converged (95 % interval {ci[0]:.1%}–{ci[1]:.1%}; need "
                          f"{settings.min_convergence_rate:.0%}); outcomes {outcomes}{short}",

@@ -24,6 +24,7 @@ import math
 import socket
 import struct
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, BinaryIO, Callable, Sequence
 
@@ -587,6 +588,9 @@ class Vehicle:
         if bind_clock is not None:  # a reconnecting link paces its attempts on our clock
             bind_clock(clock)
         self.link_reconnects = 0  # times the transport re-established the link (counters: link_reconnects)
+        #: (reconnect number, seconds down, writes dropped so far) per re-established link, until a reader (the
+        #: bridge's events) takes them; the last few only
+        self.link_events: deque = deque(maxlen=8)
         self.tlog = tlog
         self.target_system = target_system
         self.target_component = 1
@@ -684,6 +688,7 @@ class Vehicle:
         self.link_reconnects = tr.reconnects
         self.counters["link_reconnects"] = tr.reconnects
         self.counters["link_tx_dropped"] = tr.tx_dropped
+        self.link_events.append((tr.reconnects, getattr(tr, "last_outage_s", 0.0), tr.tx_dropped))
         self._reset_parser()
 
     def _reset_parser(self) -> None:

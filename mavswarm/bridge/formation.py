@@ -164,7 +164,6 @@ class Bridge:
         self.law_step = LawStep(self.law, self.nb, self._uses, self.cfg.stale_info_s)  # law.py
         self._bind_vehicles()
         self._reboots_seen = [0] * (n + 1)
-        self._reconnects_seen: dict[str, int] = {}  # vehicle name -> its link's reconnects already reported
 
     def _bind_vehicles(self) -> None:
         """The collaborators that know the vehicles by index (leader first, then formation order)."""
@@ -231,11 +230,10 @@ class Bridge:
     def _poll_all(self) -> None:
         for v in self.vehicles:
             v.poll()
-            if v.link_reconnects != self._reconnects_seen.get(v.name, 0):  # a TCP link came back (vehicle.py)
-                self._reconnects_seen[v.name] = v.link_reconnects
-                tr = v.transport
-                self._event(f"{v.name}: link re-established ({tr.name}, reconnect {v.link_reconnects}, down "
-                            f"{getattr(tr, 'last_outage_s', 0.0):.2f} s, {tr.tx_dropped} writes dropped in all)")
+            while v.link_events:  # a TCP link came back (vehicle.py), in this poll or an earlier one
+                k, down_s, dropped = v.link_events.popleft()
+                self._event(f"{v.name}: link re-established ({v.transport.name}, reconnect {k}, down "
+                            f"{down_s:.2f} s, {dropped} writes dropped in all)")
 
     @staticmethod
     def _spot(v: Vehicle) -> tuple[float, float] | None:
